@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# One command on a fresh machine: installs everything unimem and its tests need, builds it, and
+# runs the main job on the bundled data-samples.
+#   ./setup.sh                 install + build + main job
+#   ./setup.sh --install-only  install + build (what CI uses before the tests)
+set -euo pipefail
+cd "$(dirname "$0")"
+install_only=0
+[[ "${1:-}" == "--install-only" ]] && install_only=1
+
+# Debian packages: FFmpeg dev libraries (video decoding), clang for bindgen, ffmpeg CLI for test videos.
+pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libswscale-dev libavutil-dev ffmpeg)
+missing=()
+for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if ((${#missing[@]})); then
+  echo "==> apt-get install ${missing[*]}"
+  SUDO=""; [[ $(id -u) -ne 0 ]] && SUDO=sudo
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
+
+# Python peers used by the tests (pyarrow + PyAV read what unimem writes, as lerobot does).
+if [[ ! -x .venv/bin/python ]]; then
+  echo "==> python venv .venv"
+  python3 -m venv .venv
+fi
+if ! .venv/bin/python -c "import numpy, pyarrow, av" 2>/dev/null || [[ tests/py/requirements.txt -nt .venv/.installed ]]; then
+  .venv/bin/pip install -q --disable-pip-version-check -r tests/py/requirements.txt
+  touch .venv/.installed
+fi
+
+# A cargo target folder outside the clone is reused when present (cold builds take ~15 min on 2 cores).
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${UNIMEM_TARGET_DIR:-$HOME/.cache/unimem/target}}"
+mkdir -p "$CARGO_TARGET_DIR"
+echo "==> cargo build (target: $CARGO_TARGET_DIR)"
+cargo build --locked --bins --tests -q
+
+((install_only)) && exit 0
+bin="$CARGO_TARGET_DIR/debug/unimem"
+echo "==> main job on data-samples/"
+for ds in data-samples/*/; do
+  [[ -f "$ds/meta/info.json" ]] || continue
+  "$bin" info --dataset "$ds"
+  "$bin" stats --dataset "$ds" --out "out/stats/$(basename "$ds")"
+done

@@ -1,0 +1,230 @@
+//! Feature statistics from parquet alone (no video decoding): min/max/mean/std/count and
+//! q01/q10/q50/q90/q99, in lerobot's `stats.json` and openpi's `norm_stats.json` formats.
+//!
+//! Means and variances are exact (two-pass per episode, merged with the parallel formula).
+//! Quantiles are exact over the whole dataset with numpy's default linear interpolation, which is
+//! what lerobot's 5000-bin histogram and openpi's running histogram approximate. This keeps every
+//! numeric value in memory once (8 bytes a value): 1.2 M frames of 20 values is ~190 MB.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use rayon::prelude::*;
+use serde_json::{json, Map, Value};
+
+use super::reader::{Dataset, Episode};
+
+pub const QUANTILES: [(&str, f64); 5] = [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
+
+/// Statistics of one feature, per dimension.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FeatureStats {
+    pub dim: usize,
+    pub count: usize,
+    pub min: Vec<f64>,
+    pub max: Vec<f64>,
+    pub mean: Vec<f64>,
+    /// Population standard deviation (ddof = 0), as numpy's default and lerobot use.
+    pub std: Vec<f64>,
+    /// In `QUANTILES` order.
+    pub quantiles: Vec<Vec<f64>>,
+}
+
+/// Per-dimension moments of one chunk of rows; merged exactly across chunks.
+#[derive(Clone, Debug)]
+struct Moments {
+    count: usize,
+    min: Vec<f64>,
+    max: Vec<f64>,
+    mean: Vec<f64>,
+    m2: Vec<f64>,
+}
+
+impl Moments {
+    fn of(dim: usize, values: &[f64]) -> Moments {
+        let n = values.len() / dim.max(1);
+        let mut m = Moments {
+            count: n,
+            min: vec![f64::INFINITY; dim],
+            max: vec![f64::NEG_INFINITY; dim],
+            mean: vec![0.0; dim],
+            m2: vec![0.0; dim],
+        };
+        for row in values.chunks_exact(dim) {
+            for (d, &v) in row.iter().enumerate() {
+                m.min[d] = m.min[d].min(v);
+                m.max[d] = m.max[d].max(v);
+                m.mean[d] += v;
+            }
+        }
+        if n > 0 {
+            m.mean.iter_mut().for_each(|s| *s /= n as f64);
+        }
+        for row in values.chunks_exact(dim) {
+            for (d, &v) in row.iter().enumerate() {
+                let x = v - m.mean[d];
+                m.m2[d] += x * x;
+            }
+        }
+        m
+    }
+
+    fn merge(&mut self, o: &Moments) {
+        if o.count == 0 {
+            return;
+        }
+        if self.count == 0 {
+            *self = o.clone();
+            return;
+        }
+        let (na, nb) = (self.count as f64, o.count as f64);
+        let n = na + nb;
+        for d in 0..self.mean.len() {
+            let delta = o.mean[d] - self.mean[d];
+            self.m2[d] += o.m2[d] + delta * delta * na * nb / n;
+            self.mean[d] += delta * nb / n;
+            self.min[d] = self.min[d].min(o.min[d]);
+            self.max[d] = self.max[d].max(o.max[d]);
+        }
+        self.count += o.count;
+    }
+}
+
+/// numpy.quantile(x, q) with the default "linear" method, on an already sorted slice.
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    match sorted.len() {
+        0 => f64::NAN,
+        1 => sorted[0],
+        n => {
+            let pos = q * (n - 1) as f64;
+            let lo = pos.floor() as usize;
+            let hi = (lo + 1).min(n - 1);
+            let frac = pos - lo as f64;
+            sorted[lo] + (sorted[hi] - sorted[lo]) * frac
+        }
+    }
+}
+
+fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
+    let mut quantiles = vec![vec![0.0; dim]; QUANTILES.len()];
+    let mut col = Vec::with_capacity(m.count);
+    for d in 0..dim {
+        col.clear();
+        col.extend(values.iter().skip(d).step_by(dim).copied());
+        col.sort_by(f64::total_cmp);
+        for (qi, (_, q)) in QUANTILES.iter().enumerate() {
+            quantiles[qi][d] = quantile_sorted(&col, *q);
+        }
+    }
+    let std = m.m2.iter().map(|s| if m.count > 0 { (s / m.count as f64).sqrt() } else { 0.0 }).collect();
+    FeatureStats { dim, count: m.count, min: m.min.clone(), max: m.max.clone(), mean: m.mean.clone(), std, quantiles }
+}
+
+/// Stats of the given numeric columns of one episode.
+pub fn episode_stats(ep: &Episode, features: &[String]) -> Result<BTreeMap<String, FeatureStats>> {
+    let mut out = BTreeMap::new();
+    for f in features {
+        let (dim, values) = ep.numeric(f)?;
+        out.insert(f.clone(), finish(dim, &Moments::of(dim, &values), &values));
+    }
+    Ok(out)
+}
+
+/// Stats of a whole dataset, episodes read in parallel; `progress` is called once per episode.
+pub fn dataset_stats(
+    ds: &Dataset,
+    features: &[String],
+    progress: &(dyn Fn() + Sync),
+) -> Result<BTreeMap<String, FeatureStats>> {
+    let cols: Vec<&str> = features.iter().map(String::as_str).collect();
+    let per_episode: Vec<Vec<(usize, Moments, Vec<f64>)>> = (0..ds.num_episodes())
+        .into_par_iter()
+        .map(|i| {
+            let ep = ds.read_episode_columns(i, Some(&cols))?;
+            let r = features
+                .iter()
+                .map(|f| {
+                    let (dim, v) = ep.numeric(f)?;
+                    Ok((dim, Moments::of(dim, &v), v))
+                })
+                .collect::<Result<Vec<_>>>();
+            progress();
+            r
+        })
+        .collect::<Result<_>>()?;
+    let mut out = BTreeMap::new();
+    for (fi, f) in features.iter().enumerate() {
+        let dim = per_episode.first().map(|e| e[fi].0).unwrap_or(1);
+        let mut total = Moments::of(dim, &[]);
+        let mut all = Vec::with_capacity(per_episode.iter().map(|e| e[fi].2.len()).sum());
+        for e in &per_episode {
+            if e[fi].0 != dim {
+                anyhow::bail!("feature {f:?} has width {} in one episode and {dim} in another", e[fi].0);
+            }
+            total.merge(&e[fi].1);
+            all.extend_from_slice(&e[fi].2);
+        }
+        out.insert(f.clone(), finish(dim, &total, &all));
+    }
+    Ok(out)
+}
+
+impl FeatureStats {
+    /// lerobot's per-feature dict. `with_quantiles` is false for v2.1 files.
+    pub fn to_lerobot(&self, integer: bool, with_quantiles: bool) -> Value {
+        let num = |v: &[f64]| -> Value {
+            if integer {
+                Value::Array(v.iter().map(|x| json!(*x as i64)).collect())
+            } else {
+                Value::Array(v.iter().map(|x| json!(x)).collect())
+            }
+        };
+        let mut m = Map::new();
+        m.insert("min".into(), num(&self.min));
+        m.insert("max".into(), num(&self.max));
+        m.insert("mean".into(), json!(self.mean));
+        m.insert("std".into(), json!(self.std));
+        m.insert("count".into(), json!([self.count]));
+        if with_quantiles {
+            for (qi, (name, _)) in QUANTILES.iter().enumerate() {
+                m.insert((*name).into(), json!(self.quantiles[qi]));
+            }
+        }
+        Value::Object(m)
+    }
+
+    /// openpi's NormStats: mean, std, q01, q99.
+    pub fn to_openpi(&self) -> Value {
+        json!({"mean": self.mean, "std": self.std, "q01": self.quantiles[0], "q99": self.quantiles[4]})
+    }
+}
+
+/// `meta/stats.json` in lerobot's format.
+pub fn lerobot_stats_json(ds: &Dataset, stats: &BTreeMap<String, FeatureStats>) -> Value {
+    let mut m = Map::new();
+    for (name, s) in stats {
+        let integer = ds.meta.info.feature(name).is_some_and(|f| f.dtype.starts_with("int") || f.dtype.starts_with("uint"));
+        m.insert(name.clone(), s.to_lerobot(integer, true));
+    }
+    Value::Object(m)
+}
+
+/// openpi's `norm_stats.json`: `{"norm_stats": {"state": …, "actions": …}}`.
+pub fn openpi_norm_stats_json(stats: &BTreeMap<String, FeatureStats>, state_key: &str, action_key: &str) -> Result<Value> {
+    let get = |k: &str| {
+        stats.get(k).with_context(|| {
+            format!("no numeric feature {k:?} for openpi norm stats (available: {})", stats.keys().cloned().collect::<Vec<_>>().join(", "))
+        })
+    };
+    Ok(json!({"norm_stats": {"state": get(state_key)?.to_openpi(), "actions": get(action_key)?.to_openpi()}}))
+}
+
+/// Writes JSON the way Python's `json.dump(indent=4)` lays it out, atomically.
+pub fn write_json_pretty(path: &Path, v: &Value) -> Result<()> {
+    let mut buf = Vec::new();
+    let fmt = serde_json::ser::PrettyFormatter::with_indent(b"    ");
+    let mut ser = serde_json::Serializer::with_formatter(&mut buf, fmt);
+    serde::Serialize::serialize(v, &mut ser)?;
+    super::atomic::write_file(path, &buf)
+}

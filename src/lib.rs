@@ -1,0 +1,8 @@
+//! unimem: the UniMem pipeline (memory for vision-language-action policies) in one crate.
+//!
+//! Stages, each depending only on those before it:
+//! `dataset → label → samples → model → train → runtime`; `robots` stands apart.
+
+pub mod cli;
+pub mod dataset;
+pub mod util;

@@ -1,0 +1,38 @@
+//! Small shared helpers: progress bars and locating the bundled data.
+
+use std::path::PathBuf;
+
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+/// A progress bar on stderr; hidden when stderr is not a terminal or `quiet` is set.
+pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    if quiet {
+        pb.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    pb.set_style(
+        ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// The repository's `data-samples/` folder: `$UNIMEM_DATA_SAMPLES`, else `./data-samples`, else the
+/// folder this crate was built from.
+pub fn data_samples_dir() -> PathBuf {
+    if let Some(p) = std::env::var_os("UNIMEM_DATA_SAMPLES") {
+        return PathBuf::from(p);
+    }
+    let cwd = PathBuf::from("data-samples");
+    if cwd.is_dir() {
+        return cwd;
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data-samples")
+}
+
+/// The default dataset of every command: the bundled xArm TapScoopPour sample.
+pub fn default_dataset() -> PathBuf {
+    data_samples_dir().join("xarm_tapscooppour_v21")
+}
