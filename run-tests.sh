@@ -4,4 +4,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${UNIMEM_TARGET_DIR:-$HOME/.cache/unimem/target}}"
 export UNIMEM_PYTHON="${UNIMEM_PYTHON:-$PWD/.venv/bin/python}"
+export UNIMEM_XARM_PYTHON="${UNIMEM_XARM_PYTHON:-$UNIMEM_PYTHON}"
 cargo test --locked -q -- --test-threads 2 "$@"
+# The Python tools (LeRobot writer, data-samples generator, lerobot-style checker) have their own suite.
+"$UNIMEM_PYTHON" tests/py/test_py_tools.py

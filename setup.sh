@@ -37,9 +37,13 @@ cargo build --locked --bins --tests -q
 
 ((install_only)) && exit 0
 bin="$CARGO_TARGET_DIR/debug/unimem"
-echo "==> main job on data-samples/"
+echo "==> main job on data-samples/: label both bundled datasets, score them against their true events"
+"$bin" info
+"$bin" label --task TapScoopPour --overwrite
+"$bin" label --task TapScoopPour --truth data-samples/xarm_tapscooppour_v21/true_events.json -q
+"$bin" label --task UpDown --dataset data-samples/panda_sim_v30 --overwrite
+"$bin" label --task UpDown --dataset data-samples/panda_sim_v30 --truth data-samples/panda_sim_v30/true_events.json -q
 for ds in data-samples/*/; do
-  [[ -f "$ds/meta/info.json" ]] || continue
-  "$bin" info --dataset "$ds"
-  "$bin" stats --dataset "$ds" --out "out/stats/$(basename "$ds")"
+  "$bin" stats --dataset "$ds" --out "out/stats/$(basename "$ds")" -q
 done
+echo "==> labeled datasets are in out/labeled/; stats in out/stats/"

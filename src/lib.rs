@@ -5,4 +5,6 @@
 
 pub mod cli;
 pub mod dataset;
+pub mod label;
+pub mod robots;
 pub mod util;

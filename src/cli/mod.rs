@@ -7,7 +7,9 @@ use clap::{Args, Parser, Subcommand};
 
 mod bench;
 mod info;
+mod label;
 mod stats;
+pub mod xarm;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -16,7 +18,7 @@ mod stats;
     about = "Memory for vision-language-action policies: label LeRobot data, check it, train, deploy",
     long_about = "unimem runs the UniMem pipeline on LeRobot datasets (v2.1 and v3.0).\n\n\
 Every command takes the dataset as --dataset DIR and defaults to the bundled data-samples.\n\n\
-Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding"
+Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset"
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -29,6 +31,12 @@ pub enum Command {
     Info(info::InfoArgs),
     /// Compute min/max/mean/std/count and q01..q99 for every numeric feature (parquet only).
     Stats(stats::StatsArgs),
+    /// Label task events with declarative rules and write a labeled LeRobot dataset.
+    Label(label::LabelArgs),
+    /// Loopback xArm6 controller simulator (port 502 + report ports 30000-30003) that the official SDK accepts.
+    XarmSim(xarm::XarmSimArgs),
+    /// Talk to an xArm6 or the simulator: status | home | estop | replay | bench.
+    Xarm(xarm::XarmArgs),
     /// Measure throughput against baselines run in the same process.
     Bench(bench::BenchArgs),
 }
@@ -53,6 +61,9 @@ pub fn main() -> ExitCode {
         Command::Info(a) => info::run(a),
         Command::Stats(a) => stats::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Label(a) => label::run(a),
+        Command::XarmSim(a) => xarm::run_sim(&a),
+        Command::Xarm(a) => xarm::run(&a, Some(&xarm::load_xarm_episode)),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -152,7 +152,9 @@ pub fn dataset_stats(
             progress();
             r
         })
-        .collect::<Result<_>>()?;
+        .collect::<Vec<_>>()
+        .into_iter()
+        .collect::<Result<_>>()?; // the first failing episode in order, whatever the thread timing
     let mut out = BTreeMap::new();
     for (fi, f) in features.iter().enumerate() {
         let dim = per_episode.first().map(|e| e[fi].0).unwrap_or(1);

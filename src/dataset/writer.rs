@@ -141,6 +141,8 @@ where
                     progress();
                     Ok(r)
                 })
+                .collect::<Vec<_>>()
+                .into_iter()
                 .collect::<Result<_>>()?;
             let schema_sig = built.first().map(|b| b.1.clone()).unwrap_or_default();
             for (b, sig, _) in &built {
@@ -161,6 +163,8 @@ where
             }
             Ok((schema_sig, built.into_iter().map(|b| b.2).collect(), eps.clone()))
         })
+        .collect::<Vec<_>>()
+        .into_iter()
         .collect::<Result<_>>()?;
 
     let sig = results.first().map(|r| r.0.clone()).unwrap_or_default();

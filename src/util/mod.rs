@@ -32,6 +32,19 @@ pub fn data_samples_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data-samples")
 }
 
+/// A folder of the repository that users edit (`tasks`, `labelers`, `configs`): `$UNIMEM_<NAME>`,
+/// else `./<name>`, else the folder this crate was built from.
+pub fn repo_dir(name: &str) -> PathBuf {
+    if let Some(p) = std::env::var_os(format!("UNIMEM_{}", name.to_uppercase())) {
+        return PathBuf::from(p);
+    }
+    let cwd = PathBuf::from(name);
+    if cwd.is_dir() {
+        return cwd;
+    }
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(name)
+}
+
 /// The default dataset of every command: the bundled xArm TapScoopPour sample.
 pub fn default_dataset() -> PathBuf {
     data_samples_dir().join("xarm_tapscooppour_v21")

@@ -1,0 +1,128 @@
+//! Consecutive runs, bands from an extremum, and threshold-mask grouping.
+
+use super::span;
+
+/// Which way a net displacement must go over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Net {
+    /// `x[i] - x[i+K] >= min`
+    Drop,
+    /// `x[i+K] - x[i] >= min`
+    Rise,
+}
+
+/// First `i` in `[from, min(to, n-K))` with `point(i)`, `run(j)` for every `j` in `i+1 ..= i+K`,
+/// and (if given) the net displacement of `net.0` over `[i, i+K]` at least `net.2`.
+pub fn run_start(
+    n: usize,
+    from: usize,
+    to: usize,
+    k: usize,
+    point: &dyn Fn(usize) -> bool,
+    run: &dyn Fn(usize) -> bool,
+    net: Option<(&[f64], Net, f64)>,
+) -> Option<usize> {
+    let (a, b) = span(n.saturating_sub(k), from, to)?;
+    (a..b).find(|&i| {
+        point(i)
+            && (i + 1..=i + k).all(run)
+            && match net {
+                None => true,
+                Some((x, Net::Drop, d)) => x[i] - x[i + k] >= d,
+                Some((x, Net::Rise, d)) => x[i + k] - x[i] >= d,
+            }
+    })
+}
+
+/// Which extremum a band hangs from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Extremum {
+    Min,
+    Max,
+}
+
+/// `min(sig[from..to)) + band` (or `max - band`); NaN skipped; `None` when empty or all NaN.
+pub fn extremum_band(sig: &[f64], from: usize, to: usize, ext: Extremum, band: f64) -> Option<f64> {
+    let (a, b) = span(sig.len(), from, to)?;
+    let vals = sig[a..b].iter().copied().filter(|v| !v.is_nan());
+    match ext {
+        Extremum::Min => vals.reduce(f64::min).map(|m| m + band),
+        Extremum::Max => vals.reduce(f64::max).map(|m| m - band),
+    }
+}
+
+/// Frames in `[from, to)` with `mask(i)`, grouped while consecutive members are at most `gap`
+/// apart; the first `max_groups` groups as inclusive `(start, end)` pairs.
+pub fn mask_groups(n: usize, from: usize, to: usize, mask: &dyn Fn(usize) -> bool, gap: usize, max_groups: usize) -> Vec<(usize, usize)> {
+    let mut out: Vec<(usize, usize)> = Vec::new();
+    let Some((a, b)) = span(n, from, to) else { return out };
+    let mut cur: Option<(usize, usize)> = None;
+    for i in a..b {
+        if !mask(i) {
+            continue;
+        }
+        cur = match cur {
+            Some((s, e)) if i - e <= gap => Some((s, i)),
+            Some(g) => {
+                out.push(g);
+                if out.len() >= max_groups {
+                    return out;
+                }
+                Some((i, i))
+            }
+            None => Some((i, i)),
+        };
+    }
+    if let Some(g) = cur {
+        if out.len() < max_groups {
+            out.push(g);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_start_needs_all_conditions() {
+        // x falls by 1 per step from frame 3
+        let x: Vec<f64> = (0..20).map(|i| if i < 3 { 100.0 } else { 100.0 - (i - 3) as f64 }).collect();
+        let dx: Vec<f64> = (0..20).map(|i| if i == 0 { 0.0 } else { x[i] - x[i - 1] }).collect();
+        let run = |j: usize| dx[j] < 0.0;
+        let yes = |_: usize| true;
+        assert_eq!(run_start(20, 0, 20, 5, &yes, &run, Some((&x, Net::Drop, 5.0))), Some(3));
+        assert_eq!(run_start(20, 0, 20, 5, &yes, &run, Some((&x, Net::Drop, 6.0))), None);
+        let point = |i: usize| i >= 5;
+        assert_eq!(run_start(20, 0, 20, 5, &point, &run, None), Some(5));
+        // last admissible start is n-K-1
+        assert_eq!(run_start(20, 14, 20, 5, &yes, &run, None), Some(14));
+        assert_eq!(run_start(20, 15, 20, 5, &yes, &run, None), None);
+        assert_eq!(run_start(3, 0, 3, 5, &yes, &run, None), None);
+        let nan = [f64::NAN; 20];
+        assert_eq!(run_start(20, 0, 20, 5, &yes, &|j| nan[j] < 0.0, None), None);
+    }
+
+    #[test]
+    fn band_from_min_and_max() {
+        let y = [5.0, 1.0, 3.0, f64::NAN];
+        assert_eq!(extremum_band(&y, 0, 4, Extremum::Min, 70.0), Some(71.0));
+        assert_eq!(extremum_band(&y, 2, 4, Extremum::Min, 0.0), Some(3.0));
+        assert_eq!(extremum_band(&y, 0, 4, Extremum::Max, 1.0), Some(4.0));
+        assert_eq!(extremum_band(&y, 3, 4, Extremum::Min, 1.0), None);
+        assert_eq!(extremum_band(&y, 4, 9, Extremum::Min, 1.0), None);
+    }
+
+    #[test]
+    fn groups_split_on_gap() {
+        let m = [1, 1, 0, 0, 1, 0, 0, 0, 0, 1, 1];
+        let mask = |i: usize| m[i] == 1;
+        assert_eq!(mask_groups(11, 0, 11, &mask, 3, 9), vec![(0, 4), (9, 10)]);
+        assert_eq!(mask_groups(11, 0, 11, &mask, 1, 9), vec![(0, 1), (4, 4), (9, 10)]);
+        assert_eq!(mask_groups(11, 0, 11, &mask, 1, 2), vec![(0, 1), (4, 4)]);
+        assert_eq!(mask_groups(11, 5, 11, &mask, 1, 9), vec![(9, 10)]);
+        assert!(mask_groups(11, 11, 11, &mask, 1, 9).is_empty());
+        assert!(mask_groups(11, 0, 11, &|_| false, 1, 9).is_empty());
+    }
+}

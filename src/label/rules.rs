@@ -1,0 +1,1384 @@
+//! Rule files (`tasks/<Task>.yaml`) → a validated [`Task`]. Every error carries file:line:column.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::expr::{self, Ast};
+use super::locate::{yaml_error, RuleError};
+use super::primitives::crossings::{Edge, Flip};
+use super::primitives::runs::Extremum;
+use super::primitives::windows::Stat;
+use super::signals::{Labeler, UNITS};
+
+/// A number or an expression such as `grab + 10`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum ExprSrc {
+    Num(f64),
+    Text(String),
+}
+
+impl ExprSrc {
+    pub fn text(&self) -> String {
+        match self {
+            ExprSrc::Num(v) => v.to_string(),
+            ExprSrc::Text(s) => s.clone(),
+        }
+    }
+}
+
+/// A task parameter: numbers feed expressions, strings fill `{name}` in event names.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum Param {
+    Num(f64),
+    Text(String),
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EventDef {
+    pub id: i64,
+    pub name: String,
+    pub phrase: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WindowDef {
+    pub back: ExprSrc,
+    pub forward: ExprSrc,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HistoryDef {
+    /// `after_window` (forward + 1, the default) or an expression
+    #[serde(default)]
+    pub delay: Option<ExprSrc>,
+    /// per-event overrides of `delay`
+    #[serde(default)]
+    pub delays: BTreeMap<String, ExprSrc>,
+    #[serde(default = "d_prefix")]
+    pub prefix: String,
+    #[serde(default = "d_sep")]
+    pub separator: String,
+    #[serde(default = "d_none")]
+    pub none: String,
+}
+
+fn d_prefix() -> String {
+    "History: ".into()
+}
+fn d_sep() -> String {
+    ", ".into()
+}
+fn d_none() -> String {
+    "History: none".into()
+}
+
+impl Default for HistoryDef {
+    fn default() -> Self {
+        HistoryDef { delay: None, delays: BTreeMap::new(), prefix: d_prefix(), separator: d_sep(), none: d_none() }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum WriteOrder {
+    /// windows are written in `emit` order; a later write wins overlaps
+    #[default]
+    Declared,
+    /// stably sorted by trigger frame first
+    ByTrigger,
+}
+
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissingPolicy {
+    /// the episode is an error
+    Fail,
+    /// the episode is left out of the labeled output
+    Skip,
+    /// the episode is labeled with what was found, with a warning
+    #[default]
+    Warn,
+}
+
+/// One entry of `emit` / `expected_order`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EmitDef {
+    #[serde(default)]
+    pub event: Option<String>,
+    #[serde(default)]
+    pub at: Option<String>,
+    #[serde(default)]
+    pub optional: bool,
+    #[serde(default)]
+    pub interleave: Option<Vec<EmitDef>>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProfileDef {
+    #[serde(default)]
+    pub description: Option<String>,
+    #[serde(default)]
+    pub params: BTreeMap<String, Param>,
+    #[serde(default)]
+    pub windows: BTreeMap<String, WindowDef>,
+    #[serde(default)]
+    pub history_delay: Option<ExprSrc>,
+}
+
+/// A pointwise condition on a signal: `[abs](sig[i] - sig[relative_to]) <op> value`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Cond {
+    pub signal: String,
+    #[serde(default)]
+    pub abs: bool,
+    #[serde(default)]
+    pub relative_to: Option<ExprSrc>,
+    #[serde(default)]
+    pub lt: Option<ExprSrc>,
+    #[serde(default)]
+    pub le: Option<ExprSrc>,
+    #[serde(default)]
+    pub gt: Option<ExprSrc>,
+    #[serde(default)]
+    pub ge: Option<ExprSrc>,
+    #[serde(default)]
+    pub eq: Option<ExprSrc>,
+}
+
+impl Cond {
+    pub fn bounds(&self) -> Vec<(&'static str, &ExprSrc)> {
+        let mut v = Vec::new();
+        for (k, o) in [("lt", &self.lt), ("le", &self.le), ("gt", &self.gt), ("ge", &self.ge), ("eq", &self.eq)] {
+            if let Some(e) = o {
+                v.push((k, e));
+            }
+        }
+        v
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunDef {
+    pub signal: String,
+    pub length: usize,
+    #[serde(default)]
+    pub lt: Option<ExprSrc>,
+    #[serde(default)]
+    pub le: Option<ExprSrc>,
+    #[serde(default)]
+    pub gt: Option<ExprSrc>,
+    #[serde(default)]
+    pub ge: Option<ExprSrc>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetDef {
+    pub signal: String,
+    #[serde(default)]
+    pub drop: Option<ExprSrc>,
+    #[serde(default)]
+    pub rise: Option<ExprSrc>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum StatName {
+    Mean,
+    Std,
+    Min,
+    Max,
+    Range,
+    CountPositive,
+    FracPositive,
+}
+
+impl StatName {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StatName::Mean => "mean",
+            StatName::Std => "std",
+            StatName::Min => "min",
+            StatName::Max => "max",
+            StatName::Range => "range",
+            StatName::CountPositive => "count_positive",
+            StatName::FracPositive => "frac_positive",
+        }
+    }
+
+    pub fn stat(self) -> Stat {
+        match self {
+            StatName::Mean => Stat::Mean,
+            StatName::Std => Stat::Std,
+            StatName::Min => Stat::Min,
+            StatName::Max => Stat::Max,
+            StatName::Range => Stat::Range,
+            StatName::CountPositive => Stat::CountPositive,
+            StatName::FracPositive => Stat::FracPositive,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WinTest {
+    pub signal: String,
+    pub stat: StatName,
+    #[serde(default)]
+    pub lt: Option<ExprSrc>,
+    #[serde(default)]
+    pub le: Option<ExprSrc>,
+    #[serde(default)]
+    pub gt: Option<ExprSrc>,
+    #[serde(default)]
+    pub ge: Option<ExprSrc>,
+    /// closed interval `[lo, hi]`
+    #[serde(default)]
+    pub within: Option<[f64; 2]>,
+    /// also accept `[-hi, -lo]`
+    #[serde(default)]
+    pub either_sign: bool,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum EdgeName {
+    Close,
+    Open,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FlipName {
+    NegToPos,
+    PosToNeg,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ExtName {
+    Min,
+    Max,
+}
+
+impl EdgeName {
+    pub fn edge(self) -> Edge {
+        match self {
+            EdgeName::Close => Edge::Close,
+            EdgeName::Open => Edge::Open,
+        }
+    }
+}
+impl FlipName {
+    pub fn flip(self) -> Flip {
+        match self {
+            FlipName::NegToPos => Flip::NegToPos,
+            FlipName::PosToNeg => Flip::PosToNeg,
+        }
+    }
+}
+impl ExtName {
+    pub fn ext(self) -> Extremum {
+        match self {
+            ExtName::Min => Extremum::Min,
+            ExtName::Max => Extremum::Max,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CarryDef {
+    pub init: ExprSrc,
+    pub next: ExprSrc,
+}
+
+fn d_fail() -> MissingPolicy {
+    MissingPolicy::Fail
+}
+
+fn t_true() -> bool {
+    true
+}
+fn d_flag() -> f64 {
+    1.0
+}
+
+/// One step of a rule: exactly one primitive, written as a single-key mapping.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum StepDef {
+    ThresholdCrossings {
+        signal: String,
+        threshold: ExprSrc,
+        #[serde(default = "t_true")]
+        closed_is_high: bool,
+        edge: EdgeName,
+    },
+    SignFlips {
+        signal: String,
+        edge: FlipName,
+    },
+    Flag {
+        signal: String,
+        #[serde(default = "d_flag")]
+        value: f64,
+    },
+    Plateau {
+        signal: String,
+        at: ExprSrc,
+        length: usize,
+        tol: f64,
+    },
+    Smooth {
+        signal: String,
+        width: usize,
+    },
+    Velocity {
+        signal: String,
+    },
+    LiftApex {
+        signal: String,
+        after: ExprSrc,
+        #[serde(default)]
+        before: Option<ExprSrc>,
+    },
+    Settle {
+        signal: String,
+        after: ExprSrc,
+        tol: f64,
+    },
+    ReturnToStart {
+        signal: String,
+        after: ExprSrc,
+        tol: f64,
+    },
+    RisePeak {
+        signal: String,
+        start: ExprSrc,
+        #[serde(default)]
+        end: Option<ExprSrc>,
+        min_rise: f64,
+        drop_tol: f64,
+    },
+    RiseOnset {
+        signal: String,
+        start: ExprSrc,
+        #[serde(default)]
+        end: Option<ExprSrc>,
+        min_rise: f64,
+        base_band: f64,
+        drop_tol: f64,
+    },
+    RunStart {
+        from: ExprSrc,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        #[serde(default, rename = "where")]
+        conds: Vec<Cond>,
+        run: RunDef,
+        #[serde(default)]
+        net: Option<NetDef>,
+    },
+    ExtremumBand {
+        signal: String,
+        #[serde(default)]
+        from: Option<ExprSrc>,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        extremum: ExtName,
+        band: f64,
+    },
+    FirstWhere {
+        #[serde(default)]
+        from: Option<ExprSrc>,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        #[serde(rename = "where")]
+        conds: Vec<Cond>,
+        #[serde(default)]
+        default: Option<ExprSrc>,
+    },
+    Argmin {
+        signal: String,
+        #[serde(default)]
+        from: Option<ExprSrc>,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        #[serde(default, rename = "where")]
+        conds: Vec<Cond>,
+    },
+    Argmax {
+        signal: String,
+        #[serde(default)]
+        from: Option<ExprSrc>,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        #[serde(default, rename = "where")]
+        conds: Vec<Cond>,
+    },
+    MaskGroups {
+        #[serde(default)]
+        from: Option<ExprSrc>,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        #[serde(rename = "where")]
+        conds: Vec<Cond>,
+        gap: usize,
+        max_groups: usize,
+    },
+    SlidingWindow {
+        #[serde(default)]
+        from: Option<ExprSrc>,
+        #[serde(default)]
+        to: Option<ExprSrc>,
+        width: usize,
+        tests: Vec<WinTest>,
+    },
+    FirstAfter {
+        list: String,
+        after: ExprSrc,
+    },
+    Nth {
+        list: String,
+        k: ExprSrc,
+    },
+    FromEnd {
+        frames: ExprSrc,
+    },
+    Offset {
+        at: ExprSrc,
+        add: ExprSrc,
+        #[serde(default)]
+        min: Option<ExprSrc>,
+        #[serde(default)]
+        max: Option<ExprSrc>,
+    },
+    ActivityStop {
+        signals: Vec<String>,
+        anchor: ExprSrc,
+        after: ExprSrc,
+        width: usize,
+        threshold: f64,
+    },
+    /// a frame computed by an expression
+    Frame(ExprSrc),
+    /// a number computed by an expression
+    Value(ExprSrc),
+    Repeat {
+        #[serde(default)]
+        count: Option<ExprSrc>,
+        #[serde(default)]
+        over: Option<String>,
+        /// at most this many iterations
+        #[serde(default)]
+        max: Option<usize>,
+        /// iterations whose events must be found (defaults to `max`, or `count`)
+        #[serde(default)]
+        expect: Option<usize>,
+        #[serde(default)]
+        carry: BTreeMap<String, CarryDef>,
+        steps: BTreeMap<String, StepDef>,
+    },
+}
+
+/// (key, expression), (key, signal name), (key, list name) read by a step.
+pub type StepRefs<'a> = (Vec<(String, &'a ExprSrc)>, Vec<(String, &'a str)>, Vec<(String, &'a str)>);
+
+/// What a step produces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Series,
+    Frame,
+    Scalar,
+    Frames,
+    Groups,
+    Repeat,
+    /// a repeat's per-iteration frames (`cycles.scoop`)
+    OptFrames,
+}
+
+impl StepDef {
+    pub fn kind(&self) -> Kind {
+        use StepDef::*;
+        match self {
+            ThresholdCrossings { .. } | SignFlips { .. } => Kind::Frames,
+            Smooth { .. } | Velocity { .. } => Kind::Series,
+            ExtremumBand { .. } | Value(_) => Kind::Scalar,
+            MaskGroups { .. } => Kind::Groups,
+            Repeat { .. } => Kind::Repeat,
+            _ => Kind::Frame,
+        }
+    }
+
+    pub fn primitive(&self) -> &'static str {
+        use StepDef::*;
+        match self {
+            ThresholdCrossings { .. } => "threshold_crossings",
+            SignFlips { .. } => "sign_flips",
+            Flag { .. } => "flag",
+            Plateau { .. } => "plateau",
+            Smooth { .. } => "smooth",
+            Velocity { .. } => "velocity",
+            LiftApex { .. } => "lift_apex",
+            Settle { .. } => "settle",
+            ReturnToStart { .. } => "return_to_start",
+            RisePeak { .. } => "rise_peak",
+            RiseOnset { .. } => "rise_onset",
+            RunStart { .. } => "run_start",
+            ExtremumBand { .. } => "extremum_band",
+            FirstWhere { .. } => "first_where",
+            Argmin { .. } => "argmin",
+            Argmax { .. } => "argmax",
+            MaskGroups { .. } => "mask_groups",
+            SlidingWindow { .. } => "sliding_window",
+            FirstAfter { .. } => "first_after",
+            Nth { .. } => "nth",
+            FromEnd { .. } => "from_end",
+            Offset { .. } => "offset",
+            ActivityStop { .. } => "activity_stop",
+            Frame(_) => "frame",
+            Value(_) => "value",
+            Repeat { .. } => "repeat",
+        }
+    }
+
+    /// (key, expression) pairs, signal names, and list names this step reads.
+    pub fn refs(&self) -> StepRefs<'_> {
+        use StepDef::*;
+        let mut e: Vec<(String, &ExprSrc)> = Vec::new();
+        let mut s: Vec<(String, &str)> = Vec::new();
+        let mut l: Vec<(String, &str)> = Vec::new();
+        fn opt<'a>(e: &mut Vec<(String, &'a ExprSrc)>, k: &str, v: &'a Option<ExprSrc>) {
+            if let Some(x) = v {
+                e.push((k.into(), x));
+            }
+        }
+        fn conds<'a>(e: &mut Vec<(String, &'a ExprSrc)>, s: &mut Vec<(String, &'a str)>, cs: &'a [Cond]) {
+            for (i, c) in cs.iter().enumerate() {
+                s.push((format!("where.{i}.signal"), &c.signal));
+                opt(e, &format!("where.{i}.relative_to"), &c.relative_to);
+                for (k, b) in c.bounds() {
+                    e.push((format!("where.{i}.{k}"), b));
+                }
+            }
+        }
+        match self {
+            ThresholdCrossings { signal, threshold, .. } => {
+                s.push(("signal".into(), signal));
+                e.push(("threshold".into(), threshold));
+            }
+            SignFlips { signal, .. } | Flag { signal, .. } | Smooth { signal, .. } | Velocity { signal } => s.push(("signal".into(), signal)),
+            Plateau { signal, at, .. } => {
+                s.push(("signal".into(), signal));
+                e.push(("at".into(), at));
+            }
+            LiftApex { signal, after, before } => {
+                s.push(("signal".into(), signal));
+                e.push(("after".into(), after));
+                opt(&mut e, "before", before);
+            }
+            Settle { signal, after, .. } | ReturnToStart { signal, after, .. } => {
+                s.push(("signal".into(), signal));
+                e.push(("after".into(), after));
+            }
+            RisePeak { signal, start, end, .. } | RiseOnset { signal, start, end, .. } => {
+                s.push(("signal".into(), signal));
+                e.push(("start".into(), start));
+                opt(&mut e, "end", end);
+            }
+            RunStart { from, to, conds: cs, run, net } => {
+                e.push(("from".into(), from));
+                opt(&mut e, "to", to);
+                conds(&mut e, &mut s, cs);
+                s.push(("run.signal".into(), &run.signal));
+                for (k, v) in [("lt", &run.lt), ("le", &run.le), ("gt", &run.gt), ("ge", &run.ge)] {
+                    opt(&mut e, &format!("run.{k}"), v);
+                }
+                if let Some(nd) = net {
+                    s.push(("net.signal".into(), &nd.signal));
+                    opt(&mut e, "net.drop", &nd.drop);
+                    opt(&mut e, "net.rise", &nd.rise);
+                }
+            }
+            ExtremumBand { signal, from, to, .. } => {
+                s.push(("signal".into(), signal));
+                opt(&mut e, "from", from);
+                opt(&mut e, "to", to);
+            }
+            FirstWhere { from, to, conds: cs, default } => {
+                opt(&mut e, "from", from);
+                opt(&mut e, "to", to);
+                opt(&mut e, "default", default);
+                conds(&mut e, &mut s, cs);
+            }
+            Argmin { signal, from, to, conds: cs } | Argmax { signal, from, to, conds: cs } => {
+                s.push(("signal".into(), signal));
+                opt(&mut e, "from", from);
+                opt(&mut e, "to", to);
+                conds(&mut e, &mut s, cs);
+            }
+            MaskGroups { from, to, conds: cs, .. } => {
+                opt(&mut e, "from", from);
+                opt(&mut e, "to", to);
+                conds(&mut e, &mut s, cs);
+            }
+            SlidingWindow { from, to, tests, .. } => {
+                opt(&mut e, "from", from);
+                opt(&mut e, "to", to);
+                for (i, t) in tests.iter().enumerate() {
+                    s.push((format!("tests.{i}.signal"), &t.signal));
+                    for (k, v) in [("lt", &t.lt), ("le", &t.le), ("gt", &t.gt), ("ge", &t.ge)] {
+                        opt(&mut e, &format!("tests.{i}.{k}"), v);
+                    }
+                }
+            }
+            FirstAfter { list, after } => {
+                l.push(("list".into(), list));
+                e.push(("after".into(), after));
+            }
+            Nth { list, k } => {
+                l.push(("list".into(), list));
+                e.push(("k".into(), k));
+            }
+            FromEnd { frames } => e.push(("frames".into(), frames)),
+            Offset { at, add, min, max } => {
+                e.push(("at".into(), at));
+                e.push(("add".into(), add));
+                opt(&mut e, "min", min);
+                opt(&mut e, "max", max);
+            }
+            ActivityStop { signals, anchor, after, .. } => {
+                for (i, x) in signals.iter().enumerate() {
+                    s.push((format!("signals.{i}"), x));
+                }
+                e.push(("anchor".into(), anchor));
+                e.push(("after".into(), after));
+            }
+            Frame(x) | Value(x) => e.push((String::new(), x)),
+            Repeat { count, over, .. } => {
+                opt(&mut e, "count", count);
+                if let Some(o) = over {
+                    l.push(("over".into(), o));
+                }
+            }
+        }
+        (e, s, l)
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskFile {
+    pub task: String,
+    #[serde(default)]
+    pub description: Option<String>,
+    #[serde(default)]
+    pub reference: Option<String>,
+    /// signal name → unit the rules assume
+    pub signals: BTreeMap<String, String>,
+    #[serde(default)]
+    pub params: BTreeMap<String, Param>,
+    pub events: Vec<EventDef>,
+    /// each step is a single-key mapping `{primitive: {params}}`
+    #[serde(with = "serde_yaml::with::singleton_map_recursive")]
+    pub steps: BTreeMap<String, StepDef>,
+    pub emit: Vec<EmitDef>,
+    #[serde(default)]
+    pub expected_order: Vec<EmitDef>,
+    #[serde(default)]
+    pub windows: BTreeMap<String, WindowDef>,
+    #[serde(default)]
+    pub history: HistoryDef,
+    #[serde(default)]
+    pub write_order: WriteOrder,
+    #[serde(default)]
+    pub missing: MissingPolicy,
+    /// what a violation of `expected_order` does (default: fail)
+    #[serde(default = "d_fail")]
+    pub out_of_order: MissingPolicy,
+    #[serde(default)]
+    pub min_frames: Option<ExprSrc>,
+    #[serde(default)]
+    pub profiles: BTreeMap<String, ProfileDef>,
+}
+
+/// Topologically ordered steps of one scope (the task, or a repeat body).
+#[derive(Debug, Clone)]
+pub struct Scope {
+    pub order: Vec<String>,
+    pub kinds: BTreeMap<String, Kind>,
+    /// inner scopes of repeat steps
+    pub inner: BTreeMap<String, Scope>,
+}
+
+/// A validated rule file, ready to evaluate.
+#[derive(Debug, Clone)]
+pub struct Task {
+    pub name: String,
+    pub description: Option<String>,
+    pub path: PathBuf,
+    pub file: TaskFile,
+    /// numeric parameters after profile and overrides
+    pub numbers: BTreeMap<String, f64>,
+    /// event name → definition
+    pub events: BTreeMap<String, EventDef>,
+    pub scope: Scope,
+    /// every expression text, parsed once
+    pub exprs: HashMap<String, Ast>,
+    /// `emit` with event names templated
+    pub emit: Vec<EmitDef>,
+    pub profile: Option<String>,
+    text: String,
+}
+
+const RESERVED: &[&str] = &["n", "fps", "k", "item", "default"];
+
+impl Task {
+    pub fn load(path: &Path) -> Result<Task, RuleError> {
+        let text = std::fs::read_to_string(path).map_err(|e| RuleError::io(path, &e))?;
+        let t = Task::parse(&text, path)?;
+        let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        if t.name != stem {
+            return Err(t.err(&["task"], format!("task `{}` must live in {}.yaml (the file is {stem}.yaml)", t.name, t.name)));
+        }
+        Ok(t)
+    }
+
+    pub fn parse(text: &str, path: &Path) -> Result<Task, RuleError> {
+        Task::parse_with(text, path, None, &[])
+    }
+
+    /// Parse with a profile and `name=value` parameter overrides applied.
+    pub fn parse_with(text: &str, path: &Path, profile: Option<&str>, sets: &[(String, String)]) -> Result<Task, RuleError> {
+        let mut file: TaskFile = serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
+        let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
+        if let Some(p) = profile {
+            let Some(pd) = file.profiles.get(p).cloned() else {
+                let known: Vec<_> = file.profiles.keys().cloned().collect();
+                return Err(err(&["profiles"], format!("unknown profile `{p}` (available: {})", if known.is_empty() { "none".into() } else { known.join(", ") })));
+            };
+            for (k, v) in pd.params {
+                if !file.params.contains_key(&k) {
+                    return Err(err(&["profiles", p, "params", &k], format!("profile sets unknown parameter `{k}`")));
+                }
+                file.params.insert(k, v);
+            }
+            for (k, v) in pd.windows {
+                file.windows.insert(k, v);
+            }
+            if let Some(d) = pd.history_delay {
+                file.history.delay = Some(d);
+            }
+        }
+        for (k, v) in sets {
+            let Some(old) = file.params.get(k) else {
+                let known: Vec<_> = file.params.keys().cloned().collect();
+                return Err(err(&["params"], format!("unknown parameter `{k}` (parameters: {})", known.join(", "))));
+            };
+            let new = match old {
+                Param::Num(_) => Param::Num(v.parse().map_err(|_| err(&["params", k], format!("parameter `{k}` is a number, got `{v}`")))?),
+                Param::Text(_) => Param::Text(v.clone()),
+            };
+            file.params.insert(k.clone(), new);
+        }
+        let mut t = Task {
+            name: file.task.clone(),
+            description: file.description.clone(),
+            path: path.to_path_buf(),
+            numbers: BTreeMap::new(),
+            events: BTreeMap::new(),
+            scope: Scope { order: vec![], kinds: BTreeMap::new(), inner: BTreeMap::new() },
+            exprs: HashMap::new(),
+            emit: vec![],
+            profile: profile.map(String::from),
+            text: text.to_string(),
+            file: file.clone(),
+        };
+        t.validate(&file)?;
+        Ok(t)
+    }
+
+    /// The same rule file with another profile / overrides.
+    pub fn configure(&self, profile: Option<&str>, sets: &[(String, String)]) -> Result<Task, RuleError> {
+        Task::parse_with(&self.text, &self.path, profile, sets)
+    }
+
+    fn err(&self, keys: &[&str], msg: String) -> RuleError {
+        RuleError::at(&self.path, &self.text, keys, msg)
+    }
+
+    fn validate(&mut self, f: &TaskFile) -> Result<(), RuleError> {
+        for (name, unit) in &f.signals {
+            if !UNITS.contains(&unit.as_str()) && unit != "any" {
+                return Err(self.err(&["signals", name], format!("unknown unit `{unit}` (known: any, {})", UNITS.join(", "))));
+            }
+        }
+        // events
+        let mut ids = BTreeSet::new();
+        for (i, e) in f.events.iter().enumerate() {
+            let is = i.to_string();
+            if e.id < 0 {
+                return Err(self.err(&["events", &is, "id"], format!("event id {} is negative (-1 is the null label)", e.id)));
+            }
+            if !ids.insert(e.id) {
+                return Err(self.err(&["events", &is, "id"], format!("duplicate event id {}", e.id)));
+            }
+            if self.events.insert(e.name.clone(), e.clone()).is_some() {
+                return Err(self.err(&["events", &is, "name"], format!("duplicate event name `{}`", e.name)));
+            }
+        }
+        for (k, v) in &f.params {
+            if RESERVED.contains(&k.as_str()) || f.signals.contains_key(k) || f.steps.contains_key(k) {
+                return Err(self.err(&["params", k], format!("parameter name `{k}` clashes with a reserved word, signal or step")));
+            }
+            if let Param::Num(x) = v {
+                self.numbers.insert(k.clone(), *x);
+            }
+        }
+        for k in f.steps.keys() {
+            if RESERVED.contains(&k.as_str()) || f.signals.contains_key(k) {
+                return Err(self.err(&["steps", k], format!("step name `{k}` clashes with a reserved word or a signal")));
+            }
+        }
+        // steps: kinds, references, order
+        let outer_kinds: BTreeMap<String, Kind> = f.steps.iter().map(|(k, s)| (k.clone(), s.kind())).collect();
+        let scope = self.compile_scope(&f.steps, &["steps"], &outer_kinds, None)?;
+        self.scope = scope;
+        // windows and history
+        for (k, w) in &f.windows {
+            if k != "default" && !self.events.contains_key(k) {
+                return Err(self.err(&["windows", k], format!("window for unknown event `{k}` (events: {})", self.event_names())));
+            }
+            self.check_static(&w.back, &["windows", k, "back"])?;
+            self.check_static(&w.forward, &["windows", k, "forward"])?;
+        }
+        if let Some(d) = &f.history.delay {
+            if d != &ExprSrc::Text("after_window".into()) {
+                self.check_static(d, &["history", "delay"])?;
+            }
+        }
+        for (k, d) in &f.history.delays {
+            if !self.events.contains_key(k) {
+                return Err(self.err(&["history", "delays", k], format!("delay for unknown event `{k}`")));
+            }
+            if d != &ExprSrc::Text("after_window".into()) {
+                self.check_static(d, &["history", "delays", k])?;
+            }
+        }
+        if let Some(m) = &f.min_frames {
+            self.check_static(m, &["min_frames"])?;
+        }
+        // emit
+        if f.emit.is_empty() {
+            return Err(self.err(&["emit"], "`emit` lists no events".into()));
+        }
+        let mut emit = f.emit.clone();
+        for (i, e) in emit.iter_mut().enumerate() {
+            self.check_emit(e, &["emit".to_string(), i.to_string()], true, &f.params)?;
+        }
+        self.emit = emit;
+        let mut eo = f.expected_order.clone();
+        for (i, e) in eo.iter_mut().enumerate() {
+            self.check_emit(e, &["expected_order".to_string(), i.to_string()], false, &f.params)?;
+        }
+        Ok(())
+    }
+
+    fn event_names(&self) -> String {
+        self.events.keys().cloned().collect::<Vec<_>>().join(", ")
+    }
+
+    /// Expressions that may use only parameters, `n` and `fps`.
+    fn check_static(&mut self, e: &ExprSrc, keys: &[&str]) -> Result<(), RuleError> {
+        let ast = self.parse_expr(e, keys)?;
+        let mut names = Vec::new();
+        expr::names(&ast, &mut names);
+        for n in names {
+            if self.file.params.contains_key(&n) && !self.numbers.contains_key(&n) {
+                return Err(self.err(keys, format!("parameter `{n}` is text, not a number")));
+            }
+            if !(n == "n" || n == "fps" || self.numbers.contains_key(&n)) {
+                return Err(self.err(keys, format!("`{n}` is not a parameter (here only parameters, n and fps may be used)")));
+            }
+        }
+        Ok(())
+    }
+
+    fn parse_expr(&mut self, e: &ExprSrc, keys: &[&str]) -> Result<Ast, RuleError> {
+        let t = e.text();
+        if let Some(a) = self.exprs.get(&t) {
+            return Ok(a.clone());
+        }
+        let a = expr::parse(&t).map_err(|m| self.err(keys, format!("bad expression `{t}`: {m}")))?;
+        self.exprs.insert(t, a.clone());
+        Ok(a)
+    }
+
+    fn check_emit(&self, e: &mut EmitDef, keys: &[String], need_event: bool, params: &BTreeMap<String, Param>) -> Result<(), RuleError> {
+        let k: Vec<&str> = keys.iter().map(|s| s.as_str()).collect();
+        if let Some(items) = &mut e.interleave {
+            if e.event.is_some() || e.at.is_some() {
+                return Err(self.err(&k, "an entry has either `interleave` or `event`/`at`, not both".into()));
+            }
+            for (i, it) in items.iter_mut().enumerate() {
+                let mut kk = keys.to_vec();
+                kk.push("interleave".into());
+                kk.push(i.to_string());
+                self.check_emit(it, &kk, need_event, params)?;
+            }
+            return Ok(());
+        }
+        let Some(at) = &e.at else { return Err(self.err(&k, "entry needs `at` (a step)".into())) };
+        let mut ka = k.clone();
+        ka.push("at");
+        match self.kind_of_ref(at) {
+            Some(Kind::Frame | Kind::Frames | Kind::OptFrames) => {}
+            Some(kd) => return Err(self.err(&ka, format!("`{at}` is a {kd:?} step, not a frame or list of frames"))),
+            None => return Err(self.err(&ka, format!("unknown step `{at}` (steps: {})", self.all_steps().join(", ")))),
+        }
+        if need_event {
+            let Some(ev) = &e.event else { return Err(self.err(&k, "entry needs `event`".into())) };
+            let name = template(ev, params).map_err(|m| self.err(&k, m))?;
+            if !self.events.contains_key(&name) {
+                let mut ke = k.clone();
+                ke.push("event");
+                return Err(self.err(&ke, format!("unknown event `{name}` (events: {})", self.event_names())));
+            }
+            e.event = Some(name);
+        }
+        Ok(())
+    }
+
+    fn all_steps(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.scope.order.clone();
+        for (r, s) in &self.scope.inner {
+            for n in &s.order {
+                v.push(format!("{r}.{n}"));
+            }
+        }
+        v
+    }
+
+    /// Kind of an outer reference (`grab`, `closes`, `cycles.scoop`).
+    pub fn kind_of_ref(&self, r: &str) -> Option<Kind> {
+        if let Some(k) = self.scope.kinds.get(r) {
+            return Some(*k);
+        }
+        let (a, b) = r.split_once('.')?;
+        let inner = self.scope.inner.get(a)?;
+        match inner.kinds.get(b)? {
+            Kind::Frame => Some(Kind::OptFrames),
+            Kind::Scalar => Some(Kind::OptFrames),
+            _ => None,
+        }
+    }
+
+    fn compile_scope(&mut self, steps: &BTreeMap<String, StepDef>, at: &[&str], outer: &BTreeMap<String, Kind>, repeat: Option<(&StepDef, &BTreeMap<String, Kind>)>) -> Result<Scope, RuleError> {
+        let kinds: BTreeMap<String, Kind> = steps.iter().map(|(k, s)| (k.clone(), s.kind())).collect();
+        let signals: BTreeSet<String> = self.file.signals.keys().cloned().collect();
+        let mut deps: BTreeMap<String, Vec<String>> = BTreeMap::new();
+        let mut inner_scopes = BTreeMap::new();
+        let (carry, has_item) = match repeat {
+            Some((StepDef::Repeat { carry, over, .. }, _)) => (carry.keys().cloned().collect::<BTreeSet<_>>(), over.is_some()),
+            _ => (BTreeSet::new(), false),
+        };
+        for (name, step) in steps {
+            let mut base: Vec<&str> = at.to_vec();
+            base.push(name);
+            base.push(step.primitive());
+            let (exprs, sigs, lists) = step.refs();
+            let mut d = Vec::new();
+            let keypath = |k: &str| -> Vec<String> {
+                let mut v: Vec<String> = base.iter().map(|s| s.to_string()).collect();
+                v.extend(k.split('.').filter(|s| !s.is_empty()).map(String::from));
+                v
+            };
+            for (k, sname) in &sigs {
+                let kp = keypath(k);
+                let kr: Vec<&str> = kp.iter().map(|s| s.as_str()).collect();
+                if signals.contains(*sname) {
+                    continue;
+                }
+                let kd = kinds.get(*sname).or(outer.get(*sname));
+                match kd {
+                    Some(Kind::Series) => {
+                        if kinds.contains_key(*sname) {
+                            d.push(sname.to_string());
+                        }
+                    }
+                    Some(other) => return Err(self.err(&kr, format!("`{sname}` is a {other:?} step, not a signal or series"))),
+                    None => {
+                        let mut known: Vec<String> = signals.iter().cloned().collect();
+                        known.extend(kinds.iter().chain(outer.iter()).filter(|(_, k)| **k == Kind::Series).map(|(n, _)| n.clone()));
+                        known.sort();
+                        known.dedup();
+                        return Err(self.err(&kr, format!("unknown signal `{sname}` (signals and series: {})", known.join(", "))));
+                    }
+                }
+            }
+            for (k, lname) in &lists {
+                let kp = keypath(k);
+                let kr: Vec<&str> = kp.iter().map(|s| s.as_str()).collect();
+                let kd = kinds.get(*lname).copied().or_else(|| outer.get(*lname).copied()).or_else(|| self.kind_of_ref(lname));
+                let want_groups = *k == "over";
+                match kd {
+                    Some(Kind::Groups) if want_groups => {}
+                    Some(Kind::Frames | Kind::OptFrames) if !want_groups => {}
+                    Some(other) => return Err(self.err(&kr, format!("`{lname}` is a {other:?} step; expected {}", if want_groups { "groups (mask_groups)" } else { "a list of frames" }))),
+                    None => return Err(self.err(&kr, format!("unknown step `{lname}`"))),
+                }
+                if kinds.contains_key(*lname) {
+                    d.push(lname.to_string());
+                }
+            }
+            for (k, e) in &exprs {
+                let kp = keypath(k);
+                let kr: Vec<&str> = kp.iter().map(|s| s.as_str()).collect();
+                let ast = self.parse_expr(e, &kr)?;
+                self.check_names(&ast, &kr, &kinds, outer, &carry, has_item, repeat.is_some(), &mut d)?;
+            }
+            if let StepDef::Repeat { count, over, steps: inner, carry: cdefs, max, expect } = step {
+                if repeat.is_some() {
+                    return Err(self.err(&base, "a repeat cannot be nested in another repeat".into()));
+                }
+                if count.is_some() == over.is_some() {
+                    return Err(self.err(&base, "a repeat needs exactly one of `count` or `over`".into()));
+                }
+                if let (Some(m), Some(e)) = (max, expect) {
+                    if e > m {
+                        return Err(self.err(&base, format!("`expect` ({e}) exceeds `max` ({m})")));
+                    }
+                }
+                for (cn, _) in cdefs.iter() {
+                    if inner.contains_key(cn) || RESERVED.contains(&cn.as_str()) {
+                        return Err(self.err(&base, format!("carry `{cn}` clashes with a step or reserved word")));
+                    }
+                }
+                let mut merged = outer.clone();
+                merged.extend(kinds.iter().map(|(a, b)| (a.clone(), *b)));
+                let mut ib = base.clone();
+                ib.push("steps");
+                let sc = self.compile_scope(inner, &ib, &merged, Some((step, &kinds)))?;
+                // carry expressions: init sees the outer scope, next sees the inner scope
+                let carry_names: BTreeSet<String> = cdefs.keys().cloned().collect();
+                for (cn, cd) in cdefs {
+                    let mut kp = base.clone();
+                    kp.extend(["carry", cn.as_str(), "init"]);
+                    let ast = self.parse_expr(&cd.init, &kp)?;
+                    self.check_names(&ast, &kp, &kinds, outer, &BTreeSet::new(), false, false, &mut d)?;
+                    kp.pop();
+                    kp.push("next");
+                    let ast = self.parse_expr(&cd.next, &kp)?;
+                    let mut dd = Vec::new();
+                    let ik: BTreeMap<String, Kind> = inner.iter().map(|(a, b)| (a.clone(), b.kind())).collect();
+                    self.check_names(&ast, &kp, &ik, &merged, &carry_names, over.is_some(), true, &mut dd)?;
+                }
+                // inner steps may read outer steps: the repeat depends on them
+                for s in inner.values() {
+                    let (es, ss, ls) = s.refs();
+                    for (_, e) in es {
+                        let mut ns = Vec::new();
+                        expr::names(&self.exprs[&e.text()], &mut ns);
+                        for nm in ns {
+                            let b = nm.split('.').next().unwrap_or("").to_string();
+                            if kinds.contains_key(&b) && b != *name {
+                                d.push(b);
+                            }
+                        }
+                    }
+                    for (_, x) in ss.into_iter().chain(ls) {
+                        let b = x.split('.').next().unwrap_or("").to_string();
+                        if kinds.contains_key(&b) && !inner.contains_key(x) {
+                            d.push(b);
+                        }
+                    }
+                }
+                for (cn, cd) in cdefs {
+                    let _ = cn;
+                    let mut ns = Vec::new();
+                    expr::names(&self.exprs[&cd.init.text()], &mut ns);
+                    d.extend(ns.into_iter().filter(|x| kinds.contains_key(x)));
+                }
+                inner_scopes.insert(name.clone(), sc);
+            } else {
+                self.check_params(step, &base)?;
+            }
+            d.sort();
+            d.dedup();
+            deps.insert(name.clone(), d);
+        }
+        // topological order, deterministic (by name among ready steps)
+        let mut order = Vec::new();
+        let mut state: BTreeMap<String, u8> = BTreeMap::new();
+        fn visit(n: &str, deps: &BTreeMap<String, Vec<String>>, state: &mut BTreeMap<String, u8>, order: &mut Vec<String>, stack: &mut Vec<String>) -> Result<(), Vec<String>> {
+            match state.get(n) {
+                Some(2) => return Ok(()),
+                Some(1) => {
+                    let i = stack.iter().position(|s| s == n).unwrap_or(0);
+                    let mut cyc = stack[i..].to_vec();
+                    cyc.push(n.to_string());
+                    return Err(cyc);
+                }
+                _ => {}
+            }
+            state.insert(n.to_string(), 1);
+            stack.push(n.to_string());
+            for d in deps.get(n).map(|v| v.as_slice()).unwrap_or(&[]) {
+                visit(d, deps, state, order, stack)?;
+            }
+            stack.pop();
+            state.insert(n.to_string(), 2);
+            order.push(n.to_string());
+            Ok(())
+        }
+        for n in steps.keys() {
+            let mut stack = Vec::new();
+            if let Err(cyc) = visit(n, &deps, &mut state, &mut order, &mut stack) {
+                let mut kp = at.to_vec();
+                kp.push(&cyc[0]);
+                return Err(self.err(&kp, format!("cycle in step references: {}", cyc.join(" -> "))));
+            }
+        }
+        Ok(Scope { order, kinds, inner: inner_scopes })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn check_names(&self, ast: &Ast, kr: &[&str], kinds: &BTreeMap<String, Kind>, outer: &BTreeMap<String, Kind>, carry: &BTreeSet<String>, has_item: bool, in_repeat: bool, d: &mut Vec<String>) -> Result<(), RuleError> {
+        let mut uses: Vec<(String, bool)> = Vec::new();
+        collect_uses(ast, false, &mut uses);
+        for (nm, as_list) in uses {
+            let scalar_ok = nm == "n" || nm == "fps" || self.numbers.contains_key(&nm) || carry.contains(&nm) || (in_repeat && nm == "k") || (has_item && (nm == "item.start" || nm == "item.end"));
+            if scalar_ok {
+                if as_list {
+                    return Err(self.err(kr, format!("`{nm}` is a number, not a list")));
+                }
+                continue;
+            }
+            if self.file.params.contains_key(&nm) {
+                return Err(self.err(kr, format!("parameter `{nm}` is text and cannot be used in an expression")));
+            }
+            let kd = kinds.get(&nm).copied().or_else(|| outer.get(&nm).copied()).or_else(|| self.kind_of_ref(&nm)).or_else(|| {
+                // a sibling repeat's outputs while compiling the outer scope
+                let (a, b) = nm.split_once('.')?;
+                match kinds.get(a) {
+                    Some(Kind::Repeat) => {
+                        if let StepDef::Repeat { steps, .. } = self.file.steps.get(a)? {
+                            matches!(steps.get(b)?.kind(), Kind::Frame | Kind::Scalar).then_some(Kind::OptFrames)
+                        } else {
+                            None
+                        }
+                    }
+                    _ => None,
+                }
+            });
+            match (kd, as_list) {
+                (Some(Kind::Frame | Kind::Scalar), false) => {}
+                (Some(Kind::Frames | Kind::OptFrames), true) => {}
+                (Some(k), true) => return Err(self.err(kr, format!("`{nm}` is a {k:?} step, not a list of frames"))),
+                (Some(k), false) => {
+                    let m = if matches!(k, Kind::Frames | Kind::OptFrames) {
+                        format!("`{nm}` is a list of frames; use it with [index], first(), last() or len()")
+                    } else {
+                        format!("`{nm}` is a {k:?} step and has no single value")
+                    };
+                    return Err(self.err(kr, m));
+                }
+                (None, _) => {
+                    let hint = if nm.starts_with("item.") { " (`item` exists only inside a repeat with `over`)" } else if nm == "k" { " (`k` exists only inside a repeat)" } else { "" };
+                    return Err(self.err(kr, format!("unknown name `{nm}`{hint}")));
+                }
+            }
+            let b = nm.split('.').next().unwrap_or("").to_string();
+            if kinds.contains_key(&nm) {
+                d.push(nm.clone());
+            } else if kinds.get(&b) == Some(&Kind::Repeat) {
+                d.push(b);
+            }
+        }
+        Ok(())
+    }
+
+    fn check_params(&self, step: &StepDef, base: &[&str]) -> Result<(), RuleError> {
+        let bad = |k: &str, m: String| {
+            let mut kp = base.to_vec();
+            kp.push(k);
+            Err(self.err(&kp, m))
+        };
+        match step {
+            StepDef::Smooth { width, .. } if *width == 0 => bad("width", "width must be at least 1".into()),
+            StepDef::SlidingWindow { width, tests, .. } => {
+                if *width == 0 {
+                    return bad("width", "width must be at least 1".into());
+                }
+                if tests.is_empty() {
+                    return bad("tests", "a sliding window needs at least one test".into());
+                }
+                for (i, t) in tests.iter().enumerate() {
+                    let n = [&t.lt, &t.le, &t.gt, &t.ge].iter().filter(|x| x.is_some()).count() + t.within.is_some() as usize;
+                    if n == 0 {
+                        return bad("tests", format!("test {i} has no bound (lt, le, gt, ge or within)"));
+                    }
+                    if let Some([lo, hi]) = t.within {
+                        if lo > hi {
+                            return bad("tests", format!("test {i}: `within` [{lo}, {hi}] is empty"));
+                        }
+                    }
+                    if t.either_sign && t.within.is_none() {
+                        return bad("tests", format!("test {i}: `either_sign` needs `within`"));
+                    }
+                }
+                Ok(())
+            }
+            StepDef::Plateau { length, tol, .. } => {
+                if *length == 0 {
+                    return bad("length", "length must be at least 1".into());
+                }
+                if *tol < 0.0 {
+                    return bad("tol", "tol must be >= 0".into());
+                }
+                Ok(())
+            }
+            StepDef::RunStart { run, net, .. } => {
+                if run.length == 0 {
+                    return bad("run", "run length must be at least 1".into());
+                }
+                if [&run.lt, &run.le, &run.gt, &run.ge].iter().all(|x| x.is_none()) {
+                    return bad("run", "run needs a bound (lt, le, gt or ge)".into());
+                }
+                if let Some(nd) = net {
+                    if nd.drop.is_some() == nd.rise.is_some() {
+                        return bad("net", "net needs exactly one of `drop` or `rise`".into());
+                    }
+                }
+                Ok(())
+            }
+            StepDef::MaskGroups { max_groups, conds, .. } => {
+                if *max_groups == 0 {
+                    return bad("max_groups", "max_groups must be at least 1".into());
+                }
+                if conds.is_empty() {
+                    return bad("where", "mask_groups needs at least one condition".into());
+                }
+                self.check_conds(conds, base)
+            }
+            StepDef::FirstWhere { conds, .. } => {
+                if conds.is_empty() {
+                    return bad("where", "first_where needs at least one condition".into());
+                }
+                self.check_conds(conds, base)
+            }
+            StepDef::Argmin { conds, .. } | StepDef::Argmax { conds, .. } => self.check_conds(conds, base),
+            StepDef::ActivityStop { signals, .. } if signals.is_empty() => bad("signals", "needs at least one signal".into()),
+            _ => Ok(()),
+        }
+    }
+
+    fn check_conds(&self, conds: &[Cond], base: &[&str]) -> Result<(), RuleError> {
+        for (i, c) in conds.iter().enumerate() {
+            if c.bounds().is_empty() {
+                let is = i.to_string();
+                let mut kp = base.to_vec();
+                kp.extend(["where", is.as_str()]);
+                return Err(self.err(&kp, format!("condition on `{}` has no bound (lt, le, gt, ge or eq)", c.signal)));
+            }
+        }
+        Ok(())
+    }
+
+    /// A short human-readable description (for `--check`).
+    pub fn describe(&self) -> String {
+        let mut s = format!("task {} ({}): {} event(s), {} step(s)\n", self.name, self.path.display(), self.events.len(), self.scope.order.len());
+        let mut evs: Vec<&super::rules::EventDef> = self.events.values().collect();
+        evs.sort_by_key(|e| e.id);
+        for e in evs {
+            s.push_str(&format!("  {:>3} {:<14} \"{}\"\n", e.id, e.name, e.phrase));
+        }
+        s.push_str(&format!("  signals: {}\n", self.file.signals.iter().map(|(k, v)| format!("{k} [{v}]")).collect::<Vec<_>>().join(", ")));
+        s.push_str(&format!("  steps in evaluation order: {}\n", self.scope.order.join(", ")));
+        if let Some(p) = &self.profile {
+            s.push_str(&format!("  profile: {p}\n"));
+        }
+        if !self.file.profiles.is_empty() {
+            s.push_str(&format!("  profiles: {}\n", self.file.profiles.keys().cloned().collect::<Vec<_>>().join(", ")));
+        }
+        s
+    }
+
+    /// Signals the task reads (for the reader's column projection).
+    pub fn signal_names(&self) -> BTreeSet<String> {
+        self.file.signals.keys().cloned().collect()
+    }
+
+    /// Check that a labeler provides every signal in the unit the rules assume.
+    pub fn check_labeler(&self, lab: &Labeler) -> Result<(), RuleError> {
+        for (name, unit) in &self.file.signals {
+            match lab.signals.get(name) {
+                None => {
+                    return Err(self.err(
+                        &["signals", name],
+                        format!("labeler `{}` ({}) has no signal `{name}` (it has: {})", lab.name, lab.path.display(), lab.signals.keys().cloned().collect::<Vec<_>>().join(", ")),
+                    ))
+                }
+                Some(s) if unit != "any" && &s.unit != unit => {
+                    return Err(self.err(&["signals", name], format!("task expects `{name}` in {unit}, labeler `{}` gives {}", lab.name, s.unit)));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Names used by an expression, and whether each is used as a list.
+fn collect_uses(a: &Ast, list_ctx: bool, out: &mut Vec<(String, bool)>) {
+    match a {
+        Ast::Num(_) => {}
+        Ast::Name(n) => out.push((n.clone(), list_ctx)),
+        Ast::Index(n, i) => {
+            out.push((n.clone(), true));
+            collect_uses(i, false, out);
+        }
+        Ast::Call(f, args) => {
+            let l = expr::takes_list(f);
+            for x in args {
+                collect_uses(x, l, out);
+            }
+        }
+        Ast::Bin(_, l, r) => {
+            collect_uses(l, false, out);
+            collect_uses(r, false, out);
+        }
+        Ast::Neg(x) => collect_uses(x, false, out),
+    }
+}
+
+/// Fill `{param}` placeholders in an event name.
+pub fn template(s: &str, params: &BTreeMap<String, Param>) -> Result<String, String> {
+    let mut out = String::new();
+    let mut rest = s;
+    while let Some(i) = rest.find('{') {
+        out.push_str(&rest[..i]);
+        let j = rest[i..].find('}').ok_or_else(|| format!("unclosed `{{` in `{s}`"))? + i;
+        let key = &rest[i + 1..j];
+        match params.get(key) {
+            Some(Param::Text(v)) => out.push_str(v),
+            Some(Param::Num(v)) => out.push_str(&v.to_string()),
+            None => return Err(format!("`{{{key}}}` in `{s}` is not a parameter")),
+        }
+        rest = &rest[j + 1..];
+    }
+    out.push_str(rest);
+    Ok(out)
+}

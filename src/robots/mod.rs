@@ -1,0 +1,3 @@
+//! Robot drivers. Nothing here knows about models or datasets.
+
+pub mod xarm;

@@ -1,0 +1,198 @@
+//! Small inline rule files exercising every primitive through the engine, plus labeler maps
+//! (rotation, unwrap, conversions) and determinism.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use unimem::label::{label_signals, LabelOptions, Labeler, RawColumn, RawEpisode, Signals, Task};
+
+fn signals(n: usize, pairs: &[(&str, Vec<f64>)]) -> Signals {
+    let mut map = BTreeMap::new();
+    let mut units = BTreeMap::new();
+    for (k, v) in pairs {
+        assert_eq!(v.len(), n);
+        map.insert(k.to_string(), v.clone());
+        units.insert(k.to_string(), "raw".to_string());
+    }
+    Signals { episode_index: 0, fps: 10.0, len: n, map, units, absent: BTreeSet::new() }
+}
+
+fn task(body: &str) -> Task {
+    let text = format!("task: T\nsignals: {{a: raw, b: raw}}\nevents:\n  - {{id: 0, name: e0, phrase: p0}}\n  - {{id: 1, name: e1, phrase: p1}}\n{body}");
+    Task::parse(&text, Path::new("tasks/T.yaml")).unwrap_or_else(|e| panic!("{e}\n{text}"))
+}
+
+fn frames(t: &Task, s: &Signals) -> BTreeMap<String, Option<usize>> {
+    label_signals(t, s, &LabelOptions { diagnostics: true }).unwrap().diagnostics.unwrap().frames
+}
+
+#[test]
+fn every_frame_primitive_through_the_engine() {
+    let n = 20;
+    // a: 0..19 rising then falling; b: a gripper-like step
+    let a: Vec<f64> = (0..n).map(|i| if i < 10 { i as f64 * 3.0 } else { (19 - i) as f64 * 3.0 }).collect();
+    let b: Vec<f64> = (0..n).map(|i| if (5..15).contains(&i) { 1.0 } else { -1.0 }).collect();
+    let t = task(
+        r#"params: {k0: 0}
+steps:
+  flips: {sign_flips: {signal: b, edge: neg_to_pos}}
+  unflips: {sign_flips: {signal: b, edge: pos_to_neg}}
+  first_flip: {nth: {list: flips, k: k0}}
+  next_unflip: {first_after: {list: unflips, after: first_flip}}
+  peak: {argmax: {signal: a}}
+  low_late: {argmin: {signal: a, from: peak}}
+  masked: {argmax: {signal: a, where: [{signal: b, lt: 0}]}}
+  band: {extremum_band: {signal: a, extremum: max, band: 6}}
+  leave: {first_where: {from: peak, where: [{signal: a, lt: band}]}}
+  never: {first_where: {where: [{signal: a, gt: 1000}], default: n - 1}}
+  near0: {first_where: {from: 1, where: [{signal: a, relative_to: 0, abs: true, le: 3}]}}
+  back: {return_to_start: {signal: a, after: peak, tol: 3}}
+  tail: {from_end: {frames: 5}}
+  shifted: {offset: {at: peak, add: 30}}
+  shifted_lo: {offset: {at: peak, add: -30}}
+  rp: {rise_peak: {signal: a, start: 0, min_rise: 10, drop_tol: 4}}
+  onset: {rise_onset: {signal: a, start: 0, min_rise: 10, base_band: 3, drop_tol: 4}}
+  half: {value: "band / 2"}
+  halfway: {frame: "round(half / 3)"}
+emit: [{event: e0, at: peak}, {event: e1, at: tail}]
+windows: {default: {back: 1, forward: 1}}
+"#,
+    );
+    let s = signals(n, &[("a", a.clone()), ("b", b.clone())]);
+    let f = frames(&t, &s);
+    assert_eq!(f["first_flip"], Some(5));
+    assert_eq!(f["next_unflip"], Some(15));
+    assert_eq!(f["peak"], Some(9)); // tie 9/10 (27 each): the first
+    assert_eq!(f["low_late"], Some(19));
+    assert_eq!(f["masked"], Some(4)); // b < 0 outside [5, 15)
+    assert_eq!(f["leave"], Some(13)); // a < 27 - 6 = 21 after the peak (a[12] = 21 is not < 21)
+    assert_eq!(f["never"], Some(19));
+    assert_eq!(f["near0"], Some(1)); // |3 - 0| <= 3
+    assert_eq!(f["back"], Some(18)); // |a - a[0]| <= 3 after 9: a[18] = 3
+    assert_eq!(f["tail"], Some(15));
+    assert_eq!(f["shifted"], Some(19)); // clamped to n-1
+    assert_eq!(f["shifted_lo"], Some(0));
+    assert_eq!(f["rp"], Some(9));
+    assert_eq!(f["onset"], Some(1)); // valley 0, band 3: last frame <= 3 before the apex
+    assert_eq!(f["halfway"], Some(4)); // band 21 → 10.5 → /3 → 3.5 → round 4
+    // activity stop, settle, lift apex, plateau, crossings, run start on their own signals
+    let t = task(
+        r#"steps:
+  closes: {threshold_crossings: {signal: a, threshold: 0.5, edge: close}}
+  opens: {threshold_crossings: {signal: a, threshold: 0.5, edge: open}}
+  plat: {plateau: {signal: a, at: "closes[0]", length: 10, tol: 0.05}}
+  apex: {lift_apex: {signal: b, after: 0}}
+  still: {settle: {signal: b, after: apex, tol: 0.0}}
+  stop: {activity_stop: {signals: [b], anchor: still, after: 0, width: 40, threshold: 0.1}}
+  fall: {run_start: {from: 0, run: {signal: b, lt: 0, length: 2}, net: {signal: a, rise: 0.1}}}
+emit: [{event: e0, at: plat}, {event: e1, at: "opens"}]
+windows: {default: {back: 0, forward: 0}}
+"#,
+    );
+    let a = vec![0.0, 0.0, 0.6, 0.9, 1.0, 1.0, 0.2, 0.2, 0.9, 0.1];
+    let b = vec![0.0, 1.0, 1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    let s = signals(10, &[("a", a), ("b", b)]);
+    let r = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
+    let d = r.diagnostics.unwrap();
+    assert_eq!(d.lists["closes"], vec![2, 8]);
+    assert_eq!(d.lists["opens"], vec![6, 9]);
+    assert_eq!(d.frames["plat"], Some(4)); // max 1.0 in [2, 12): first >= 0.95
+    assert_eq!(d.frames["apex"], Some(3));
+    assert_eq!(d.frames["still"], Some(5));
+    assert_eq!(d.frames["stop"], Some(5)); // last |b| > 0.1 before 5 is 4 → 5
+    assert_eq!(d.frames["fall"], Some(2)); // b[3], b[4] < 0 and a[4] - a[2] = 0.4 >= 0.1
+    // frames-list emit: one event per crossing
+    let e1: Vec<usize> = r.events.iter().filter(|e| e.event == "e1").map(|e| e.trigger).collect();
+    assert_eq!(e1, vec![6, 9]);
+}
+
+#[test]
+fn repeat_over_groups_with_carry_and_sliding_window_stats() {
+    let n = 60;
+    // a: three bumps above 5 at [10,14], [30,33], [50,52]
+    let a: Vec<f64> = (0..n).map(|i| if (10..=14).contains(&i) || (30..=33).contains(&i) || (50..=52).contains(&i) { 10.0 + (i % 3) as f64 } else { 0.0 }).collect();
+    let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.5).sin()).collect();
+    let t = task(
+        r#"steps:
+  groups: {mask_groups: {where: [{signal: a, gt: 5}], gap: 2, max_groups: 2}}
+  cyc:
+    repeat:
+      over: groups
+      max: 3
+      expect: 3
+      carry: {prev: {init: 0, next: item.end}}
+      steps:
+        top: {argmax: {signal: a, from: item.start, to: item.end + 1}}
+        gap_start: {frame: prev}
+  win:
+    sliding_window:
+      width: 5
+      tests:
+        - {signal: a, stat: min, ge: 10}
+        - {signal: a, stat: range, le: 2}
+        - {signal: b, stat: frac_positive, ge: 0.0}
+        - {signal: a, stat: mean, within: [10, 12], either_sign: true}
+emit:
+  - interleave: [{event: e0, at: cyc.top}, {event: e1, at: cyc.gap_start}]
+windows: {default: {back: 0, forward: 0}}
+"#,
+    );
+    let s = signals(n, &[("a", a), ("b", b)]);
+    let r = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
+    let d = r.diagnostics.as_ref().unwrap();
+    assert_eq!(d.groups["groups"], vec![[10, 14], [30, 33]]); // max_groups 2
+    assert_eq!(d.lists["cyc.top"], vec![11, 32]); // 10 + i%3 peaks at i%3 == 2 → 11, 32
+    assert_eq!(d.lists["cyc.gap_start"], vec![0, 14]); // carry: init 0, then the previous group's end
+    assert_eq!(d.frames["win"], Some(10));
+    let order: Vec<(&str, usize)> = r.events.iter().map(|e| (e.event.as_str(), e.trigger)).collect();
+    assert_eq!(order, vec![("e0", 11), ("e1", 0), ("e0", 32), ("e1", 14)]);
+    // expect 3 but only 2 groups: the third occurrence is missing
+    assert_eq!(r.missing, vec!["e0#2", "e1#2"]);
+    assert!(d.series.keys().any(|k| k.starts_with("win.tests.1.range(a)")));
+    // deterministic: same input, same output, byte for byte
+    let again = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
+    assert_eq!(serde_json::to_string(&r).unwrap(), serde_json::to_string(&again).unwrap());
+}
+
+#[test]
+fn labeler_conversions_rotation_and_unwrap() {
+    let yaml = r#"labeler: test_map
+match: {all: [pose]}
+signals:
+  x: {column: pose, index: 0, unit: mm, convert: m_to_mm}
+  roll: {column: pose, rotation: {kind: quat_xyzw, start: 1, component: roll}, unit: deg}
+  yaw_u: {column: pose, index: 5, unit: deg, convert: rad_to_deg, unwrap: true}
+  neg: {column: pose, index: 0, unit: raw, scale: -2, offset: 1}
+  opt: {column: [missing_a, missing_b], unit: flag, optional: true}
+"#;
+    let lab = Labeler::parse(yaml, Path::new("labelers/test_map.yaml")).unwrap();
+    let h = std::f64::consts::FRAC_1_SQRT_2;
+    let yaw = [3.0, 3.1, -3.1, -3.0];
+    let mut values = Vec::new();
+    for (f, y) in yaw.iter().enumerate() {
+        values.extend([0.001 * f as f64, h, 0.0, 0.0, h, *y]);
+    }
+    let mut columns = BTreeMap::new();
+    columns.insert("pose".to_string(), RawColumn { dim: 6, values });
+    let ep = RawEpisode { episode_index: 3, fps: 10.0, len: 4, columns };
+    let s = lab.extract(&ep, None).unwrap();
+    assert!((s.map["x"][2] - 2.0).abs() < 1e-9);
+    assert!(s.map["roll"].iter().all(|r| (r - 90.0).abs() < 1e-9));
+    let yu = &s.map["yaw_u"];
+    assert!(yu.windows(2).all(|w| (w[1] - w[0]).abs() < 10.0), "{yu:?}"); // no 360° jump
+    assert!((yu[2] - (-3.1f64).to_degrees() - 360.0).abs() < 1e-9);
+    assert!((s.map["neg"][1] - (1.0 - 0.002)).abs() < 1e-12);
+    assert!(s.absent.contains("opt"));
+    // bad labeler files
+    let e = Labeler::parse(&yaml.replace("unit: mm", "unit: cm"), Path::new("labelers/test_map.yaml")).unwrap_err();
+    assert!(e.to_string().starts_with("labelers/test_map.yaml:4:") && e.message.contains("unknown unit `cm`"), "{e}");
+    let e = Labeler::parse(&yaml.replace("unit: raw, scale", "unit: raw, unwrap: true, scale"), Path::new("l.yaml")).unwrap_err();
+    assert!(e.message.contains("`unwrap` needs unit deg or rad"), "{e}");
+    let e = Labeler::parse(&yaml.replace("index: 5", "indx: 5"), Path::new("l.yaml")).unwrap_err();
+    assert!(e.line == 6 && e.column == 25 && e.message.contains("unknown field `indx`"), "{e}");
+    // a rotation needing more dims than the column has
+    let mut ep2 = ep.clone();
+    ep2.columns.insert("pose".into(), RawColumn { dim: 2, values: vec![0.0; 8] });
+    let e = lab.extract(&ep2, None).unwrap_err().to_string();
+    assert!(e.contains("episode 3") && e.contains("pose") && e.contains("dimension"), "{e}");
+}
