@@ -9,7 +9,7 @@ install_only=0
 [[ "${1:-}" == "--install-only" ]] && install_only=1
 
 # Debian packages: FFmpeg dev libraries (video decoding), clang for bindgen, ffmpeg CLI for test videos.
-pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libswscale-dev libavutil-dev ffmpeg)
+pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libswscale-dev libavutil-dev ffmpeg libegl1 libegl-mesa0)
 missing=()
 for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if ((${#missing[@]})); then
@@ -27,6 +27,18 @@ fi
 if ! .venv/bin/python -c "import numpy, pyarrow, av" 2>/dev/null || [[ tests/py/requirements.txt -nt .venv/.installed ]]; then
   .venv/bin/pip install -q --disable-pip-version-check -r tests/py/requirements.txt
   touch .venv/.installed
+fi
+
+# The robosuite tasks (sim/): their own venv, because robosuite's pins clash with the test peers'.
+# --no-deps: robosuite 1.5.2 pulls mink, which declares numpy<2 but is only used by an optional IK.
+if [[ ! -x sim/.venv/bin/python ]]; then
+  echo "==> python venv sim/.venv (robosuite 1.5.2, mujoco 3.3.7)"
+  python3 -m venv sim/.venv
+fi
+if ! sim/.venv/bin/python -c "import robosuite, mujoco, unimem_sim" 2>/dev/null || [[ sim/requirements.lock -nt sim/.venv/.installed ]]; then
+  sim/.venv/bin/pip install -q --disable-pip-version-check --no-deps -r sim/requirements.lock
+  sim/.venv/bin/pip install -q --disable-pip-version-check --no-deps -e sim
+  touch sim/.venv/.installed
 fi
 
 # A cargo target folder outside the clone is reused when present (cold builds take ~15 min on 2 cores).

@@ -6,5 +6,7 @@
 pub mod cli;
 pub mod dataset;
 pub mod label;
+pub mod model;
 pub mod robots;
+pub mod samples;
 pub mod util;

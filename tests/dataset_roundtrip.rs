@@ -81,16 +81,23 @@ fn added_columns(name: &str) {
         unimem::dataset::Version::V21 => {
             let text = std::fs::read_to_string(out.join("meta/episodes_stats.jsonl")).unwrap();
             let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
-            assert_eq!(first["stats"]["labels"]["min"], serde_json::json!([-1.0]));
+            // lerobot 0.3.3 writes integer features' min/max as integers here.
+            assert_eq!(first["stats"]["labels"]["min"], serde_json::json!([-1]));
+            assert_eq!(first["stats"]["labels"]["mean"].as_array().unwrap().len(), 1);
             assert!(first["stats"].get("observation.state").is_some());
             assert!(text.contains("\"episode_index\": 0"), "python jsonlines separators");
         }
         unimem::dataset::Version::V30 => {
             let st = json(&out.join("meta/stats.json"));
-            assert_eq!(st["labels"]["min"], serde_json::json!([-1]));
+            // v3.0 stats.json holds floats for every feature, as lerobot 0.6.1 writes it.
+            assert_eq!(st["labels"]["min"], serde_json::json!([-1.0]));
             assert!(st.get("observation.state").is_some());
             let eps = unimem::dataset::parquet_io::read_all(&out.join("meta/episodes/chunk-000/file-000.parquet")).unwrap();
-            assert!(eps[0].column_by_name("stats/labels/mean").is_some());
+            let mean = eps[0].column_by_name("stats/labels/mean").unwrap();
+            match mean.data_type() {
+                arrow::datatypes::DataType::List(f) => assert_eq!(f.name(), "element", "lerobot's inner list field name"),
+                other => panic!("stats/labels/mean is {other}"),
+            }
             assert!(eps[0].column_by_name("videos/observation.images.agentview/from_timestamp").is_some() || name == "v30_images");
         }
     }

@@ -10,6 +10,8 @@ use crate::dataset::{bench, stats, Dataset};
 pub enum Which {
     /// Dataset read and `stats` against a bare parquet column scan.
     Dataset,
+    /// `label` (without and with writing) against a bare scan of the signal columns it reads.
+    Label,
 }
 
 #[derive(Args, Debug)]
@@ -26,6 +28,9 @@ pub struct BenchArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    /// Task for `bench label`.
+    #[arg(long, default_value = "TapScoopPour")]
+    pub task: String,
 }
 
 fn best<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
@@ -41,6 +46,52 @@ fn best<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> 
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
+    match a.which {
+        Which::Dataset => run_dataset(a),
+        Which::Label => run_label(a),
+    }
+}
+
+fn run_label(a: BenchArgs) -> Result<()> {
+    use crate::label::{self, run as lrun};
+    let root = a.dataset.path();
+    let ds = Dataset::open(&root)?;
+    let task = label::load_task(&crate::util::repo_dir("tasks"), &a.task)?;
+    let labelers = label::load_labelers(&crate::util::repo_dir("labelers"))?;
+    let labeler = label::detect_labeler(&labelers, &lrun::feature_names(&ds), Some(&task))?.clone();
+    let present = lrun::feature_names(&ds);
+    let signal_cols: Vec<String> =
+        labeler.columns(Some(&task.signal_names())).into_iter().filter(|c| present.contains(c)).collect();
+    let cols: Vec<&str> = signal_cols.iter().map(String::as_str).collect();
+    let (t_scan, rows) = best(a.repeat, || bench::bare_scan(&root, Some(&cols)))?;
+    let opts = lrun::LabelRunOptions::default();
+    let (t_label, events) = best(a.repeat, || {
+        let r = lrun::label_dataset(&ds, &task, &labeler, &opts, &|| {})?;
+        Ok(r.summary.found.values().sum::<usize>())
+    })?;
+    let tmp = crate::dataset::atomic::staging_path(&std::env::temp_dir().join("unimem-bench-label"), "out");
+    let wopts = lrun::LabelRunOptions { out: Some(tmp.clone()), overwrite: true, ..Default::default() };
+    let (t_write, _) = best(a.repeat, || lrun::label_dataset(&ds, &task, &labeler, &wopts, &|| {}).map(|_| ()))?;
+    let _ = std::fs::remove_dir_all(&tmp);
+    let threads = rayon::current_num_threads();
+    let r = serde_json::json!({
+        "dataset": root.display().to_string(), "task": task.name, "episodes": ds.num_episodes(), "rows": rows,
+        "signal_columns": signal_cols, "events_found": events, "threads": threads,
+        "bare_scan_signal_columns_s": t_scan, "label_s": t_label, "label_vs_scan": t_label / t_scan,
+        "label_and_write_s": t_write, "label_and_write_vs_scan": t_write / t_scan,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!("{} episodes, {rows} rows, task {}, {threads} threads, best of {}", ds.num_episodes(), task.name, a.repeat);
+        println!("bare scan of {:?}   {t_scan:8.3} s", signal_cols);
+        println!("unimem label (no write)   {t_label:8.3} s  {:.2}x scan  ({events} events)", t_label / t_scan);
+        println!("unimem label + write      {t_write:8.3} s  {:.2}x scan", t_write / t_scan);
+    }
+    Ok(())
+}
+
+fn run_dataset(a: BenchArgs) -> Result<()> {
     let root = a.dataset.path();
     let ds = Dataset::open(&root)?;
     let feats = ds.numeric_features();

@@ -7,7 +7,9 @@ use clap::{Args, Parser, Subcommand};
 
 mod bench;
 mod info;
+mod infer;
 mod label;
+pub mod samples;
 mod stats;
 pub mod xarm;
 
@@ -33,10 +35,14 @@ pub enum Command {
     Stats(stats::StatsArgs),
     /// Label task events with declarative rules and write a labeled LeRobot dataset.
     Label(label::LabelArgs),
+    /// Training samples of a labeled dataset: counts per event and mode, decisive share, History strings, contact sheet, loader benchmark.
+    Samples(samples::SamplesArgs),
     /// Loopback xArm6 controller simulator (port 502 + report ports 30000-30003) that the official SDK accepts.
     XarmSim(xarm::XarmSimArgs),
     /// Talk to an xArm6 or the simulator: status | home | estop | replay | bench.
     Xarm(xarm::XarmArgs),
+    /// Run pi0.5 once on stored input tensors (parity checks, latency).
+    Infer(infer::InferArgs),
     /// Measure throughput against baselines run in the same process.
     Bench(bench::BenchArgs),
 }
@@ -62,6 +68,8 @@ pub fn main() -> ExitCode {
         Command::Stats(a) => stats::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Label(a) => label::run(a),
+        Command::Infer(a) => infer::run(a),
+        Command::Samples(a) => samples::run(a),
         Command::XarmSim(a) => xarm::run_sim(&a),
         Command::Xarm(a) => xarm::run(&a, Some(&xarm::load_xarm_episode)),
     };

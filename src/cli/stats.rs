@@ -40,7 +40,7 @@ pub fn run(a: StatsArgs) -> Result<()> {
     let out = a.out.clone().unwrap_or_else(|| {
         PathBuf::from("out/stats").join(root.file_name().map(|n| n.to_os_string()).unwrap_or_else(|| "dataset".into()))
     });
-    let lerobot = stats::lerobot_stats_json(&ds, &st);
+    let lerobot = stats::lerobot_stats_json(&st);
     stats::write_json_pretty(&out.join("stats.json"), &lerobot)?;
     match stats::openpi_norm_stats_json(&st, &a.state_key, &a.action_key) {
         Ok(v) => stats::write_json_pretty(&out.join("norm_stats.json"), &v)?,

@@ -202,14 +202,9 @@ impl FeatureStats {
     }
 }
 
-/// `meta/stats.json` in lerobot's format.
-pub fn lerobot_stats_json(ds: &Dataset, stats: &BTreeMap<String, FeatureStats>) -> Value {
-    let mut m = Map::new();
-    for (name, s) in stats {
-        let integer = ds.meta.info.feature(name).is_some_and(|f| f.dtype.starts_with("int") || f.dtype.starts_with("uint"));
-        m.insert(name.clone(), s.to_lerobot(integer, true));
-    }
-    Value::Object(m)
+/// `meta/stats.json` in lerobot's v3.0 format (floats for every feature, integer ones included).
+pub fn lerobot_stats_json(stats: &BTreeMap<String, FeatureStats>) -> Value {
+    Value::Object(stats.iter().map(|(name, s)| (name.clone(), s.to_lerobot(false, true))).collect())
 }
 
 /// openpi's `norm_stats.json`: `{"norm_stats": {"state": …, "actions": …}}`.

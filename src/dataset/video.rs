@@ -211,6 +211,11 @@ impl VideoReader {
         &self.path
     }
 
+    /// Keyframe timestamps from the container index (seconds, ascending); empty when unknown.
+    pub fn keyframe_times(&self) -> &[f64] {
+        &self.keyframes_s
+    }
+
     /// Number of container seeks done so far (for checking that sequential reads stay sequential).
     pub fn seek_count(&self) -> u64 {
         self.seeks

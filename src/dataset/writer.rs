@@ -207,7 +207,10 @@ where
     copy_tree(src.root(), &root, &rewritten, version)?;
 
     match version {
-        Version::V21 => write_episodes_stats_v21(src, &root, &ep_stats, &new_names)?,
+        Version::V21 => {
+            let ints: BTreeSet<&str> = sig.iter().filter(|(_, d, _)| d.starts_with("int")).map(|(n, _, _)| n.as_str()).collect();
+            write_episodes_stats_v21(src, &root, &ep_stats, &new_names, &ints)?
+        }
         Version::V30 => {
             write_episodes_v30(src, &root, &ep_stats, &new_names)?;
         }
@@ -381,6 +384,7 @@ fn write_episodes_stats_v21(
     root: &Path,
     ep_stats: &[BTreeMap<String, FeatureStats>],
     replaced: &BTreeSet<&str>,
+    int_columns: &BTreeSet<&str>,
 ) -> Result<()> {
     let path = src.root().join("meta/episodes_stats.jsonl");
     let text = match fs::read_to_string(&path) {
@@ -399,7 +403,9 @@ fn write_episodes_stats_v21(
         st.retain(|k, _| !replaced.contains(k.as_str()));
         if let Some(s) = ep_stats.get(e) {
             for (name, fs) in s {
-                st.insert(name.clone(), fs.to_lerobot(false, false));
+                // lerobot 0.3.3 keeps integer features' min/max as integers in this file.
+                let integer = fs.min.iter().chain(&fs.max).all(|x| x.fract() == 0.0) && int_columns.contains(name.as_str());
+                st.insert(name.clone(), fs.to_lerobot(integer, false));
             }
         }
         out.push_str(&python_json_line(&v));
@@ -435,7 +441,7 @@ fn write_episodes_v30(
                 let keys: Vec<&str> = ["min", "max", "mean", "std", "count"].into_iter().chain(QUANTILES.iter().map(|q| q.0)).collect();
                 for key in keys {
                     if key == "count" {
-                        let mut lb = ListBuilder::new(Int64Builder::new());
+                        let mut lb = ListBuilder::new(Int64Builder::new()).with_field(Arc::new(Field::new("element", DataType::Int64, true)));
                         for &e in &idx {
                             let s = ep_stats.get(e as usize).and_then(|m| m.get(name));
                             lb.values().append_value(s.map(|s| s.count as i64).unwrap_or(0));
@@ -445,7 +451,7 @@ fn write_episodes_v30(
                         fields.push(Arc::new(Field::new(format!("stats/{name}/count"), a.data_type().clone(), true)));
                         arrays.push(Arc::new(a));
                     } else {
-                        let mut lb = ListBuilder::new(Float64Builder::new());
+                        let mut lb = ListBuilder::new(Float64Builder::new()).with_field(Arc::new(Field::new("element", DataType::Float64, true)));
                         for &e in &idx {
                             let s = ep_stats.get(e as usize).and_then(|m| m.get(name));
                             let v: Vec<f64> = match (s, key) {
@@ -492,8 +498,8 @@ fn update_stats_json(src: &Dataset, root: &Path, numeric_new: &[String], replace
         let staged = Dataset::open(root)?;
         let st = stats::dataset_stats(&staged, numeric_new, &|| {})?;
         for (k, s) in st {
-            let integer = staged.meta.info.feature(&k).is_some_and(|f| f.dtype.starts_with("int"));
-            m.insert(k, s.to_lerobot(integer, true));
+            // v3.0 stats.json holds floats for every feature, integer ones included.
+            m.insert(k, s.to_lerobot(false, true));
         }
     }
     stats::write_json_pretty(&root.join("meta/stats.json"), &Value::Object(m))

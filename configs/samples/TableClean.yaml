@@ -1,0 +1,16 @@
+# Sample settings for TableClean (mem9). Reference: unimem-reference.md §2.5 xarm_mem9_coruscant; keys: docs/samples.md.
+task: TableClean
+mode: full
+num_frames: 4            # K: 3 past events + the current frame (xArm)
+keyframe_window: 25       # event_frame_window
+padding: black           # the reference's zero slots; `initial` = the paper's initial scene frame
+text_dropout: 0.0
+keyframe_dropout: 0.0
+action_horizon: 50
+action_pad: repeat_last  # no stop padding on xArm
+video_stride_s: 6.0
+image_size: [224, 224]
+resize: letterbox
+seed: 0
+decisive: []
+loader: {batch_size: 44, threads: 0, prefetch: 2, cache_mib: 256, resized_cache_mib: 256}

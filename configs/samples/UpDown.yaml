@@ -1,0 +1,17 @@
+# Sample settings for UpDown (mem1). Reference: unimem-reference.md §2.5 libero_mem1_finetune; keys: docs/samples.md.
+task: UpDown
+mode: full
+num_frames: 3            # K: 2 past events + the current frame (LIBERO)
+keyframe_window: 1       # always the first labeled frame of a window
+padding: black
+text_dropout: 0.5
+keyframe_dropout: 0.5
+action_horizon: 50
+action_pad: zero         # the reference's stop padding zeroes the tail
+video_stride_s: 6.0
+video_frames: 4
+image_size: [224, 224]
+resize: letterbox
+seed: 0
+decisive: []
+loader: {batch_size: 24, threads: 0, prefetch: 2, cache_mib: 256, resized_cache_mib: 256}

@@ -1,0 +1,276 @@
+//! Building blocks shared by the pi0.5 parts: linear layers, norms, rotate-half RoPE and
+//! masked (multi-/grouped-query) attention.
+//!
+//! Parameters are stored in burn's `[in, out]` layout; checkpoints hold PyTorch's `[out, in]`,
+//! so the loader and the exporter transpose (see `weights.rs`).
+
+use burn::module::{Module, Param};
+use burn::tensor::activation::softmax;
+use burn::tensor::{Bool, DType, Device, Tensor, TensorData};
+
+/// Value written into masked attention logits (openpi / big_vision).
+pub const MASK_VALUE: f32 = -2.381_976_3e38;
+
+/// Linear layer, `y = x W + b`, with `W` stored `[in, out]`.
+#[derive(Module, Debug)]
+pub struct Linear {
+    pub weight: Param<Tensor<2>>,
+    pub bias: Option<Param<Tensor<1>>>,
+}
+
+impl Linear {
+    /// The input is cast to the weight's dtype; the output has that dtype.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let dims = x.dims();
+        let d_in = dims[D - 1];
+        let n: usize = dims[..D - 1].iter().product();
+        let w = self.weight.val();
+        let x = cast_to(x, w.dtype());
+        let d_out = w.dims()[1];
+        let mut y = x.reshape([n, d_in]).matmul(w);
+        if let Some(b) = &self.bias {
+            y = y + b.val().unsqueeze::<2>();
+        }
+        let mut out = dims;
+        out[D - 1] = d_out;
+        y.reshape(out)
+    }
+
+    pub fn d_in(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    pub fn d_out(&self) -> usize {
+        self.weight.dims()[1]
+    }
+}
+
+/// Casts a float tensor to `dtype` (no-op when equal).
+pub fn cast_to<const D: usize>(x: Tensor<D>, dtype: DType) -> Tensor<D> {
+    if x.dtype() == dtype {
+        x
+    } else {
+        x.cast(dtype)
+    }
+}
+
+/// f32 view of a tensor, for norm/softmax/RoPE math.
+pub fn f32<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    cast_to(x, DType::F32)
+}
+
+/// `x * rsqrt(mean(x^2) + eps)` over the last axis, no weight; computed in f32, returned f32.
+pub fn rms_normalize<const D: usize>(x: Tensor<D>, eps: f64) -> Tensor<D> {
+    let x = f32(x);
+    let var = x.clone().powi_scalar(2).mean_dim(D - 1);
+    x * (var + eps).sqrt().recip()
+}
+
+/// Gemma RMSNorm with the `(1 + w)` convention (`w` stored as in the checkpoint).
+#[derive(Module, Debug)]
+pub struct GemmaRmsNorm {
+    pub weight: Param<Tensor<1>>,
+    pub eps: f64,
+}
+
+impl GemmaRmsNorm {
+    /// Computed in f32; returned in the input's dtype.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let dt = x.dtype();
+        let scale = f32(self.weight.val()).add_scalar(1.0);
+        cast_to(rms_normalize(x, self.eps) * unsqueeze_to::<D>(scale), dt)
+    }
+}
+
+/// LayerNorm with bias (SigLIP).
+#[derive(Module, Debug)]
+pub struct LayerNorm {
+    pub weight: Param<Tensor<1>>,
+    pub bias: Param<Tensor<1>>,
+    pub eps: f64,
+}
+
+impl LayerNorm {
+    /// Computed in f32; returned in the input's dtype.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        let dt = x.dtype();
+        let x = f32(x);
+        let mean = x.clone().mean_dim(D - 1);
+        let xc = x - mean;
+        let var = xc.clone().powi_scalar(2).mean_dim(D - 1);
+        let y = xc * (var + self.eps).sqrt().recip();
+        cast_to(y * unsqueeze_to::<D>(f32(self.weight.val())) + unsqueeze_to::<D>(f32(self.bias.val())), dt)
+    }
+}
+
+/// Broadcastable view of a 1-D tensor as rank `D` (leading axes of size 1).
+pub fn unsqueeze_to<const D: usize>(v: Tensor<1>) -> Tensor<D> {
+    v.unsqueeze::<D>()
+}
+
+/// Tanh-approximated GELU, as used by SigLIP and Gemma.
+pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    burn::tensor::activation::gelu_approximate(x)
+}
+
+/// cos/sin tables for rotate-half RoPE, shaped `[B, 1, S, head_dim]`.
+#[derive(Clone, Debug)]
+pub struct Rope {
+    pub cos: Tensor<4>,
+    pub sin: Tensor<4>,
+}
+
+impl Rope {
+    /// `positions[b][s]`; frequencies `theta^(-2i/head_dim)`, angles in f32 (HF layout: the
+    /// first half of the head pairs with the second half).
+    pub fn new(positions: &[Vec<i64>], head_dim: usize, theta: f64, device: &Device) -> Self {
+        let b = positions.len();
+        let s = positions.first().map_or(0, |p| p.len());
+        let half = head_dim / 2;
+        let inv: Vec<f32> = (0..half)
+            .map(|i| (1.0 / theta.powf(2.0 * i as f64 / head_dim as f64)) as f32)
+            .collect();
+        let mut cos = Vec::with_capacity(b * s * head_dim);
+        let mut sin = Vec::with_capacity(b * s * head_dim);
+        for row in positions {
+            for &p in row {
+                let p = p as f32;
+                // both halves of the head use the same angles
+                for f in inv.iter().chain(inv.iter()) {
+                    let a = p * f;
+                    cos.push(a.cos());
+                    sin.push(a.sin());
+                }
+            }
+        }
+        let shape = [b, 1, s, head_dim];
+        Rope {
+            cos: Tensor::from_data(TensorData::new(cos, shape), device),
+            sin: Tensor::from_data(TensorData::new(sin, shape), device),
+        }
+    }
+
+    /// Applies RoPE to `x: [B, H, S, head_dim]` (in f32; returned in the input's dtype).
+    pub fn apply(&self, x: Tensor<4>) -> Tensor<4> {
+        let dt = x.dtype();
+        let x = f32(x);
+        let d = x.dims()[3];
+        let half = d / 2;
+        let x1 = x.clone().narrow(3, 0, half);
+        let x2 = x.clone().narrow(3, half, half);
+        let rot = Tensor::cat(vec![x2.neg(), x1], 3);
+        cast_to(x * self.cos.clone() + rot * self.sin.clone(), dt)
+    }
+}
+
+/// `[B, S, H*Dh] -> [B, H, S, Dh]`.
+pub fn split_heads(x: Tensor<3>, heads: usize) -> Tensor<4> {
+    let [b, s, hd] = x.dims();
+    x.reshape([b, s, heads, hd / heads]).swap_dims(1, 2)
+}
+
+/// `[B, H, S, Dh] -> [B, S, H*Dh]`.
+pub fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+    let [b, h, s, d] = x.dims();
+    x.swap_dims(1, 2).reshape([b, s, h * d])
+}
+
+/// Grouped-query attention (MQA when `kv_heads == 1`).
+///
+/// `q: [B, Hq, Sq, Dh]` (already scaled), `k, v: [B, Hkv, Sk, Dh]`, `allowed: [B, Sq, Sk]`
+/// (`true` = may attend). Query head `h` uses KV head `h / (Hq / Hkv)` (HF `repeat_kv`).
+/// Masked logits get [`MASK_VALUE`]; a fully masked row yields a uniform average, like openpi.
+pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, allowed: Option<Tensor<3, Bool>>) -> Tensor<4> {
+    let [b, hq, sq, dh] = q.dims();
+    let [_, hkv, sk, _] = k.dims();
+    let g = hq / hkv;
+    // [B, Hkv, G*Sq, Dh]: heads of one group are contiguous.
+    let q = q.reshape([b, hkv, g * sq, dh]);
+    let dt = v.dtype();
+    // logits and softmax in f32, probabilities back in the value dtype
+    let scores = f32(q.matmul(k.swap_dims(2, 3))); // [B, Hkv, G*Sq, Sk]
+    let scores = match allowed {
+        Some(m) => {
+            let m = m
+                .bool_not()
+                .reshape([b, 1, 1, sq, sk])
+                .expand([b, hkv, g, sq, sk])
+                .reshape([b, hkv, g * sq, sk]);
+            scores.mask_fill(m, MASK_VALUE)
+        }
+        None => scores,
+    };
+    let probs = cast_to(softmax(scores, 3), dt);
+    probs.matmul(v).reshape([b, hq, sq, dh])
+}
+
+/// Bool tensor `[B, Sq, Sk]` from host rows.
+pub fn bool_tensor3(m: &[Vec<Vec<bool>>], device: &Device) -> Tensor<3, Bool> {
+    let b = m.len();
+    let sq = m.first().map_or(0, |r| r.len());
+    let sk = m.first().and_then(|r| r.first()).map_or(0, |r| r.len());
+    let flat: Vec<bool> = m.iter().flat_map(|r| r.iter().flat_map(|c| c.iter().copied())).collect();
+    Tensor::from_data(TensorData::new(flat, [b, sq, sk]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn rope_pairs_first_half_with_second_half() {
+        let d = Device::flex();
+        // head_dim 4: pairs (x0, x2) and (x1, x3); frequencies 1 and theta^-0.5.
+        let x = Tensor::<4>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [1, 1, 1, 4]), &d);
+        let rope = Rope::new(&[vec![3]], 4, 100.0, &d);
+        let got = v(rope.apply(x));
+        let (a0, a1) = (3.0f32, 3.0f32 * 0.1);
+        let want = [
+            1.0 * a0.cos() - 3.0 * a0.sin(),
+            2.0 * a1.cos() - 4.0 * a1.sin(),
+            3.0 * a0.cos() + 1.0 * a0.sin(),
+            4.0 * a1.cos() + 2.0 * a1.sin(),
+        ];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn mqa_attention_matches_per_head_loop_and_masks() {
+        let d = Device::flex();
+        let (hq, s, dh) = (2usize, 3usize, 2usize);
+        let q: Vec<f32> = (0..hq * s * dh).map(|i| (i as f32 * 0.37).sin()).collect();
+        let k: Vec<f32> = (0..s * dh).map(|i| (i as f32 * 0.71).cos()).collect();
+        let vv: Vec<f32> = (0..s * dh).map(|i| i as f32 - 2.0).collect();
+        let allowed = vec![vec![vec![true, false, true], vec![true, true, true], vec![false, false, false]]];
+        let out = v(attention(
+            Tensor::from_data(TensorData::new(q.clone(), [1, hq, s, dh]), &d),
+            Tensor::from_data(TensorData::new(k.clone(), [1, 1, s, dh]), &d),
+            Tensor::from_data(TensorData::new(vv.clone(), [1, 1, s, dh]), &d),
+            Some(bool_tensor3(&allowed, &d)),
+        ));
+        for h in 0..hq {
+            for i in 0..s {
+                let logits: Vec<f32> = (0..s)
+                    .map(|j| {
+                        let dot: f32 = (0..dh).map(|c| q[(h * s + i) * dh + c] * k[j * dh + c]).sum();
+                        if allowed[0][i][j] { dot } else { MASK_VALUE }
+                    })
+                    .collect();
+                let m = logits.iter().cloned().fold(f32::MIN, f32::max);
+                let e: Vec<f32> = logits.iter().map(|l| (l - m).exp()).collect();
+                let z: f32 = e.iter().sum();
+                for c in 0..dh {
+                    let want: f32 = (0..s).map(|j| e[j] / z * vv[j * dh + c]).sum();
+                    let got = out[(h * s + i) * dh + c];
+                    assert!((got - want).abs() < 1e-5, "h{h} i{i} c{c}: {got} vs {want}");
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,278 @@
+//! LoRA for UniMem training (reference: openpi `gemma_2b_lora` rank 16 / α 16 and
+//! `gemma_300m_lora` rank 32 / α 32 on attention and FFN; spec §3.4/§6).
+//!
+//! Built on burn 0.22's reparameterisation (`Module::apply_reparameterization`, the mechanism
+//! behind `apply_lora`): the base `Param` keeps its value and id, frozen, and `Param::val()`
+//! returns `base + (α/r)·A·B`, so no layer code changes. burn's own `Lora` is not used directly
+//! because it has one rank for the whole model, only zero-B init, random A from the device RNG,
+//! and freezes every parameter; here ranks differ per expert, both inits are offered, A/B are
+//! reproducible from a seed, and SigLIP / the projectors stay trainable as in the reference.
+//!
+//! Gemma's fused kv projection is two matrices here (k and v); `kv` in the targets adapts both.
+
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, ensure, Context, Result};
+use burn::module::{LoraAdapter, Module, Param, Reparameterizer};
+use burn::tensor::{Tensor, TensorData};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint::{EXPERT_PREFIX, LLM_PREFIX};
+use super::gemma::GemmaBlock;
+use super::layers::Linear;
+use super::pi05::Pi05;
+use super::tensor_io::{read_tensors, write_tensors, HostTensor, TensorMap};
+use super::weights::normal;
+
+/// Targets in a Gemma block: `q`, `kv` (= k and v), `k`, `v`, `o`, `gate`, `up`, `down`.
+pub const ALL_TARGETS: [&str; 6] = ["q", "kv", "o", "gate", "up", "down"];
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoraInit {
+    /// openpi: A and B both `N(0, init_std)` (the adapted model starts away from the base).
+    Openpi,
+    /// Classic LoRA: A `N(0, init_std)`, B = 0 (starts exactly at the base).
+    ZeroB,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoraPart {
+    pub rank: usize,
+    pub alpha: f64,
+    pub targets: Vec<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoraConfig {
+    /// Gemma 2B (prefix expert); `None` = frozen without adapters.
+    pub gemma: Option<LoraPart>,
+    /// Action expert (Gemma 300M).
+    pub expert: Option<LoraPart>,
+    pub init: LoraInit,
+    pub init_std: f64,
+    pub seed: u64,
+    /// SigLIP tower and its projector to Gemma train fully (reference: yes).
+    pub train_vision: bool,
+    /// action_in/out and the time MLP train fully (reference: yes).
+    pub train_action_projections: bool,
+}
+
+impl Default for LoraConfig {
+    /// The reference: Gemma r16 α16, expert r32 α32, attention + FFN, openpi init N(0, 0.01).
+    fn default() -> Self {
+        let t: Vec<String> = ALL_TARGETS.iter().map(|s| s.to_string()).collect();
+        Self {
+            gemma: Some(LoraPart { rank: 16, alpha: 16.0, targets: t.clone() }),
+            expert: Some(LoraPart { rank: 32, alpha: 32.0, targets: t }),
+            init: LoraInit::Openpi,
+            init_std: 0.01,
+            seed: 0,
+            train_vision: true,
+            train_action_projections: true,
+        }
+    }
+}
+
+impl LoraConfig {
+    pub fn validate(&self) -> Result<()> {
+        for (name, p) in [("gemma", &self.gemma), ("expert", &self.expert)] {
+            if let Some(p) = p {
+                ensure!(p.rank > 0, "lora.{name}.rank must be > 0");
+                for t in &p.targets {
+                    ensure!(["q", "kv", "k", "v", "o", "gate", "up", "down"].contains(&t.as_str()), "lora.{name}: unknown target `{t}` (known: q, kv, k, v, o, gate, up, down)");
+                }
+            }
+        }
+        ensure!(self.init_std >= 0.0, "lora.init_std must be >= 0");
+        Ok(())
+    }
+}
+
+fn part_targets(p: &LoraPart, proj: &str) -> bool {
+    p.targets.iter().any(|t| t == proj || (t == "kv" && (proj == "k" || proj == "v")))
+}
+
+/// Which parameter a module path names: `(part, layer, projection)` for Gemma block weights.
+fn block_weight(path: &str) -> Option<(&str, usize, &str)> {
+    let parts: Vec<&str> = path.split('.').collect();
+    // gemma.layers.{i}.block.{proj}.weight / expert.layers.{i}.block.{proj}.weight
+    if parts.len() == 6 && parts[1] == "layers" && parts[3] == "block" && parts[5] == "weight" && (parts[0] == "gemma" || parts[0] == "expert") {
+        let i = parts[2].parse().ok()?;
+        return Some((parts[0], i, parts[4]));
+    }
+    None
+}
+
+fn is_action_projection(path: &str) -> bool {
+    ["expert.action_in.", "expert.action_out.", "expert.time_in.", "expert.time_out."].iter().any(|p| path.starts_with(p))
+}
+
+/// Adapter factors given from outside (loading saved adapters), by module path.
+pub type AdapterMap = BTreeMap<String, (Tensor<2>, Tensor<2>)>;
+
+struct Attach<'a> {
+    cfg: &'a LoraConfig,
+    given: Option<&'a AdapterMap>,
+    missing: &'a RefCell<Vec<String>>,
+}
+
+impl Attach<'_> {
+    fn factors(&mut self, path: &str, d_in: usize, d_out: usize, rank: usize, like: &Tensor<2>) -> Option<(Tensor<2>, Tensor<2>)> {
+        let device = like.device();
+        let dt = like.dtype();
+        if let Some(given) = self.given {
+            return match given.get(path) {
+                Some((a, b)) if a.dims() == [d_in, rank] && b.dims() == [rank, d_out] => Some((a.clone().cast(dt), b.clone().cast(dt))),
+                _ => {
+                    self.missing.borrow_mut().push(path.to_string());
+                    None
+                }
+            };
+        }
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ self.cfg.seed;
+        for byte in path.bytes() {
+            h ^= byte as u64;
+            h = h.wrapping_mul(0x100_0000_01b3);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(h);
+        let std = self.cfg.init_std;
+        let a: Vec<f32> = (0..d_in * rank).map(|_| (std * normal(&mut rng)) as f32).collect();
+        let b: Vec<f32> = match self.cfg.init {
+            LoraInit::Openpi => (0..rank * d_out).map(|_| (std * normal(&mut rng)) as f32).collect(),
+            LoraInit::ZeroB => vec![0.0; rank * d_out],
+        };
+        let a = Tensor::<2>::from_data(TensorData::new(a, [d_in, rank]), &device).cast(dt);
+        let b = Tensor::<2>::from_data(TensorData::new(b, [rank, d_out]), &device).cast(dt);
+        Some((a, b))
+    }
+}
+
+impl Reparameterizer for Attach<'_> {
+    type Reparam = LoraAdapter;
+
+    fn reparameterize<const D: usize>(&mut self, path: &str, param: Param<Tensor<D>>) -> (Param<Tensor<D>>, Option<LoraAdapter>) {
+        let llm = (path.starts_with("gemma.") || path.starts_with("expert.")) && !is_action_projection(path);
+        if !llm {
+            let train = if path.starts_with("siglip.") { self.cfg.train_vision } else if is_action_projection(path) { self.cfg.train_action_projections } else { true };
+            return (param.set_require_grad(train), None);
+        }
+        let base = param.set_require_grad(false);
+        let Some((part, _, proj)) = block_weight(path) else { return (base, None) };
+        let cfgp = if part == "gemma" { &self.cfg.gemma } else { &self.cfg.expert };
+        let Some(p) = cfgp.as_ref().filter(|p| part_targets(p, proj)) else { return (base, None) };
+        if D != 2 {
+            return (base, None);
+        }
+        let t = base.base();
+        let dims = t.dims();
+        let t2: Tensor<2> = t.reshape([dims[0], dims[D - 1]]);
+        let Some((a, b)) = self.factors(path, dims[0], dims[D - 1], p.rank, &t2) else { return (base, None) };
+        (base, Some(LoraAdapter { a: Param::from_tensor(a), b: Param::from_tensor(b), scale: p.alpha / p.rank as f64 }))
+    }
+}
+
+/// Freezes the Gemma and expert bases and attaches fresh adapters (reproducible from the seed).
+pub fn apply_lora(model: Pi05, cfg: &LoraConfig) -> Result<Pi05> {
+    cfg.validate()?;
+    let missing = RefCell::new(Vec::new());
+    Ok(model.apply_reparameterization(Attach { cfg, given: None, missing: &missing }))
+}
+
+/// Visits `(module path, openpi key prefix, linear)` for every Gemma/expert block projection.
+fn for_each_block_linear(model: &Pi05, mut f: impl FnMut(String, String, &Linear)) {
+    let names = [("q", "self_attn.q_proj"), ("k", "self_attn.k_proj"), ("v", "self_attn.v_proj"), ("o", "self_attn.o_proj"), ("gate", "mlp.gate_proj"), ("up", "mlp.up_proj"), ("down", "mlp.down_proj")];
+    for (i, l) in model.gemma.layers.iter().enumerate() {
+        for (p, key) in names {
+            f(format!("gemma.layers.{i}.block.{p}.weight"), format!("{LLM_PREFIX}.layers.{i}.{key}"), pick(&l.block, p));
+        }
+    }
+    for (i, l) in model.expert.layers.iter().enumerate() {
+        for (p, key) in names {
+            f(format!("expert.layers.{i}.block.{p}.weight"), format!("{EXPERT_PREFIX}.layers.{i}.{key}"), pick(&l.block, p));
+        }
+    }
+}
+
+fn pick<'b>(b: &'b GemmaBlock, p: &str) -> &'b Linear {
+    match p {
+        "q" => &b.q,
+        "k" => &b.k,
+        "v" => &b.v,
+        "o" => &b.o,
+        "gate" => &b.gate,
+        "up" => &b.up,
+        _ => &b.down,
+    }
+}
+
+/// Number of adapted weight matrices.
+pub fn count_adapters(model: &Pi05) -> usize {
+    let mut n = 0;
+    for_each_block_linear(model, |_, _, l| n += l.weight.adapter().is_some() as usize);
+    n
+}
+
+/// Writes only the adapters: `{openpi key}.lora_a` `[in, r]`, `.lora_b` `[r, out]`, and
+/// `.lora_scale` `[1]` (α/r), f32.
+pub fn save_adapters(model: &Pi05, path: &Path) -> Result<usize> {
+    let mut map = TensorMap::new();
+    let h = |t: Tensor<2>| {
+        let s = t.dims().to_vec();
+        HostTensor::f32(s, t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default())
+    };
+    for_each_block_linear(model, |_, key, l| {
+        if let Some(a) = l.weight.adapter() {
+            map.insert(format!("{key}.lora_a"), h(a.a.val()));
+            map.insert(format!("{key}.lora_b"), h(a.b.val()));
+            map.insert(format!("{key}.lora_scale"), HostTensor::f32(vec![1], vec![a.scale as f32]));
+        }
+    });
+    ensure!(!map.is_empty(), "the model has no LoRA adapters to save");
+    let n = map.len() / 3;
+    write_tensors(path, &map).with_context(|| format!("writing adapters {}", path.display()))?;
+    Ok(n)
+}
+
+/// Freezes the base like [`apply_lora`] and attaches the adapters saved in `path` (ranks, α
+/// and targets from `cfg` must match the file; a target without a saved adapter is an error).
+pub fn load_adapters(model: Pi05, cfg: &LoraConfig, path: &Path) -> Result<Pi05> {
+    cfg.validate()?;
+    let file = read_tensors(path).with_context(|| format!("reading adapters {}", path.display()))?;
+    let device = model.expert.action_in.weight.val().device();
+    let mut given = AdapterMap::new();
+    let mut keys = Vec::new();
+    for_each_block_linear(&model, |mp, key, _| keys.push((mp, key)));
+    for (mp, key) in keys {
+        let (Some(a), Some(b)) = (file.get(&format!("{key}.lora_a")), file.get(&format!("{key}.lora_b"))) else { continue };
+        ensure!(a.shape.len() == 2 && b.shape.len() == 2, "{}: {key}: lora_a/lora_b must be rank 2", path.display());
+        let at = Tensor::<2>::from_data(TensorData::new(a.to_f32(), [a.shape[0], a.shape[1]]), &device);
+        let bt = Tensor::<2>::from_data(TensorData::new(b.to_f32(), [b.shape[0], b.shape[1]]), &device);
+        if let Some(s) = file.get(&format!("{key}.lora_scale")) {
+            let want = s.to_f32().first().copied().unwrap_or(f32::NAN);
+            let part = if mp.starts_with("gemma.") { &cfg.gemma } else { &cfg.expert };
+            if let Some(p) = part {
+                let have = (p.alpha / p.rank as f64) as f32;
+                ensure!((want - have).abs() <= 1e-6 * have.abs().max(1.0), "{}: {key}: saved scale {want} but the config gives α/r = {have}", path.display());
+            }
+        }
+        given.insert(mp, (at, bt));
+    }
+    let missing = RefCell::new(Vec::new());
+    let m = model.apply_reparameterization(Attach { cfg, given: Some(&given), missing: &missing });
+    let missing = missing.into_inner();
+    if !missing.is_empty() {
+        bail!("{}: no adapter (or wrong shape) for {} targets, e.g. {}", path.display(), missing.len(), missing[0]);
+    }
+    Ok(m)
+}
+
+/// Folds every adapter into its base weight (`W + (α/r)·A·B`), for export; the result has no
+/// adapters and all parameters trainable flags as before.
+pub fn merge(model: Pi05) -> Pi05 {
+    model.materialize()
+}

@@ -1,0 +1,27 @@
+//! pi0.5 (PaliGemma + Gemma action expert, flow matching) in Burn, backend chosen by `Device`.
+//! See docs/model.md.
+
+pub mod checkpoint;
+pub mod expert;
+pub mod flow;
+pub mod gemma;
+pub mod layers;
+pub mod normalize;
+pub mod pi05;
+pub mod prompt;
+pub mod siglip;
+pub mod weights;
+
+pub use checkpoint::{load_pi05, save_pi05, KeyLayout, KeyMapError, LoadOptions, StoreDtype};
+pub use flow::{flow_loss, sample_actions, sample_actions_uncached, FlowConfig};
+pub use pi05::{Pi05, Pi05Config, Pi05Inputs};
+pub mod infer;
+pub mod tensor_io;
+
+// UniMem additions (issue 7)
+pub mod cache;
+pub mod event_head;
+pub mod lora;
+pub mod memory_prompt;
+pub mod unimem;
+pub mod video;

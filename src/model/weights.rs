@@ -1,0 +1,186 @@
+//! Named parameter tables: every part lists its parameters (`ParamSpec`: checkpoint key and
+//! PyTorch-layout shape), builds itself from a [`Weights`] map with the same keys, and exports
+//! itself back to that map. Keys are the openpi PyTorch names (see `checkpoint.rs` for the
+//! lerobot `model.` layout and aliases).
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context, Result};
+use burn::module::Param;
+use burn::tensor::{Device, FloatDType, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::layers::{GemmaRmsNorm, LayerNorm, Linear};
+
+/// What a parameter is; decides the random init and the transposition on load/save.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamKind {
+    /// Linear weight, stored `[out, in]` in the checkpoint.
+    LinearWeight,
+    Bias,
+    /// Gemma `(1+w)` norm weight (zero-init in the real model).
+    NormWeight,
+    /// LayerNorm scale (one-init).
+    LayerNormWeight,
+    Embedding,
+    /// Any other tensor kept as stored (conv kernel, position embedding).
+    Raw,
+}
+
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ParamSpec {
+    pub key: String,
+    pub shape: Vec<usize>,
+    pub kind: ParamKind,
+}
+
+impl ParamSpec {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+/// Spec-list builder with helpers for the common shapes.
+#[derive(Default, Debug)]
+pub struct Specs(pub Vec<ParamSpec>);
+
+impl Specs {
+    pub fn push(&mut self, key: String, shape: Vec<usize>, kind: ParamKind) {
+        self.0.push(ParamSpec { key, shape, kind });
+    }
+    pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool) {
+        self.push(format!("{prefix}.weight"), vec![d_out, d_in], ParamKind::LinearWeight);
+        if bias {
+            self.push(format!("{prefix}.bias"), vec![d_out], ParamKind::Bias);
+        }
+    }
+    pub fn rms(&mut self, prefix: &str, d: usize) {
+        self.push(format!("{prefix}.weight"), vec![d], ParamKind::NormWeight);
+    }
+    pub fn layer_norm(&mut self, prefix: &str, d: usize) {
+        self.push(format!("{prefix}.weight"), vec![d], ParamKind::LayerNormWeight);
+        self.push(format!("{prefix}.bias"), vec![d], ParamKind::Bias);
+    }
+}
+
+/// Host tensors by checkpoint key, f32, PyTorch layout.
+#[derive(Clone, Debug, Default)]
+pub struct Weights {
+    pub map: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    /// Compute dtype for linear layers and the token embedding (`None` = f32). Norms, the
+    /// patch embedding and the position embedding stay f32, as in openpi.
+    pub compute: Option<FloatDType>,
+}
+
+impl Weights {
+    pub fn insert(&mut self, key: impl Into<String>, shape: Vec<usize>, data: Vec<f32>) {
+        self.map.insert(key.into(), (shape, data));
+    }
+
+    /// Removes and returns a tensor, checking its shape.
+    pub fn take(&mut self, key: &str, shape: &[usize]) -> Result<(Vec<usize>, Vec<f32>)> {
+        let (s, d) = self.map.remove(key).with_context(|| format!("missing weight `{key}`"))?;
+        if s != shape {
+            bail!("weight `{key}` has shape {s:?}, expected {shape:?}");
+        }
+        Ok((s, d))
+    }
+
+    pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+        let (s, d) = self.take(key, &shape)?;
+        Ok(Tensor::from_data(TensorData::new(d, s), device))
+    }
+
+    /// Like [`Weights::tensor`], cast to the compute dtype.
+    pub fn tensor_compute<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+        let t = self.tensor(key, shape, device)?;
+        Ok(match self.compute {
+            Some(dt) => t.cast(dt),
+            None => t,
+        })
+    }
+
+    pub fn param1(&mut self, key: &str, d: usize, device: &Device) -> Result<Param<Tensor<1>>> {
+        Ok(Param::from_tensor(self.tensor::<1>(key, [d], device)?))
+    }
+
+    pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
+        let w = self.tensor_compute::<2>(&format!("{prefix}.weight"), [d_out, d_in], device)?;
+        let bias = if bias { Some(Param::from_tensor(self.tensor_compute::<1>(&format!("{prefix}.bias"), [d_out], device)?)) } else { None };
+        Ok(Linear { weight: Param::from_tensor(w.transpose()), bias })
+    }
+
+    pub fn rms(&mut self, prefix: &str, d: usize, eps: f64, device: &Device) -> Result<GemmaRmsNorm> {
+        Ok(GemmaRmsNorm { weight: self.param1(&format!("{prefix}.weight"), d, device)?, eps })
+    }
+
+    pub fn layer_norm(&mut self, prefix: &str, d: usize, eps: f64, device: &Device) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: self.param1(&format!("{prefix}.weight"), d, device)?,
+            bias: Param::from_tensor(self.tensor::<1>(&format!("{prefix}.bias"), [d], device)?),
+            eps,
+        })
+    }
+
+    // --- export side ---
+
+    pub fn put<const D: usize>(&mut self, key: impl Into<String>, t: Tensor<D>) {
+        let shape = t.dims().to_vec();
+        let data = t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        self.insert(key, shape, data);
+    }
+
+    pub fn put_linear(&mut self, prefix: &str, l: &Linear) {
+        self.put(format!("{prefix}.weight"), l.weight.val().transpose());
+        if let Some(b) = &l.bias {
+            self.put(format!("{prefix}.bias"), b.val());
+        }
+    }
+
+    pub fn put_rms(&mut self, prefix: &str, n: &GemmaRmsNorm) {
+        self.put(format!("{prefix}.weight"), n.weight.val());
+    }
+
+    pub fn put_layer_norm(&mut self, prefix: &str, n: &LayerNorm) {
+        self.put(format!("{prefix}.weight"), n.weight.val());
+        self.put(format!("{prefix}.bias"), n.bias.val());
+    }
+
+    /// Random weights for every spec, reproducible from `seed` (each key has its own stream,
+    /// so the values do not depend on the order of the table). Norm and gate weights are not
+    /// zero, unlike the real init, so that every path is exercised by tests.
+    pub fn random(specs: &[ParamSpec], seed: u64) -> Self {
+        let mut w = Weights::default();
+        for s in specs {
+            let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed;
+            for byte in s.key.bytes() {
+                h ^= byte as u64;
+                h = h.wrapping_mul(0x100_0000_01b3);
+            }
+            let mut rng = ChaCha8Rng::seed_from_u64(h);
+            let n = s.numel();
+            let (mean, std) = match s.kind {
+                ParamKind::LinearWeight => (0.0, 1.0 / (s.shape[1] as f64).sqrt()),
+                ParamKind::Raw => {
+                    let fan_in: usize = s.shape.iter().skip(1).product::<usize>().max(1);
+                    (0.0, 1.0 / (fan_in as f64).sqrt())
+                }
+                ParamKind::Bias => (0.0, 0.05),
+                ParamKind::NormWeight => (0.0, 0.1),
+                ParamKind::LayerNormWeight => (1.0, 0.1),
+                ParamKind::Embedding => (0.0, 0.5),
+            };
+            let data = (0..n).map(|_| (mean + std * normal(&mut rng)) as f32).collect();
+            w.insert(s.key.clone(), s.shape.clone(), data);
+        }
+        w
+    }
+}
+
+/// Standard normal sample (Box-Muller; rand 0.9 alone has no normal distribution).
+pub fn normal<R: Rng>(rng: &mut R) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let u2: f64 = rng.random::<f64>();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}

@@ -1,0 +1,169 @@
+//! The loader on real AV1 video: decode + letterbox resize, batches, determinism across thread
+//! counts, the frame cache, the endless stream and its shutdown, the contact sheet and the CLI.
+
+mod samples_support;
+
+use std::sync::Arc;
+
+use samples_support::*;
+use unimem::samples::{plan_at, Loader, Mode, Padding, Slot};
+
+fn small(task: &str) -> unimem::samples::SamplesConfig {
+    let mut cfg = config(task);
+    cfg.loader.batch_size = 6;
+    cfg
+}
+
+#[test]
+fn same_batches_for_any_thread_count_cache_or_prefetch() {
+    let cfg = small("TapScoopPour");
+    let idx = index(xarm(), &cfg);
+    let one = Loader::new(idx.clone(), cfg.clone(), 1, false).unwrap();
+    let two = Loader::new(idx.clone(), cfg.clone(), 2, false).unwrap();
+    let mut nocache_cfg = cfg.clone();
+    nocache_cfg.loader.cache_mib = 0;
+    nocache_cfg.loader.resized_cache_mib = 0;
+    let nocache = Loader::new(idx.clone(), nocache_cfg, 2, false).unwrap();
+    assert_eq!((one.threads(), two.threads()), (1, 2));
+    let a: Vec<_> = (0..3).map(|b| one.batch(b).unwrap()).collect();
+    // Reverse order on the other loader: its cache and readers see a different history.
+    let mut b: Vec<_> = (0..3).rev().map(|b| two.batch(b).unwrap()).collect();
+    b.reverse();
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.plans, y.plans);
+        assert!(x.images == y.images, "batch {} differs between 1 and 2 threads", x.number);
+        assert_eq!(x.images, nocache.batch(x.number).unwrap().images, "the cache changes no bytes");
+    }
+    assert!(two.stats.cache_hits.load(std::sync::atomic::Ordering::Relaxed) > 0 && two.cache_bytes().0 > 0 && two.cache_bytes().1 > 0);
+    assert_eq!(nocache.cache_bytes(), (0, 0));
+    // The prefetching stream yields the same batches in order.
+    let l = Arc::new(Loader::new(idx, cfg, 2, false).unwrap());
+    let mut s = l.stream(0);
+    for x in &a {
+        let y = s.next().unwrap().unwrap();
+        assert_eq!(y.number, x.number);
+        assert!(y.images == x.images);
+    }
+    s.shutdown();
+    assert!(s.next().is_none(), "a shut-down stream ends");
+}
+
+#[test]
+fn stream_is_endless_and_drops_cleanly() {
+    let mut cfg = small("TapScoopPour");
+    cfg.loader.batch_size = 2;
+    cfg.loader.prefetch = 1;
+    cfg.mode = Mode::NoMemory;
+    let idx = index(xarm(), &cfg);
+    let frames = idx.total_frames() as u64;
+    let l = Arc::new(Loader::new(idx, cfg, 1, false).unwrap());
+    {
+        let s = l.stream(frames / 2 - 1);
+        // Past one "epoch" of draws: the stream keeps going.
+        let got: Vec<_> = s.take(3).map(|b| b.unwrap().number).collect();
+        assert_eq!(got, vec![frames / 2 - 1, frames / 2, frames / 2 + 1]);
+    } // dropped while the producer is blocked on a full channel: must join, not hang
+    assert!(Arc::strong_count(&l) == 1, "the producer thread released the loader");
+}
+
+#[test]
+fn images_are_letterboxed_frames_of_the_right_source() {
+    let cfg = small("TapScoopPour");
+    let idx = index(xarm(), &cfg);
+    let l = Loader::new(idx.clone(), cfg.clone(), 2, false).unwrap();
+    let ep = &idx.episodes[1];
+    let t = ep.windows[2].frames[0] + 5;
+    let p = plan_at(&idx, &cfg, 1, t, 3);
+    let b = l.load(vec![p.clone()]).unwrap();
+    assert_eq!((b.width, b.height, b.cameras, b.slots), (224, 224, 2, 4));
+    // 96x72 fits as 224x168: 28 black rows above and below.
+    for c in 0..2 {
+        let cur = b.image(0, c, 3);
+        assert!(cur[..28 * 224 * 3].iter().all(|&x| x == 0) && cur[196 * 224 * 3..].iter().all(|&x| x == 0));
+        assert!(cur[28 * 224 * 3..196 * 224 * 3].iter().any(|&x| x > 16), "picture content");
+        for (j, s) in p.slots[c].iter().enumerate() {
+            let img = b.image(0, c, j);
+            match *s {
+                Slot::Pad => assert!(img.iter().all(|&x| x == 0)),
+                Slot::Keyframe { frame, .. } => {
+                    // The same pixels as that frame loaded as a current frame.
+                    let q = plan_at(&idx, &cfg, 1, frame, 0);
+                    let bq = l.load(vec![q]).unwrap();
+                    assert!(bq.image(0, c, 3) == img, "camera {c} slot {j}: keyframe pixels are frame {frame}'s");
+                }
+                _ => {}
+            }
+        }
+    }
+    // Initial padding puts frame 0 in the empty slots.
+    let mut ic = cfg.clone();
+    ic.padding = Padding::Initial;
+    let li = Loader::new(idx.clone(), ic.clone(), 1, false).unwrap();
+    let b0 = li.load(vec![plan_at(&idx, &ic, 1, 0, 0)]).unwrap();
+    assert!(b0.image(0, 0, 0) == b0.image(0, 0, 3) && b0.image(0, 1, 1) == b0.image(0, 1, 3));
+    // Keyframe dropout blanks keyframes only.
+    let mut dc = cfg.clone();
+    dc.keyframe_dropout = 1.0;
+    let ld = Loader::new(idx.clone(), dc.clone(), 1, false).unwrap();
+    let pd = plan_at(&idx, &dc, 1, t, 3);
+    let bd = ld.load(vec![pd.clone()]).unwrap();
+    for j in 0..3 {
+        assert!(matches!(pd.slots[0][j], Slot::Dropped { .. } | Slot::Pad));
+        assert!(bd.image(0, 0, j).iter().all(|&x| x == 0));
+    }
+    assert!(bd.image(0, 0, 3) == b.image(0, 0, 3));
+}
+
+#[test]
+fn v30_video_baseline_batches() {
+    let mut cfg = small("UpDown");
+    cfg.mode = Mode::Video;
+    let idx = index(panda(), &cfg);
+    let l = Loader::new(idx.clone(), cfg.clone(), 2, false).unwrap();
+    let b = l.batch(0).unwrap();
+    assert_eq!((b.cameras, b.slots, b.width), (2, 4, 224));
+    assert!(b.plans.iter().all(|p| p.history.is_none()));
+    // 128x128 fills 224x224 exactly.
+    assert!(b.image(0, 0, 3).iter().filter(|&&x| x == 0).count() < 224 * 224);
+}
+
+#[test]
+fn cli_prints_counts_and_writes_a_contact_sheet() {
+    let tmp = tempfile::tempdir().unwrap();
+    let sheet = tmp.path().join("sheet.png");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_unimem"))
+        .args(["samples", "--task", "TapScoopPour", "--draws", "2000", "--sheet"])
+        .arg(&sheet)
+        .arg("--dataset")
+        .arg(xarm())
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("effective decisive share"), "{stdout}");
+    assert!(stdout.contains("History: human tap, grabbed spoon"), "{stdout}");
+    assert!(stdout.contains("scoop"), "{stdout}");
+    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&sheet).unwrap()));
+    let r = dec.read_info().unwrap();
+    assert!(r.info().width > 224 * 4 && r.info().height > 4 * 112);
+}
+
+#[test]
+fn frame_cache_stays_within_budget_and_evicts_least_recently_used() {
+    use unimem::samples::loader::{FrameCache, FrameKey, Native};
+    let frame = |v: u8| Arc::new(Native { width: 10, height: 10, data: vec![v; 300] });
+    let key = |f: usize| FrameKey { camera: 0, episode: 0, frame: f };
+    let mut c = FrameCache::new(1000); // room for 3 frames of 300 bytes
+    for f in 0..3 {
+        c.insert(key(f), frame(f as u8));
+    }
+    assert!(c.get(&key(0)).is_some()); // 0 is now the most recent
+    c.insert(key(3), frame(3));
+    assert_eq!((c.len(), c.bytes()), (3, 900));
+    assert!(c.get(&key(1)).is_none(), "the least recently used frame went first");
+    assert!(c.get(&key(0)).is_some() && c.get(&key(2)).is_some() && c.get(&key(3)).is_some());
+    let mut none = FrameCache::new(0);
+    none.insert(key(0), frame(0));
+    assert!(none.is_empty());
+}
