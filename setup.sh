@@ -28,6 +28,8 @@ if ! .venv/bin/python -c "import numpy, pyarrow, av" 2>/dev/null || [[ tests/py/
   .venv/bin/pip install -q --disable-pip-version-check -r tests/py/requirements.txt
   touch .venv/.installed
 fi
+# rerun-sdk prints an analytics banner on first use; the verify tests run its CLI.
+.venv/bin/rerun analytics disable >/dev/null 2>&1 || true
 
 # The robosuite tasks (sim/): their own venv, because robosuite's pins clash with the test peers'.
 # --no-deps: robosuite 1.5.2 pulls mink, which declares numpy<2 but is only used by an optional IK.
@@ -58,4 +60,6 @@ echo "==> main job on data-samples/: label both bundled datasets, score them aga
 for ds in data-samples/*/; do
   "$bin" stats --dataset "$ds" --out "out/stats/$(basename "$ds")" -q
 done
-echo "==> labeled datasets are in out/labeled/; stats in out/stats/"
+"$bin" verify -q
+"$bin" verify --dataset out/labeled/panda_sim_v30 --task UpDown -q
+echo "==> labeled datasets are in out/labeled/; stats in out/stats/; Rerun recordings of the labels in out/verify/"

@@ -10,3 +10,4 @@ pub mod model;
 pub mod robots;
 pub mod samples;
 pub mod util;
+pub mod verify;

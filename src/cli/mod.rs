@@ -11,6 +11,7 @@ mod infer;
 mod label;
 pub mod samples;
 mod stats;
+mod verify;
 pub mod xarm;
 
 #[derive(Parser, Debug)]
@@ -20,7 +21,7 @@ pub mod xarm;
     about = "Memory for vision-language-action policies: label LeRobot data, check it, train, deploy",
     long_about = "unimem runs the UniMem pipeline on LeRobot datasets (v2.1 and v3.0).\n\n\
 Every command takes the dataset as --dataset DIR and defaults to the bundled data-samples.\n\n\
-Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset"
+Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem verify           a Rerun recording of the labels to check them"
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -35,6 +36,8 @@ pub enum Command {
     Stats(stats::StatsArgs),
     /// Label task events with declarative rules and write a labeled LeRobot dataset.
     Label(label::LabelArgs),
+    /// Write a Rerun recording of a labeled dataset (cameras, signals, events, History) to check the labels.
+    Verify(verify::VerifyArgs),
     /// Training samples of a labeled dataset: counts per event and mode, decisive share, History strings, contact sheet, loader benchmark.
     Samples(samples::SamplesArgs),
     /// Loopback xArm6 controller simulator (port 502 + report ports 30000-30003) that the official SDK accepts.
@@ -69,6 +72,7 @@ pub fn main() -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Label(a) => label::run(a),
         Command::Infer(a) => infer::run(a),
+        Command::Verify(a) => verify::run(a),
         Command::Samples(a) => samples::run(a),
         Command::XarmSim(a) => xarm::run_sim(&a),
         Command::Xarm(a) => xarm::run(&a, Some(&xarm::load_xarm_episode)),

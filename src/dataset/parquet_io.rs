@@ -1,23 +1,49 @@
 //! The one parquet path of the crate: every parquet read and write goes through here.
 
+use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::SystemTime;
 
 use anyhow::{bail, Context, Result};
 use arrow::array::RecordBatch;
 use arrow::datatypes::SchemaRef;
-use parquet::arrow::arrow_reader::{ParquetRecordBatchReaderBuilder, RowSelection, RowSelector};
+use parquet::arrow::arrow_reader::{
+    ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection, RowSelector,
+};
 use parquet::arrow::{ArrowWriter, ProjectionMask};
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 
 const BATCH: usize = 8192;
 
+/// Parsed footers by file (keyed with size and mtime so a rewritten file is re-read). v3.0 keeps
+/// many episodes in one file: without this, every episode read would parse the whole footer again.
+fn footer_cache() -> &'static Mutex<HashMap<PathBuf, (u64, SystemTime, ArrowReaderMetadata)>> {
+    static CACHE: OnceLock<Mutex<HashMap<PathBuf, (u64, SystemTime, ArrowReaderMetadata)>>> = OnceLock::new();
+    CACHE.get_or_init(Default::default)
+}
+
 fn builder(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
     let f = File::open(path).with_context(|| format!("{}: cannot open parquet file", path.display()))?;
-    ParquetRecordBatchReaderBuilder::try_new(f)
-        .with_context(|| format!("{}: not a readable parquet file (truncated or corrupt?)", path.display()))
+    let stat = f.metadata().with_context(|| format!("{}: cannot stat", path.display()))?;
+    let (len, mtime) = (stat.len(), stat.modified().unwrap_or(SystemTime::UNIX_EPOCH));
+    let cached = footer_cache().lock().unwrap().get(path).filter(|c| c.0 == len && c.1 == mtime).map(|c| c.2.clone());
+    let md = match cached {
+        Some(md) => md,
+        None => {
+            let md = ArrowReaderMetadata::load(&f, ArrowReaderOptions::default())
+                .with_context(|| format!("{}: not a readable parquet file (truncated or corrupt?)", path.display()))?;
+            let mut cache = footer_cache().lock().unwrap();
+            if cache.len() > 4096 {
+                cache.clear();
+            }
+            cache.insert(path.to_path_buf(), (len, mtime, md.clone()));
+            md
+        }
+    };
+    Ok(ParquetRecordBatchReaderBuilder::new_with_metadata(f, md))
 }
 
 /// Arrow schema of a file, including its key-value metadata (`huggingface`, `pandas`).

@@ -107,14 +107,21 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
 }
 
 fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
+    let quantiles_of = |d: usize| -> Vec<f64> {
+        let mut col: Vec<f64> = values.iter().skip(d).step_by(dim).copied().collect();
+        col.sort_unstable_by(f64::total_cmp);
+        QUANTILES.iter().map(|(_, q)| quantile_sorted(&col, *q)).collect()
+    };
+    // Dimensions sort independently: in parallel when there is enough to sort.
+    let per_dim: Vec<Vec<f64>> = if values.len() > 1 << 16 {
+        (0..dim).into_par_iter().map(quantiles_of).collect()
+    } else {
+        (0..dim).map(quantiles_of).collect()
+    };
     let mut quantiles = vec![vec![0.0; dim]; QUANTILES.len()];
-    let mut col = Vec::with_capacity(m.count);
-    for d in 0..dim {
-        col.clear();
-        col.extend(values.iter().skip(d).step_by(dim).copied());
-        col.sort_by(f64::total_cmp);
-        for (qi, (_, q)) in QUANTILES.iter().enumerate() {
-            quantiles[qi][d] = quantile_sorted(&col, *q);
+    for (d, qs) in per_dim.iter().enumerate() {
+        for (qi, v) in qs.iter().enumerate() {
+            quantiles[qi][d] = *v;
         }
     }
     let std = m.m2.iter().map(|s| if m.count > 0 { (s / m.count as f64).sqrt() } else { 0.0 }).collect();
@@ -155,21 +162,24 @@ pub fn dataset_stats(
         .collect::<Vec<_>>()
         .into_iter()
         .collect::<Result<_>>()?; // the first failing episode in order, whatever the thread timing
-    let mut out = BTreeMap::new();
-    for (fi, f) in features.iter().enumerate() {
-        let dim = per_episode.first().map(|e| e[fi].0).unwrap_or(1);
-        let mut total = Moments::of(dim, &[]);
-        let mut all = Vec::with_capacity(per_episode.iter().map(|e| e[fi].2.len()).sum());
-        for e in &per_episode {
-            if e[fi].0 != dim {
-                anyhow::bail!("feature {f:?} has width {} in one episode and {dim} in another", e[fi].0);
+    let finished: Vec<Result<(String, FeatureStats)>> = features
+        .par_iter()
+        .enumerate()
+        .map(|(fi, f)| {
+            let dim = per_episode.first().map(|e| e[fi].0).unwrap_or(1);
+            let mut total = Moments::of(dim, &[]);
+            let mut all = Vec::with_capacity(per_episode.iter().map(|e| e[fi].2.len()).sum());
+            for e in &per_episode {
+                if e[fi].0 != dim {
+                    anyhow::bail!("feature {f:?} has width {} in one episode and {dim} in another", e[fi].0);
+                }
+                total.merge(&e[fi].1);
+                all.extend_from_slice(&e[fi].2);
             }
-            total.merge(&e[fi].1);
-            all.extend_from_slice(&e[fi].2);
-        }
-        out.insert(f.clone(), finish(dim, &total, &all));
-    }
-    Ok(out)
+            Ok((f.clone(), finish(dim, &total, &all)))
+        })
+        .collect();
+    finished.into_iter().collect()
 }
 
 impl FeatureStats {
