@@ -2,23 +2,39 @@
 
 use std::collections::BTreeMap;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::engine::{EpisodeLabels, Outcome};
 use super::LabelError;
 
-/// One row of the event table.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+/// One row of the event table (`meta/events.jsonl`), written by `unimem label` and read by
+/// verify and samples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EventRow {
     pub episode_index: i64,
     pub event: String,
+    #[serde(default)]
     pub id: i64,
+    #[serde(default)]
     pub phrase: String,
+    #[serde(default)]
     pub occurrence: usize,
     pub trigger: usize,
     pub window_start: Option<usize>,
     pub window_end: Option<usize>,
+    #[serde(default)]
     pub history_from: i64,
+}
+
+/// Reads an event table; each bad line is an error naming the file and line.
+pub fn read_event_rows(path: &std::path::Path) -> anyhow::Result<Vec<EventRow>> {
+    use anyhow::Context;
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: not an event row", path.display(), i + 1)))
+        .collect()
 }
 
 /// Rows for one episode, in window-write order.

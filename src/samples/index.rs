@@ -10,7 +10,6 @@ use anyhow::{anyhow, bail, Context, Result};
 use arrow::array::{Array, AsArray};
 use arrow::datatypes::DataType;
 use rayon::prelude::*;
-use serde::Deserialize;
 
 use super::config::SamplesConfig;
 use super::rng::unit_f64;
@@ -77,19 +76,7 @@ pub fn decisive_mask(labels: &[i64], id: i64, offset: i64, frames: usize, mask: 
     }
 }
 
-/// A row of `meta/events.jsonl` as `unimem label` writes it.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-pub struct EventRow {
-    pub episode_index: i64,
-    pub event: String,
-    pub id: i64,
-    pub phrase: String,
-    pub occurrence: usize,
-    pub trigger: usize,
-    pub window_start: Option<usize>,
-    pub window_end: Option<usize>,
-    pub history_from: i64,
-}
+pub use crate::label::summary::EventRow;
 
 /// One episode, ready for sampling.
 #[derive(Debug, Clone)]
@@ -146,12 +133,7 @@ pub fn read_events(root: &Path) -> Result<Vec<EventRow>> {
     if !p.is_file() {
         return Err(not_labeled(root, "no meta/events.jsonl"));
     }
-    let text = std::fs::read_to_string(&p).with_context(|| format!("{}: cannot read", p.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: not an event row", p.display(), i + 1)))
-        .collect()
+    crate::label::summary::read_event_rows(&p)
 }
 
 fn pick_column(ds: &Dataset, given: &Option<String>, defaults: &[&str], what: &str) -> Result<String> {

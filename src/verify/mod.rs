@@ -14,7 +14,6 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
-use serde::Deserialize;
 
 use crate::dataset::meta::Meta;
 use crate::dataset::Dataset;
@@ -91,32 +90,12 @@ pub struct VerifyReport {
     pub notes: Vec<String>,
 }
 
-/// One row of meta/events.jsonl as `unimem label` writes it.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
-pub struct StoredEvent {
-    pub episode_index: i64,
-    pub event: String,
-    #[serde(default)]
-    pub id: i64,
-    #[serde(default)]
-    pub phrase: String,
-    #[serde(default)]
-    pub occurrence: usize,
-    pub trigger: usize,
-    pub window_start: Option<usize>,
-    pub window_end: Option<usize>,
-    #[serde(default)]
-    pub history_from: i64,
-}
+/// One row of meta/events.jsonl, as `unimem label` writes it.
+pub use crate::label::summary::EventRow as StoredEvent;
 
 /// Reads meta/events.jsonl; each bad line is an error naming its line number.
 pub fn read_events(path: &Path) -> Result<Vec<StoredEvent>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}: line {}", path.display(), i + 1)))
-        .collect()
+    crate::label::summary::read_event_rows(path)
 }
 
 /// The labels of one episode as the recording shows them.
