@@ -110,7 +110,7 @@ fn labeler_without_a_task_signal_is_a_check_error() {
 
 #[test]
 fn duplicate_tap_marker_warns_and_uses_the_first() {
-    let mut e = crate_episode();
+    let mut e = tapscooppour_episode();
     let h = e.human_event.as_mut().unwrap();
     h[150] = 1.0;
     let r = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &e.episode(4), &opts()).unwrap();
@@ -119,24 +119,11 @@ fn duplicate_tap_marker_warns_and_uses_the_first() {
     assert!(w.contains("episode 4") && w.contains("2 `human_event` markers") && w.contains("100, 150") && w.contains("using the first"), "{w}");
 }
 
-fn crate_episode() -> Xarm {
-    // the TapScoopPour episode of tests/label_tasks.rs
-    let n = 1200;
-    let mut e = Xarm::new(n);
-    let mut h = vec![0.0; n];
-    h[100] = 1.0;
-    e.human_event = Some(h);
-    e.grip = gripper(n, &[(200, 900)]);
-    e.z = ramp(n, &[(290, 300.0), (300, 230.0), (420, 230.0), (430, 300.0)]);
-    e.pitch = ramp(n, &[(320, 0.0), (420, 100.0)]);
-    e.roll = ramp(n, &[(600, 180.0), (650, 100.0), (700, 180.0)]);
-    e
-}
 
 #[test]
 fn missing_event_follows_the_policy() {
     // no scoop: z never goes low
-    let mut e = crate_episode();
+    let mut e = tapscooppour_episode();
     e.z = vec![300.0; e.n];
     let lab = labeler("xarm_samples");
     let r = label_episode(&task("TapScoopPour"), &lab, &e.episode(5), &opts()).unwrap();
@@ -157,7 +144,7 @@ fn missing_event_follows_the_policy() {
     assert!(err.to_string().contains("episode 5"));
 
     // no flag column at all: the tap (and all that follows it) is missing, with a warning naming it
-    let mut e = crate_episode();
+    let mut e = tapscooppour_episode();
     e.human_event = None;
     let r = label_episode(&task("TapScoopPour"), &lab, &e.episode(6), &opts()).unwrap();
     assert_eq!(r.missing, vec!["tap", "grab", "scoop", "pour", "place"]);
@@ -167,27 +154,27 @@ fn missing_event_follows_the_policy() {
 
 #[test]
 fn nan_in_a_signal_names_episode_and_frame() {
-    let mut e = crate_episode();
+    let mut e = tapscooppour_episode();
     e.z[500] = f64::NAN;
     let err = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &e.episode(7), &opts()).unwrap_err();
     assert_eq!(err, LabelError::NanInSignal { episode: 7, signal: "z".into(), column: "observation.state".into(), frame: 500 });
     assert_eq!(err.to_string(), "episode 7: NaN in signal `z` (column `observation.state`) at frame 500");
     // a NaN in a column the task does not read is ignored
-    let mut e = crate_episode();
+    let mut e = tapscooppour_episode();
     e.x[10] = f64::NAN;
     assert!(label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &e.episode(7), &opts()).is_ok());
 }
 
 #[test]
 fn missing_signal_column() {
-    let mut ep = crate_episode().episode(8);
+    let mut ep = tapscooppour_episode().episode(8);
     ep.columns.remove("observation.gripper_position");
     let err = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &ep, &opts()).unwrap_err();
     let s = err.to_string();
     assert!(matches!(err, LabelError::MissingSignal { episode: 8, .. }), "{s}");
     assert!(s.contains("episode 8") && s.contains("`grip`") && s.contains("observation.gripper_position") && s.contains("observation.state"), "{s}");
     // a column with the wrong shape
-    let mut ep = crate_episode().episode(8);
+    let mut ep = tapscooppour_episode().episode(8);
     ep.columns.get_mut("observation.state").unwrap().values.pop();
     let s = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &ep, &opts()).unwrap_err().to_string();
     assert!(s.contains("episode 8") && s.contains("observation.state"), "{s}");
@@ -213,7 +200,7 @@ fn too_short_episode() {
 #[test]
 fn events_out_of_order() {
     // the gripper opens (place) 100 frames after the scoop, before the pour minimum
-    let mut e = crate_episode();
+    let mut e = tapscooppour_episode();
     e.grip = gripper(e.n, &[(200, 420)]);
     let err = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &e.episode(11), &opts()).unwrap_err();
     assert_eq!(err, LabelError::OutOfOrder { episode: 11, earlier: "pour".into(), earlier_frame: 650, later: "place".into(), later_frame: 431 });

@@ -162,3 +162,23 @@ pub fn assert_within(r: &unimem::label::EpisodeLabels, truth: &[(&str, &[usize])
         }
     }
 }
+
+/// TapScoopPour at 20 fps, 1200 frames.
+/// - tap flag at 100;
+/// - gripper closes over [200, 215] → plateau (grab) at 215; opens over [900, 915] → crossing 911;
+/// - z drops to 230 mm over [290, 300] and stays low until 420; roll 180°, yaw 0 (steady);
+/// - pitch rises 1°/frame from 320: smooth(5)+diff is positive from 319, so the first 40-frame
+///   window with ≥ 24 rising frames starts at 303 → scoop = 303 + 30 = 333;
+/// - roll dips to 100° at 650 (pour), inside [scoop+150, scoop+450).
+pub fn tapscooppour_episode() -> Xarm {
+    let n = 1200;
+    let mut e = Xarm::new(n);
+    let mut h = vec![0.0; n];
+    h[100] = 1.0;
+    e.human_event = Some(h);
+    e.grip = gripper(n, &[(200, 900)]);
+    e.z = ramp(n, &[(290, 300.0), (300, 230.0), (420, 230.0), (430, 300.0)]);
+    e.pitch = ramp(n, &[(320, 0.0), (420, 100.0)]);
+    e.roll = ramp(n, &[(600, 180.0), (650, 100.0), (700, 180.0)]);
+    e
+}
