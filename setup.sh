@@ -62,4 +62,8 @@ for ds in data-samples/*/; do
 done
 "$bin" verify -q
 "$bin" verify --dataset out/labeled/panda_sim_v30 --task UpDown -q
-echo "==> labeled datasets are in out/labeled/; stats in out/stats/; Rerun recordings of the labels in out/verify/"
+echo "==> train the tiny model on the labeled xArm sample (about a minute on 2 cores), export its bundle"
+"$bin" train --config configs/tiny-cpu.yaml --overwrite -q
+"$bin" export --checkpoint out/train/tiny-cpu --out out/bundles/tiny-cpu --overwrite
+echo "==> labeled datasets are in out/labeled/; stats in out/stats/; Rerun recordings of the labels in out/verify/;"
+echo "    the training run (metrics.jsonl, curves.png, eval/, checkpoints/) in out/train/tiny-cpu/; its bundle in out/bundles/tiny-cpu/"

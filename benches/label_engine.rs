@@ -15,7 +15,8 @@ fn ramp(n: usize, keys: &[(usize, f64)]) -> Vec<f64> {
             }
             for w in keys.windows(2) {
                 if t <= w[1].0 {
-                    return w[0].1 + (w[1].1 - w[0].1) * (t - w[0].0) as f64 / (w[1].0 - w[0].0) as f64;
+                    return w[0].1
+                        + (w[1].1 - w[0].1) * (t - w[0].0) as f64 / (w[1].0 - w[0].0) as f64;
                 }
             }
             keys[keys.len() - 1].1
@@ -27,8 +28,25 @@ fn episode(ep: usize, n: usize) -> RawEpisode {
     let s = ep % 50; // shift the timeline per episode
     let mut h = vec![0.0; n];
     h[100 + s] = 1.0;
-    let grip = ramp(n, &[(0, 0.01), (200 + s, 0.01), (215 + s, 0.8), (900 + s, 0.8), (915 + s, 0.01)]);
-    let z = ramp(n, &[(290 + s, 300.0), (300 + s, 230.0), (420 + s, 230.0), (430 + s, 300.0)]);
+    let grip = ramp(
+        n,
+        &[
+            (0, 0.01),
+            (200 + s, 0.01),
+            (215 + s, 0.8),
+            (900 + s, 0.8),
+            (915 + s, 0.01),
+        ],
+    );
+    let z = ramp(
+        n,
+        &[
+            (290 + s, 300.0),
+            (300 + s, 230.0),
+            (420 + s, 230.0),
+            (430 + s, 300.0),
+        ],
+    );
     let pitch = ramp(n, &[(320 + s, 0.0), (420 + s, 100.0)]);
     let roll = ramp(n, &[(600 + s, 180.0), (650 + s, 100.0), (700 + s, 180.0)]);
     let mut state = Vec::with_capacity(n * 6);
@@ -36,10 +54,30 @@ fn episode(ep: usize, n: usize) -> RawEpisode {
         state.extend([400.0, 0.0, z[f], roll[f], pitch[f], 0.0]);
     }
     let mut columns = BTreeMap::new();
-    columns.insert("observation.state".to_string(), RawColumn { dim: 6, values: state });
-    columns.insert("observation.gripper_position".to_string(), RawColumn { dim: 1, values: grip });
-    columns.insert("observation.human_event".to_string(), RawColumn { dim: 1, values: h });
-    RawEpisode { episode_index: ep as i64, fps: 20.0, len: n, columns }
+    columns.insert(
+        "observation.state".to_string(),
+        RawColumn {
+            dim: 6,
+            values: state,
+        },
+    );
+    columns.insert(
+        "observation.gripper_position".to_string(),
+        RawColumn {
+            dim: 1,
+            values: grip,
+        },
+    );
+    columns.insert(
+        "observation.human_event".to_string(),
+        RawColumn { dim: 1, values: h },
+    );
+    RawEpisode {
+        episode_index: ep as i64,
+        fps: 20.0,
+        len: n,
+        columns,
+    }
 }
 
 fn main() {
@@ -54,7 +92,10 @@ fn main() {
     for ep in &data {
         sigs.push(lab.extract(ep, Some(&need)).unwrap());
     }
-    println!("signal extraction alone: {:.3} s", t0.elapsed().as_secs_f64());
+    println!(
+        "signal extraction alone: {:.3} s",
+        t0.elapsed().as_secs_f64()
+    );
     let t0 = Instant::now();
     for s in &sigs {
         unimem::label::label_signals(&task, s, &LabelOptions::default()).unwrap();

@@ -30,7 +30,11 @@ fn main() -> anyhow::Result<()> {
         let cfg = Pi05Config::preset(&p)?;
         let m = Pi05::random(&cfg, 1, &d)?;
         let inp = synthetic_inputs(&cfg, 1, 2, &d)?;
-        let noise = sample_noise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3), [1, cfg.action_horizon, cfg.expert.action_dim], &d);
+        let noise = sample_noise(
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(3),
+            [1, cfg.action_horizon, cfg.expert.action_dim],
+            &d,
+        );
         let steps = cfg.flow.num_steps;
         let _ = sample_actions(&m, &inp, noise.clone(), steps)?.into_data(); // warm-up
         let mut ms = Vec::new();
@@ -51,7 +55,9 @@ fn main() -> anyhow::Result<()> {
         let t2 = Instant::now();
         let mut x = noise.clone();
         for t in unimem::model::flow::euler_times(steps) {
-            x = x.clone() + m.denoise_step(&cache, x, &[t])?.mul_scalar(-1.0 / steps as f64);
+            x = x.clone()
+                + m.denoise_step(&cache, x, &[t])?
+                    .mul_scalar(-1.0 / steps as f64);
         }
         let _ = x.into_data();
         let t3 = Instant::now();

@@ -22,7 +22,9 @@ fn act(m: &Pi05, prefix: &Prefix, noise: Tensor<3>) -> Result<Tensor<3>> {
     let cache = m.fill_cache(prefix);
     let mut x = noise;
     for t in euler_times(steps) {
-        x = x.clone() + m.denoise_step(&cache, x, &[t])?.mul_scalar(-1.0 / steps as f64);
+        x = x.clone()
+            + m.denoise_step(&cache, x, &[t])?
+                .mul_scalar(-1.0 / steps as f64);
     }
     Ok(x)
 }
@@ -34,11 +36,20 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() -> Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let get = |k: &str| args.iter().position(|a| a == k).and_then(|i| args.get(i + 1)).and_then(|s| s.parse::<usize>().ok());
+    let get = |k: &str| {
+        args.iter()
+            .position(|a| a == k)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|s| s.parse::<usize>().ok())
+    };
     let iters = get("--iters").unwrap_or(5);
     let full = args.iter().any(|a| a == "--full");
     let d = Device::flex();
-    let mut base = if full { Pi05Config::pi05_base() } else { Pi05Config::mid() };
+    let mut base = if full {
+        Pi05Config::pi05_base()
+    } else {
+        Pi05Config::mid()
+    };
     if let Some(depth) = get("--siglip-depth") {
         base.siglip.depth = depth;
     } else if !full {
@@ -57,26 +68,42 @@ fn main() -> Result<()> {
     println!("| K | cams | single-frame | cached | uncached | cached/single | uncached/cached | enc single | enc cached | enc uncached |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for (k, cams) in [(4usize, 2usize), (16, 4)] {
-        let cfg = Pi05Config { num_cameras: cams, ..base.clone() };
+        let cfg = Pi05Config {
+            num_cameras: cams,
+            ..base.clone()
+        };
         let m = Pi05::random(&cfg, 1, &d)?;
         let mut inp = synthetic_inputs(&cfg, 1, 2, &d)?;
         inp.image_masks = vec![vec![true; cams]];
-        let noise = sample_noise(&mut rand_chacha::ChaCha8Rng::seed_from_u64(3), [1, cfg.action_horizon, cfg.expert.action_dim], &d);
+        let noise = sample_noise(
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(3),
+            [1, cfg.action_horizon, cfg.expert.action_dim],
+            &d,
+        );
         let s = cfg.siglip.image_size;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
         let frames: Vec<Tensor<4>> = (0..k)
             .map(|_| {
-                let v: Vec<f32> = (0..cams * 3 * s * s).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let v: Vec<f32> = (0..cams * 3 * s * s)
+                    .map(|_| rng.random_range(-1.0f32..1.0))
+                    .collect();
                 Tensor::from_data(TensorData::new(v, [cams, 3, s, s]), &d)
             })
             .collect();
-        let mut cache = KeyframeCache::new(vcfg.clone(), k - 1, SlideMode::Recompute, cfg.siglip.depth)?;
+        let mut cache =
+            KeyframeCache::new(vcfg.clone(), k - 1, SlideMode::Recompute, cfg.siglip.depth)?;
         for f in &frames[..k - 1] {
             let e = cache.encode(&m.siglip, f.clone())?;
             cache.add_keyframe(&e)?;
         }
         let cur = frames[k - 1].clone();
-        let clip = Tensor::cat(frames.iter().map(|f| f.clone().unsqueeze_dim::<5>(1)).collect(), 1);
+        let clip = Tensor::cat(
+            frames
+                .iter()
+                .map(|f| f.clone().unsqueeze_dim::<5>(1))
+                .collect(),
+            1,
+        );
         // the six measurements run interleaved, so machine load hits them alike
         let mut ts: Vec<Vec<f64>> = vec![Vec::new(); 6];
         for it in 0..=iters {
@@ -109,7 +136,8 @@ fn main() -> Result<()> {
             let _ = encode_video(&m.siglip, &vcfg, clip.clone())?.into_data();
             rec(5, t0);
         }
-        let [single, cached, uncached, enc_single, enc_cached, enc_uncached]: [f64; 6] = std::array::from_fn(|i| median(ts[i].clone()));
+        let [single, cached, uncached, enc_single, enc_cached, enc_uncached]: [f64; 6] =
+            std::array::from_fn(|i| median(ts[i].clone()));
         println!(
             "| {k} | {cams} | {single:.1} | {cached:.1} | {uncached:.1} | {:.2}x | {:.2}x | {enc_single:.1} | {enc_cached:.1} | {enc_uncached:.1} |",
             cached / single,

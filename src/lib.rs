@@ -9,5 +9,6 @@ pub mod label;
 pub mod model;
 pub mod robots;
 pub mod samples;
+pub mod train;
 pub mod util;
 pub mod verify;

@@ -16,7 +16,12 @@ fn broken(name: &str, tmp: &Path, edit: impl FnOnce(&Path)) -> PathBuf {
 }
 
 fn open_err(root: &Path) -> String {
-    format!("{:#}", Dataset::open(root).and_then(|d| d.episodes().collect::<anyhow::Result<Vec<_>>>().map(|_| d)).unwrap_err())
+    format!(
+        "{:#}",
+        Dataset::open(root)
+            .and_then(|d| d.episodes().collect::<anyhow::Result<Vec<_>>>().map(|_| d))
+            .unwrap_err()
+    )
 }
 
 /// Runs `unimem stats` on `root`; asserts failure and that no output folder appeared.
@@ -35,7 +40,8 @@ fn cli_fails(root: &Path, tmp: &Path) -> String {
 }
 
 fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
-    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     f(&mut v);
     std::fs::write(path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
 }
@@ -43,7 +49,9 @@ fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
 #[test]
 fn missing_info_json() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = broken("v21_xarm", tmp.path(), |r| std::fs::remove_file(r.join("meta/info.json")).unwrap());
+    let root = broken("v21_xarm", tmp.path(), |r| {
+        std::fs::remove_file(r.join("meta/info.json")).unwrap()
+    });
     let e = cli_fails(&root, tmp.path());
     assert!(e.contains("info.json") && e.contains("cannot read"), "{e}");
 }
@@ -51,7 +59,11 @@ fn missing_info_json() {
 #[test]
 fn unknown_codebase_version() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = broken("v30_panda", tmp.path(), |r| edit_json(&r.join("meta/info.json"), |v| v["codebase_version"] = "v9.9".into()));
+    let root = broken("v30_panda", tmp.path(), |r| {
+        edit_json(&r.join("meta/info.json"), |v| {
+            v["codebase_version"] = "v9.9".into()
+        })
+    });
     let e = cli_fails(&root, tmp.path());
     assert!(e.contains("v9.9") && e.contains("info.json"), "{e}");
 }
@@ -59,9 +71,14 @@ fn unknown_codebase_version() {
 #[test]
 fn missing_and_truncated_parquet() {
     let tmp = tempfile::tempdir().unwrap();
-    let root = broken("v21_xarm", tmp.path(), |r| std::fs::remove_file(r.join("data/chunk-000/episode_000001.parquet")).unwrap());
+    let root = broken("v21_xarm", tmp.path(), |r| {
+        std::fs::remove_file(r.join("data/chunk-000/episode_000001.parquet")).unwrap()
+    });
     let e = open_err(&root);
-    assert!(e.contains("episode_000001.parquet") && e.contains("episode 1"), "{e}");
+    assert!(
+        e.contains("episode_000001.parquet") && e.contains("episode 1"),
+        "{e}"
+    );
 
     let tmp = tempfile::tempdir().unwrap();
     let root = broken("v21_xarm", tmp.path(), |r| {
@@ -70,17 +87,24 @@ fn missing_and_truncated_parquet() {
         std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
     });
     let e = cli_fails(&root, tmp.path());
-    assert!(e.contains("episode_000002.parquet") && e.contains("truncated"), "{e}");
+    assert!(
+        e.contains("episode_000002.parquet") && e.contains("truncated"),
+        "{e}"
+    );
 }
 
 #[test]
 fn missing_and_truncated_mp4() {
     let tmp = tempfile::tempdir().unwrap();
     let root = broken("v21_xarm", tmp.path(), |r| {
-        std::fs::remove_file(r.join("videos/chunk-000/observation.images.wrist/episode_000001.mp4")).unwrap()
+        std::fs::remove_file(r.join("videos/chunk-000/observation.images.wrist/episode_000001.mp4"))
+            .unwrap()
     });
     let e = cli_fails(&root, tmp.path());
-    assert!(e.contains("episode_000001.mp4") && e.contains("episode 1") && e.contains("missing"), "{e}");
+    assert!(
+        e.contains("episode_000001.mp4") && e.contains("episode 1") && e.contains("missing"),
+        "{e}"
+    );
 
     let tmp = tempfile::tempdir().unwrap();
     let root = broken("v30_panda", tmp.path(), |r| {
@@ -97,11 +121,17 @@ fn declared_feature_absent_from_data() {
     let tmp = tempfile::tempdir().unwrap();
     let root = broken("v21_xarm", tmp.path(), |r| {
         edit_json(&r.join("meta/info.json"), |v| {
-            v["features"]["observation.effort"] = serde_json::json!({"dtype": "float32", "shape": [6], "names": null});
+            v["features"]["observation.effort"] =
+                serde_json::json!({"dtype": "float32", "shape": [6], "names": null});
         })
     });
     let e = cli_fails(&root, tmp.path());
-    assert!(e.contains("observation.effort") && e.contains("episode 0") && e.contains("episode_000000.parquet"), "{e}");
+    assert!(
+        e.contains("observation.effort")
+            && e.contains("episode 0")
+            && e.contains("episode_000000.parquet"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -109,27 +139,41 @@ fn episode_length_disagrees_with_data() {
     let tmp = tempfile::tempdir().unwrap();
     let root = broken("v21_xarm", tmp.path(), |r| {
         let p = r.join("meta/episodes.jsonl");
-        let t = std::fs::read_to_string(&p).unwrap().replace("\"length\": 45", "\"length\": 46");
+        let t = std::fs::read_to_string(&p)
+            .unwrap()
+            .replace("\"length\": 45", "\"length\": 46");
         std::fs::write(&p, t).unwrap();
-        edit_json(&r.join("meta/info.json"), |v| v["total_frames"] = 186.into());
+        edit_json(&r.join("meta/info.json"), |v| {
+            v["total_frames"] = 186.into()
+        });
     });
     let e = cli_fails(&root, tmp.path());
-    assert!(e.contains("episode 1") && e.contains("46") && e.contains("45"), "{e}");
+    assert!(
+        e.contains("episode 1") && e.contains("46") && e.contains("45"),
+        "{e}"
+    );
 }
 
 #[test]
 fn nan_in_a_vector() {
-    use std::sync::Arc;
     use arrow::array::{Array, AsArray, FixedSizeListArray, Float32Array, RecordBatch};
+    use std::sync::Arc;
     let tmp = tempfile::tempdir().unwrap();
     let root = broken("v21_xarm", tmp.path(), |r| {
         let p = r.join("data/chunk-000/episode_000001.parquet");
         let b = &unimem::dataset::parquet_io::read_all(&p).unwrap()[0];
         let idx = b.schema().index_of("observation.state").unwrap();
         let l = b.column(idx).as_fixed_size_list();
-        let mut vals: Vec<f32> = l.values().as_primitive::<arrow::datatypes::Float32Type>().values().to_vec();
+        let mut vals: Vec<f32> = l
+            .values()
+            .as_primitive::<arrow::datatypes::Float32Type>()
+            .values()
+            .to_vec();
         vals[7 * 6 + 2] = f32::NAN;
-        let field = match l.data_type() { arrow::datatypes::DataType::FixedSizeList(f, _) => f.clone(), _ => unreachable!() };
+        let field = match l.data_type() {
+            arrow::datatypes::DataType::FixedSizeList(f, _) => f.clone(),
+            _ => unreachable!(),
+        };
         let nl = FixedSizeListArray::new(field, 6, Arc::new(Float32Array::from(vals)), None);
         let mut cols = b.columns().to_vec();
         cols[idx] = Arc::new(nl);
@@ -139,14 +183,20 @@ fn nan_in_a_vector() {
         s.finish().unwrap();
     });
     let e = cli_fails(&root, tmp.path());
-    assert!(e.contains("episode 1") && e.contains("observation.state") && e.contains("frame 7"), "{e}");
+    assert!(
+        e.contains("episode 1") && e.contains("observation.state") && e.contains("frame 7"),
+        "{e}"
+    );
 }
 
 #[test]
 fn stats_output_that_exists_is_kept_without_overwrite() {
     // The labeled-dataset writer refuses an existing output; see dataset_roundtrip.rs. Here: the CLI
     // names the dataset when it does not exist.
-    let o = Command::new(env!("CARGO_BIN_EXE_unimem")).args(["info", "--dataset", "/nonexistent/ds"]).output().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_unimem"))
+        .args(["info", "--dataset", "/nonexistent/ds"])
+        .output()
+        .unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/ds"));
 }

@@ -7,7 +7,11 @@ use serde_json::Value;
 use unimem::dataset::{Dataset, Version};
 
 fn f64s(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
 }
 
 fn check_fixture(name: &str, version: Version) {
@@ -16,17 +20,34 @@ fn check_fixture(name: &str, version: Version) {
     let ds = Dataset::open(&root).unwrap();
     assert_eq!(ds.meta.info.version, version);
     assert_eq!(ds.meta.info.fps, exp["fps"].as_f64().unwrap());
-    assert_eq!(ds.num_episodes() as u64, exp["total_episodes"].as_u64().unwrap());
-    assert_eq!(ds.meta.total_frames() as u64, exp["total_frames"].as_u64().unwrap());
+    assert_eq!(
+        ds.num_episodes() as u64,
+        exp["total_episodes"].as_u64().unwrap()
+    );
+    assert_eq!(
+        ds.meta.total_frames() as u64,
+        exp["total_frames"].as_u64().unwrap()
+    );
     for (i, t) in exp["tasks"].as_object().unwrap() {
-        assert_eq!(ds.meta.tasks[i.parse::<usize>().unwrap()], t.as_str().unwrap());
+        assert_eq!(
+            ds.meta.tasks[i.parse::<usize>().unwrap()],
+            t.as_str().unwrap()
+        );
     }
     for e in exp["episodes"].as_array().unwrap() {
         let idx = e["episode_index"].as_u64().unwrap() as usize;
         let ep = ds.read_episode(idx).unwrap();
         let n = e["length"].as_u64().unwrap() as usize;
         assert_eq!(ep.len(), n);
-        assert_eq!(ep.meta.tasks, e["tasks"].as_array().unwrap().iter().map(|t| t.as_str().unwrap()).collect::<Vec<_>>());
+        assert_eq!(
+            ep.meta.tasks,
+            e["tasks"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|t| t.as_str().unwrap())
+                .collect::<Vec<_>>()
+        );
         let (_, index) = ep.numeric("index").unwrap();
         assert_eq!(index[0], e["first_index"].as_f64().unwrap());
         assert_eq!(index[n - 1], e["last_index"].as_f64().unwrap());
@@ -45,7 +66,12 @@ fn check_fixture(name: &str, version: Version) {
         }
         if let Some(frames) = e.get("human_event_frame_indices") {
             let (_, h) = ep.numeric("human_event").unwrap();
-            let marked: Vec<f64> = h.iter().enumerate().filter(|(_, &v)| v > 0.5).map(|(i, _)| i as f64).collect();
+            let marked: Vec<f64> = h
+                .iter()
+                .enumerate()
+                .filter(|(_, &v)| v > 0.5)
+                .map(|(i, _)| i as f64)
+                .collect();
             assert_eq!(marked, f64s(frames));
         }
         if let Some(videos) = e.get("videos") {
@@ -81,7 +107,10 @@ fn v30_images_reads_like_lerobot() {
 fn v30_images_png_pixels_encode_frame_index() {
     let ds = Dataset::open(&lerobot_fixture("v30_images")).unwrap();
     let ep = ds.read_episode(0).unwrap();
-    for cam in ["observation.images.agentview", "observation.images.eye_in_hand"] {
+    for cam in [
+        "observation.images.agentview",
+        "observation.images.eye_in_hand",
+    ] {
         for row in 0..ep.len() {
             let (w, h, rgb) = ep.image_rgb(cam, row).unwrap();
             assert_eq!((w, h), (64, 64));
@@ -97,7 +126,11 @@ fn v30_images_png_pixels_encode_frame_index() {
             let sq = (row % 8) as usize;
             let (sy, sx) = (32 + 16 * (sq / 4) + 8, 16 * (sq % 4) + 8);
             let p = &rgb[(sy * 64 + sx) * 3..][..3];
-            assert_eq!(p[0] > p[2], cam.ends_with("agentview"), "{cam} row {row} square {p:?}");
+            assert_eq!(
+                p[0] > p[2],
+                cam.ends_with("agentview"),
+                "{cam} row {row} square {p:?}"
+            );
         }
     }
 }
@@ -106,7 +139,13 @@ fn v30_images_png_pixels_encode_frame_index() {
 fn info_summary_lists_cameras_and_tasks() {
     let ds = Dataset::open(&lerobot_fixture("v30_panda")).unwrap();
     let s = unimem::dataset::reader::summary(&ds);
-    assert_eq!(s["cameras"], serde_json::json!(["observation.images.agentview", "observation.images.eye_in_hand"]));
+    assert_eq!(
+        s["cameras"],
+        serde_json::json!([
+            "observation.images.agentview",
+            "observation.images.eye_in_hand"
+        ])
+    );
     assert_eq!(s["episode_lengths"], serde_json::json!([50, 40, 70]));
     assert_eq!(s["tasks"].as_array().unwrap().len(), 2);
 }

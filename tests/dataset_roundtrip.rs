@@ -23,10 +23,16 @@ fn roundtrip_identical(name: &str) {
     // Videos and untouched metadata are byte-identical.
     for ep in &src.meta.episodes {
         for seg in ep.videos.values() {
-            assert_eq!(std::fs::read(src.path(&seg.path)).unwrap(), std::fs::read(back.path(&seg.path)).unwrap());
+            assert_eq!(
+                std::fs::read(src.path(&seg.path)).unwrap(),
+                std::fs::read(back.path(&seg.path)).unwrap()
+            );
         }
     }
-    assert_eq!(json(&src.root().join("meta/info.json")), json(&out.join("meta/info.json")));
+    assert_eq!(
+        json(&src.root().join("meta/info.json")),
+        json(&out.join("meta/info.json"))
+    );
 }
 
 #[test]
@@ -42,26 +48,55 @@ fn roundtrip_v30_is_identical() {
 
 fn labels(ep: &unimem::dataset::Episode) -> Vec<NewColumn> {
     let n = ep.len();
-    let ids: Vec<i64> = (0..n as i64).map(|f| if f < 10 { -1 } else { f % 3 }).collect();
-    let hist: Vec<String> = (0..n).map(|f| if f < 10 { "History: none".into() } else { format!("History: step {}", f / 10) }).collect();
-    vec![NewColumn::new("labels", ColumnData::I64(ids)), NewColumn::new("phase_history", ColumnData::Str(hist))]
+    let ids: Vec<i64> = (0..n as i64)
+        .map(|f| if f < 10 { -1 } else { f % 3 })
+        .collect();
+    let hist: Vec<String> = (0..n)
+        .map(|f| {
+            if f < 10 {
+                "History: none".into()
+            } else {
+                format!("History: step {}", f / 10)
+            }
+        })
+        .collect();
+    vec![
+        NewColumn::new("labels", ColumnData::I64(ids)),
+        NewColumn::new("phase_history", ColumnData::Str(hist)),
+    ]
 }
 
 fn added_columns(name: &str) {
     let src = Dataset::open(&lerobot_fixture(name)).unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("labeled");
-    let sum = write_dataset(&src, &out, &WriteOptions::default(), |ep| Ok(labels(ep)), &|| {}).unwrap();
+    let sum = write_dataset(
+        &src,
+        &out,
+        &WriteOptions::default(),
+        |ep| Ok(labels(ep)),
+        &|| {},
+    )
+    .unwrap();
     assert_eq!(sum.new_features, vec!["labels", "phase_history"]);
     let back = Dataset::open(&out).unwrap();
     let f = back.meta.info.feature("labels").unwrap();
-    assert_eq!((f.dtype.as_str(), f.shape.as_slice()), ("int64", &[1usize][..]));
-    assert_eq!(back.meta.info.feature("phase_history").unwrap().dtype, "string");
+    assert_eq!(
+        (f.dtype.as_str(), f.shape.as_slice()),
+        ("int64", &[1usize][..])
+    );
+    assert_eq!(
+        back.meta.info.feature("phase_history").unwrap().dtype,
+        "string"
+    );
     for i in 0..src.num_episodes() {
         let a = src.read_episode(i).unwrap();
         let b = back.read_episode(i).unwrap();
         for field in a.batch.schema().fields() {
-            assert_eq!(a.column(field.name()).unwrap(), b.column(field.name()).unwrap());
+            assert_eq!(
+                a.column(field.name()).unwrap(),
+                b.column(field.name()).unwrap()
+            );
         }
         let (_, ids) = b.numeric("labels").unwrap();
         assert_eq!(ids[11], (11 % 3) as f64);
@@ -72,40 +107,77 @@ fn added_columns(name: &str) {
     let schema = unimem::dataset::parquet_io::schema(&data0).unwrap();
     let hf: serde_json::Value = serde_json::from_str(&schema.metadata()["huggingface"]).unwrap();
     let feats = &hf["info"]["features"];
-    assert_eq!(feats["labels"], serde_json::json!({"dtype": "int64", "_type": "Value"}));
-    assert_eq!(feats["phase_history"], serde_json::json!({"dtype": "string", "_type": "Value"}));
-    let want = if name == "v21_xarm" { "Sequence" } else { "List" };
+    assert_eq!(
+        feats["labels"],
+        serde_json::json!({"dtype": "int64", "_type": "Value"})
+    );
+    assert_eq!(
+        feats["phase_history"],
+        serde_json::json!({"dtype": "string", "_type": "Value"})
+    );
+    let want = if name == "v21_xarm" {
+        "Sequence"
+    } else {
+        "List"
+    };
     assert_eq!(feats["action"]["_type"], want);
     // Stats for the new numeric column.
     match back.meta.info.version {
         unimem::dataset::Version::V21 => {
             let text = std::fs::read_to_string(out.join("meta/episodes_stats.jsonl")).unwrap();
-            let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+            let first: serde_json::Value =
+                serde_json::from_str(text.lines().next().unwrap()).unwrap();
             // lerobot 0.3.3 writes integer features' min/max as integers here.
             assert_eq!(first["stats"]["labels"]["min"], serde_json::json!([-1]));
-            assert_eq!(first["stats"]["labels"]["mean"].as_array().unwrap().len(), 1);
+            assert_eq!(
+                first["stats"]["labels"]["mean"].as_array().unwrap().len(),
+                1
+            );
             assert!(first["stats"].get("observation.state").is_some());
-            assert!(text.contains("\"episode_index\": 0"), "python jsonlines separators");
+            assert!(
+                text.contains("\"episode_index\": 0"),
+                "python jsonlines separators"
+            );
         }
         unimem::dataset::Version::V30 => {
             let st = json(&out.join("meta/stats.json"));
             // v3.0 stats.json holds floats for every feature, as lerobot 0.6.1 writes it.
             assert_eq!(st["labels"]["min"], serde_json::json!([-1.0]));
             assert!(st.get("observation.state").is_some());
-            let eps = unimem::dataset::parquet_io::read_all(&out.join("meta/episodes/chunk-000/file-000.parquet")).unwrap();
+            let eps = unimem::dataset::parquet_io::read_all(
+                &out.join("meta/episodes/chunk-000/file-000.parquet"),
+            )
+            .unwrap();
             let mean = eps[0].column_by_name("stats/labels/mean").unwrap();
             match mean.data_type() {
-                arrow::datatypes::DataType::List(f) => assert_eq!(f.name(), "element", "lerobot's inner list field name"),
+                arrow::datatypes::DataType::List(f) => {
+                    assert_eq!(f.name(), "element", "lerobot's inner list field name")
+                }
                 other => panic!("stats/labels/mean is {other}"),
             }
-            assert!(eps[0].column_by_name("videos/observation.images.agentview/from_timestamp").is_some() || name == "v30_images");
+            assert!(
+                eps[0]
+                    .column_by_name("videos/observation.images.agentview/from_timestamp")
+                    .is_some()
+                    || name == "v30_images"
+            );
         }
     }
     // Relabeling a labeled dataset replaces the columns instead of duplicating them.
     let out2 = tmp.path().join("relabeled");
-    write_dataset(&back, &out2, &WriteOptions::default(), |ep| Ok(labels(ep)), &|| {}).unwrap();
+    write_dataset(
+        &back,
+        &out2,
+        &WriteOptions::default(),
+        |ep| Ok(labels(ep)),
+        &|| {},
+    )
+    .unwrap();
     let again = Dataset::open(&out2).unwrap();
-    assert_eq!(again.meta.info.features.len(), back.meta.info.features.len());
+    assert_eq!(
+        again.meta.info.features.len(),
+        back.meta.info.features.len()
+    );
 }
 
 #[test]
@@ -124,10 +196,33 @@ fn output_is_deterministic() {
     let src = Dataset::open(&lerobot_fixture("v30_panda")).unwrap();
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-    write_dataset(&src, &a, &WriteOptions::default(), |ep| Ok(labels(ep)), &|| {}).unwrap();
-    write_dataset(&src, &b, &WriteOptions::default(), |ep| Ok(labels(ep)), &|| {}).unwrap();
-    for rel in ["data/chunk-000/file-000.parquet", "meta/info.json", "meta/stats.json", "meta/episodes/chunk-000/file-000.parquet"] {
-        assert_eq!(std::fs::read(a.join(rel)).unwrap(), std::fs::read(b.join(rel)).unwrap(), "{rel}");
+    write_dataset(
+        &src,
+        &a,
+        &WriteOptions::default(),
+        |ep| Ok(labels(ep)),
+        &|| {},
+    )
+    .unwrap();
+    write_dataset(
+        &src,
+        &b,
+        &WriteOptions::default(),
+        |ep| Ok(labels(ep)),
+        &|| {},
+    )
+    .unwrap();
+    for rel in [
+        "data/chunk-000/file-000.parquet",
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/episodes/chunk-000/file-000.parquet",
+    ] {
+        assert_eq!(
+            std::fs::read(a.join(rel)).unwrap(),
+            std::fs::read(b.join(rel)).unwrap(),
+            "{rel}"
+        );
     }
 }
 
@@ -138,15 +233,22 @@ fn existing_output_needs_overwrite_and_is_replaced_whole() {
     let out = tmp.path().join("out");
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("stale.txt"), "old").unwrap();
-    let err = write_dataset(&src, &out, &WriteOptions::default(), |_| Ok(vec![]), &|| {}).unwrap_err();
+    let err =
+        write_dataset(&src, &out, &WriteOptions::default(), |_| Ok(vec![]), &|| {}).unwrap_err();
     assert!(format!("{err:#}").contains("--overwrite"), "{err:#}");
     assert!(out.join("stale.txt").exists());
-    let opts = WriteOptions { overwrite: true, ..Default::default() };
+    let opts = WriteOptions {
+        overwrite: true,
+        ..Default::default()
+    };
     write_dataset(&src, &out, &opts, |_| Ok(vec![]), &|| {}).unwrap();
     assert!(!out.join("stale.txt").exists());
     assert!(Dataset::open(&out).is_ok());
     // No staging folders are left behind.
-    let left: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let left: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(left, vec![std::ffi::OsString::from("out")]);
 }
 
@@ -161,12 +263,21 @@ fn failing_column_builder_leaves_nothing() {
         &src,
         &out,
         &WriteOptions::default(),
-        |ep| if ep.meta.index == 2 { anyhow::bail!("rule failed") } else { Ok(labels(ep)) },
+        |ep| {
+            if ep.meta.index == 2 {
+                anyhow::bail!("rule failed")
+            } else {
+                Ok(labels(ep))
+            }
+        },
         &|| {},
     )
     .unwrap_err();
     assert!(format!("{err:#}").contains("episode 2"), "{err:#}");
     assert!(!out.exists());
-    let left: Vec<_> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let left: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(left, vec![std::ffi::OsString::from("src")]);
 }

@@ -22,11 +22,24 @@ fn episode_stats_match_lerobots_episodes_stats_jsonl() {
             let w = &want["stats"][f];
             let g = &got[f];
             assert_eq!(w["count"], serde_json::json!([g.count]), "{f}");
-            for (k, gv) in [("min", &g.min), ("max", &g.max), ("mean", &g.mean), ("std", &g.std)] {
-                let wv: Vec<f64> = w[k].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            for (k, gv) in [
+                ("min", &g.min),
+                ("max", &g.max),
+                ("mean", &g.mean),
+                ("std", &g.std),
+            ] {
+                let wv: Vec<f64> = w[k]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .map(|x| x.as_f64().unwrap())
+                    .collect();
                 for (d, (a, b)) in gv.iter().zip(&wv).enumerate() {
                     // lerobot reduces float32 arrays in float32: allow float32 rounding.
-                    assert!((a - b).abs() <= 2e-6 * b.abs().max(1.0), "episode {e} {f}.{k}[{d}]: {a} vs lerobot {b}");
+                    assert!(
+                        (a - b).abs() <= 2e-6 * b.abs().max(1.0),
+                        "episode {e} {f}.{k}[{d}]: {a} vs lerobot {b}"
+                    );
                 }
             }
         }
@@ -55,14 +68,28 @@ fn cli_stats_match_numpy(name: &str) {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let norm = json(&tmp.path().join("norm_stats.json"));
-    assert_eq!(norm["norm_stats"]["state"]["q01"].as_array().unwrap().len(), json(&tmp.path().join("stats.json"))["observation.state"]["min"].as_array().unwrap().len());
+    assert_eq!(
+        norm["norm_stats"]["state"]["q01"].as_array().unwrap().len(),
+        json(&tmp.path().join("stats.json"))["observation.state"]["min"]
+            .as_array()
+            .unwrap()
+            .len()
+    );
     let chk = Command::new(python())
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/stats_numpy.py"))
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/py/stats_numpy.py"
+        ))
         .arg(&root)
         .arg(tmp.path().join("stats.json"))
         .output()
         .unwrap();
-    assert!(chk.status.success(), "{}{}", String::from_utf8_lossy(&chk.stdout), String::from_utf8_lossy(&chk.stderr));
+    assert!(
+        chk.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&chk.stdout),
+        String::from_utf8_lossy(&chk.stderr)
+    );
 }
 
 #[test]

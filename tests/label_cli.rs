@@ -7,15 +7,25 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn unimem(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_unimem")).args(args).output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_unimem"))
+        .args(args)
+        .output()
+        .unwrap()
 }
 
 fn sample(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("data-samples").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data-samples")
+        .join(name)
 }
 
 fn ok(o: &Output) -> String {
-    assert!(o.status.success(), "stdout:\n{}\nstderr:\n{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
@@ -23,9 +33,21 @@ fn label_and_check(dataset: &str, task: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("labeled");
     let ds = sample(dataset);
-    ok(&unimem(&["label", "-q", "--task", task, "--dataset", ds.to_str().unwrap(), "--out", out.to_str().unwrap()]));
+    ok(&unimem(&[
+        "label",
+        "-q",
+        "--task",
+        task,
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]));
     let chk = Command::new(common::python())
-        .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/py/check_lerobot.py"))
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/py/check_lerobot.py"
+        ))
         .arg(&out)
         .args(["--expect-columns", "labels,phase_history"])
         .output()
@@ -33,17 +55,37 @@ fn label_and_check(dataset: &str, task: &str) {
     ok(&chk);
     // The event table has one row per detected event.
     let events = std::fs::read_to_string(out.join("meta/events.jsonl")).unwrap();
-    let rows: Vec<serde_json::Value> = events.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let rows: Vec<serde_json::Value> = events
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert!(!rows.is_empty());
-    assert!(rows.iter().all(|r| r["trigger"].is_u64() && r["phrase"].is_string()));
+    assert!(rows
+        .iter()
+        .all(|r| r["trigger"].is_u64() && r["phrase"].is_string()));
     // Same input, same bytes.
     let out2 = tmp.path().join("again");
-    ok(&unimem(&["label", "-q", "--task", task, "--dataset", ds.to_str().unwrap(), "--out", out2.to_str().unwrap()]));
+    ok(&unimem(&[
+        "label",
+        "-q",
+        "--task",
+        task,
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--out",
+        out2.to_str().unwrap(),
+    ]));
     let back = unimem::dataset::Dataset::open(&out).unwrap();
     for ep in &back.meta.episodes {
-        assert_eq!(std::fs::read(out.join(&ep.data_path)).unwrap(), std::fs::read(out2.join(&ep.data_path)).unwrap());
+        assert_eq!(
+            std::fs::read(out.join(&ep.data_path)).unwrap(),
+            std::fs::read(out2.join(&ep.data_path)).unwrap()
+        );
     }
-    assert_eq!(events, std::fs::read_to_string(out2.join("meta/events.jsonl")).unwrap());
+    assert_eq!(
+        events,
+        std::fs::read_to_string(out2.join("meta/events.jsonl")).unwrap()
+    );
 }
 
 #[test]
@@ -58,10 +100,23 @@ fn labels_the_v30_panda_sample_into_a_loadable_dataset() {
 
 #[test]
 fn detections_match_the_generators_true_events_at_2_frames() {
-    for (ds, task) in [("xarm_tapscooppour_v21", "TapScoopPour"), ("panda_sim_v30", "UpDown")] {
+    for (ds, task) in [
+        ("xarm_tapscooppour_v21", "TapScoopPour"),
+        ("panda_sim_v30", "UpDown"),
+    ] {
         let d = sample(ds);
         let truth = d.join("true_events.json");
-        let o = ok(&unimem(&["label", "-q", "--json", "--task", task, "--dataset", d.to_str().unwrap(), "--truth", truth.to_str().unwrap()]));
+        let o = ok(&unimem(&[
+            "label",
+            "-q",
+            "--json",
+            "--task",
+            task,
+            "--dataset",
+            d.to_str().unwrap(),
+            "--truth",
+            truth.to_str().unwrap(),
+        ]));
         let r: serde_json::Value = serde_json::from_str(&o).unwrap();
         for e in r["events"].as_array().unwrap() {
             assert_eq!(e["recall"], 1.0, "{ds} {e}");
@@ -77,7 +132,14 @@ fn existing_output_is_refused_and_kept() {
     let out = tmp.path().join("labeled");
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("keep.txt"), "x").unwrap();
-    let o = unimem(&["label", "-q", "--task", "TapScoopPour", "--out", out.to_str().unwrap()]);
+    let o = unimem(&[
+        "label",
+        "-q",
+        "--task",
+        "TapScoopPour",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--overwrite"));
     assert!(out.join("keep.txt").exists());
@@ -88,14 +150,26 @@ fn unknown_task_lists_the_available_ones() {
     let o = unimem(&["label", "--task", "NoSuchTask"]);
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("NoSuchTask") && e.contains("TapScoopPour") && e.contains("PlateRecall"), "{e}");
+    assert!(
+        e.contains("NoSuchTask") && e.contains("TapScoopPour") && e.contains("PlateRecall"),
+        "{e}"
+    );
 }
 
 #[test]
 fn a_labeler_without_the_tasks_signals_is_an_error_before_anything_runs() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("labeled");
-    let o = unimem(&["label", "-q", "--task", "TapScoopPour", "--labeler", "panda_samples", "--out", out.to_str().unwrap()]);
+    let o = unimem(&[
+        "label",
+        "-q",
+        "--task",
+        "TapScoopPour",
+        "--labeler",
+        "panda_samples",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!o.status.success());
     assert!(!out.exists());
 }
@@ -103,5 +177,8 @@ fn a_labeler_without_the_tasks_signals_is_an_error_before_anything_runs() {
 #[test]
 fn check_validates_without_writing() {
     let o = ok(&unimem(&["label", "--task", "TapScoopPour", "--check"]));
-    assert!(o.contains("ok: task TapScoopPour fits labeler xarm_samples"), "{o}");
+    assert!(
+        o.contains("ok: task TapScoopPour fits labeler xarm_samples"),
+        "{o}"
+    );
 }

@@ -14,7 +14,14 @@ fn signals(n: usize, pairs: &[(&str, Vec<f64>)]) -> Signals {
         map.insert(k.to_string(), v.clone());
         units.insert(k.to_string(), "raw".to_string());
     }
-    Signals { episode_index: 0, fps: 10.0, len: n, map, units, absent: BTreeSet::new() }
+    Signals {
+        episode_index: 0,
+        fps: 10.0,
+        len: n,
+        map,
+        units,
+        absent: BTreeSet::new(),
+    }
 }
 
 fn task(body: &str) -> Task {
@@ -23,15 +30,29 @@ fn task(body: &str) -> Task {
 }
 
 fn frames(t: &Task, s: &Signals) -> BTreeMap<String, Option<usize>> {
-    label_signals(t, s, &LabelOptions { diagnostics: true }).unwrap().diagnostics.unwrap().frames
+    label_signals(t, s, &LabelOptions { diagnostics: true })
+        .unwrap()
+        .diagnostics
+        .unwrap()
+        .frames
 }
 
 #[test]
 fn every_frame_primitive_through_the_engine() {
     let n = 20;
     // a: 0..19 rising then falling; b: a gripper-like step
-    let a: Vec<f64> = (0..n).map(|i| if i < 10 { i as f64 * 3.0 } else { (19 - i) as f64 * 3.0 }).collect();
-    let b: Vec<f64> = (0..n).map(|i| if (5..15).contains(&i) { 1.0 } else { -1.0 }).collect();
+    let a: Vec<f64> = (0..n)
+        .map(|i| {
+            if i < 10 {
+                i as f64 * 3.0
+            } else {
+                (19 - i) as f64 * 3.0
+            }
+        })
+        .collect();
+    let b: Vec<f64> = (0..n)
+        .map(|i| if (5..15).contains(&i) { 1.0 } else { -1.0 })
+        .collect();
     let t = task(
         r#"params: {k0: 0}
 steps:
@@ -75,7 +96,7 @@ windows: {default: {back: 1, forward: 1}}
     assert_eq!(f["rp"], Some(9));
     assert_eq!(f["onset"], Some(1)); // valley 0, band 3: last frame <= 3 before the apex
     assert_eq!(f["halfway"], Some(4)); // band 21 → 10.5 → /3 → 3.5 → round 4
-    // activity stop, settle, lift apex, plateau, crossings, run start on their own signals
+                                       // activity stop, settle, lift apex, plateau, crossings, run start on their own signals
     let t = task(
         r#"steps:
   closes: {threshold_crossings: {signal: a, threshold: 0.5, edge: close}}
@@ -101,8 +122,13 @@ windows: {default: {back: 0, forward: 0}}
     assert_eq!(d.frames["still"], Some(5));
     assert_eq!(d.frames["stop"], Some(5)); // last |b| > 0.1 before 5 is 4 → 5
     assert_eq!(d.frames["fall"], Some(2)); // b[3], b[4] < 0 and a[4] - a[2] = 0.4 >= 0.1
-    // frames-list emit: one event per crossing
-    let e1: Vec<usize> = r.events.iter().filter(|e| e.event == "e1").map(|e| e.trigger).collect();
+                                           // frames-list emit: one event per crossing
+    let e1: Vec<usize> = r
+        .events
+        .iter()
+        .filter(|e| e.event == "e1")
+        .map(|e| e.trigger)
+        .collect();
     assert_eq!(e1, vec![6, 9]);
 }
 
@@ -110,7 +136,15 @@ windows: {default: {back: 0, forward: 0}}
 fn repeat_over_groups_with_carry_and_sliding_window_stats() {
     let n = 60;
     // a: three bumps above 5 at [10,14], [30,33], [50,52]
-    let a: Vec<f64> = (0..n).map(|i| if (10..=14).contains(&i) || (30..=33).contains(&i) || (50..=52).contains(&i) { 10.0 + (i % 3) as f64 } else { 0.0 }).collect();
+    let a: Vec<f64> = (0..n)
+        .map(|i| {
+            if (10..=14).contains(&i) || (30..=33).contains(&i) || (50..=52).contains(&i) {
+                10.0 + (i % 3) as f64
+            } else {
+                0.0
+            }
+        })
+        .collect();
     let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.5).sin()).collect();
     let t = task(
         r#"steps:
@@ -144,14 +178,24 @@ windows: {default: {back: 0, forward: 0}}
     assert_eq!(d.lists["cyc.top"], vec![11, 32]); // 10 + i%3 peaks at i%3 == 2 → 11, 32
     assert_eq!(d.lists["cyc.gap_start"], vec![0, 14]); // carry: init 0, then the previous group's end
     assert_eq!(d.frames["win"], Some(10));
-    let order: Vec<(&str, usize)> = r.events.iter().map(|e| (e.event.as_str(), e.trigger)).collect();
+    let order: Vec<(&str, usize)> = r
+        .events
+        .iter()
+        .map(|e| (e.event.as_str(), e.trigger))
+        .collect();
     assert_eq!(order, vec![("e0", 11), ("e1", 0), ("e0", 32), ("e1", 14)]);
     // expect 3 but only 2 groups: the third occurrence is missing
     assert_eq!(r.missing, vec!["e0#2", "e1#2"]);
-    assert!(d.series.keys().any(|k| k.starts_with("win.tests.1.range(a)")));
+    assert!(d
+        .series
+        .keys()
+        .any(|k| k.starts_with("win.tests.1.range(a)")));
     // deterministic: same input, same output, byte for byte
     let again = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
-    assert_eq!(serde_json::to_string(&r).unwrap(), serde_json::to_string(&again).unwrap());
+    assert_eq!(
+        serde_json::to_string(&r).unwrap(),
+        serde_json::to_string(&again).unwrap()
+    );
 }
 
 #[test]
@@ -174,7 +218,12 @@ signals:
     }
     let mut columns = BTreeMap::new();
     columns.insert("pose".to_string(), RawColumn { dim: 6, values });
-    let ep = RawEpisode { episode_index: 3, fps: 10.0, len: 4, columns };
+    let ep = RawEpisode {
+        episode_index: 3,
+        fps: 10.0,
+        len: 4,
+        columns,
+    };
     let s = lab.extract(&ep, None).unwrap();
     assert!((s.map["x"][2] - 2.0).abs() < 1e-9);
     assert!(s.map["roll"].iter().all(|r| (r - 90.0).abs() < 1e-9));
@@ -184,15 +233,39 @@ signals:
     assert!((s.map["neg"][1] - (1.0 - 0.002)).abs() < 1e-12);
     assert!(s.absent.contains("opt"));
     // bad labeler files
-    let e = Labeler::parse(&yaml.replace("unit: mm", "unit: cm"), Path::new("labelers/test_map.yaml")).unwrap_err();
-    assert!(e.to_string().starts_with("labelers/test_map.yaml:4:") && e.message.contains("unknown unit `cm`"), "{e}");
-    let e = Labeler::parse(&yaml.replace("unit: raw, scale", "unit: raw, unwrap: true, scale"), Path::new("l.yaml")).unwrap_err();
+    let e = Labeler::parse(
+        &yaml.replace("unit: mm", "unit: cm"),
+        Path::new("labelers/test_map.yaml"),
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string().starts_with("labelers/test_map.yaml:4:")
+            && e.message.contains("unknown unit `cm`"),
+        "{e}"
+    );
+    let e = Labeler::parse(
+        &yaml.replace("unit: raw, scale", "unit: raw, unwrap: true, scale"),
+        Path::new("l.yaml"),
+    )
+    .unwrap_err();
     assert!(e.message.contains("`unwrap` needs unit deg or rad"), "{e}");
     let e = Labeler::parse(&yaml.replace("index: 5", "indx: 5"), Path::new("l.yaml")).unwrap_err();
-    assert!(e.line == 6 && e.column == 25 && e.message.contains("unknown field `indx`"), "{e}");
+    assert!(
+        e.line == 6 && e.column == 25 && e.message.contains("unknown field `indx`"),
+        "{e}"
+    );
     // a rotation needing more dims than the column has
     let mut ep2 = ep.clone();
-    ep2.columns.insert("pose".into(), RawColumn { dim: 2, values: vec![0.0; 8] });
+    ep2.columns.insert(
+        "pose".into(),
+        RawColumn {
+            dim: 2,
+            values: vec![0.0; 8],
+        },
+    );
     let e = lab.extract(&ep2, None).unwrap_err().to_string();
-    assert!(e.contains("episode 3") && e.contains("pose") && e.contains("dimension"), "{e}");
+    assert!(
+        e.contains("episode 3") && e.contains("pose") && e.contains("dimension"),
+        "{e}"
+    );
 }

@@ -12,12 +12,30 @@ fn opts() -> LabelOptions {
 
 #[test]
 fn tapscooppour() {
-    let r = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &tapscooppour_episode().episode(0), &opts()).unwrap();
+    let r = label_episode(
+        &task("TapScoopPour"),
+        &labeler("xarm_samples"),
+        &tapscooppour_episode().episode(0),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
-    assert_within(&r, &[("tap", &[100]), ("grab", &[215]), ("scoop", &[333]), ("pour", &[650]), ("place", &[911])]);
+    assert_within(
+        &r,
+        &[
+            ("tap", &[100]),
+            ("grab", &[215]),
+            ("scoop", &[333]),
+            ("pour", &[650]),
+            ("place", &[911]),
+        ],
+    );
     // windows: tap [t+5, t+31], grab [t+4, t+20], scoop [t+29, t+60], pour [t-16, t+20], place [t-1, t+20]
     let w: Vec<_> = r.events.iter().map(|e| e.window.unwrap()).collect();
-    assert_eq!(w, vec![[105, 131], [219, 235], [362, 393], [634, 670], [910, 931]]);
+    assert_eq!(
+        w,
+        vec![[105, 131], [219, 235], [362, 393], [634, 670], [910, 931]]
+    );
     assert_eq!(r.labels[104], -1);
     assert_eq!(r.labels[105], 0);
     assert_eq!(r.labels[131], 0);
@@ -25,21 +43,44 @@ fn tapscooppour() {
     // each phrase appears right after its window
     assert_eq!(r.history.frame(131), "History: none");
     assert_eq!(r.history.frame(132), "History: human tap");
-    assert_eq!(r.history.frame(1199), "History: human tap, grabbed spoon, scooped beans, poured beans, placed spoon");
+    assert_eq!(
+        r.history.frame(1199),
+        "History: human tap, grabbed spoon, scooped beans, poured beans, placed spoon"
+    );
     let d = r.diagnostics.as_ref().unwrap();
     assert_eq!(d.frames["scoop_window"], Some(303));
     assert!(d.series.contains_key("dpitch"));
-    assert!(d.series.keys().any(|k| k == "scoop_window.tests.4.count_positive(dpitch)"));
+    assert!(d
+        .series
+        .keys()
+        .any(|k| k == "scoop_window.tests.4.count_positive(dpitch)"));
 }
 
 #[test]
 fn tapscooppour_paper_profile_is_one_option_away() {
     let t = task("TapScoopPour").configure(Some("paper"), &[]).unwrap();
-    let r = label_episode(&t, &labeler("xarm_samples"), &tapscooppour_episode().episode(0), &opts()).unwrap();
+    let r = label_episode(
+        &t,
+        &labeler("xarm_samples"),
+        &tapscooppour_episode().episode(0),
+        &opts(),
+    )
+    .unwrap();
     assert_within(&r, &[("scoop", &[342])]); // end of the 40-frame window: 303 + 39
-    assert!(r.events.iter().all(|e| e.window.unwrap() == [e.trigger - 5, e.trigger + 20]));
-    let t = task("TapScoopPour").configure(None, &[("tb".into(), "5".into())]).unwrap();
-    let r = label_episode(&t, &labeler("xarm_samples"), &tapscooppour_episode().episode(0), &opts()).unwrap();
+    assert!(r
+        .events
+        .iter()
+        .all(|e| e.window.unwrap() == [e.trigger - 5, e.trigger + 20]));
+    let t = task("TapScoopPour")
+        .configure(None, &[("tb".into(), "5".into())])
+        .unwrap();
+    let r = label_episode(
+        &t,
+        &labeler("xarm_samples"),
+        &tapscooppour_episode().episode(0),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.events[1].window, Some([215, 235])); // function default: grab [t, t+20]
 }
 
@@ -58,13 +99,34 @@ fn hammermeasure() {
     e.y = ramp(n, &[(200, 300.0), (250, 0.0), (700, 0.0), (750, 300.0)]);
     e.x = ramp(n, &[(400, 500.0), (500, 300.0), (600, 300.0), (650, 500.0)]);
     e.z = ramp(n, &[(620, 250.0), (645, 300.0), (670, 250.0)]);
-    let r = label_episode(&task("HammerMeasure"), &labeler("xarm_samples"), &e.episode(3), &opts()).unwrap();
+    let r = label_episode(
+        &task("HammerMeasure"),
+        &labeler("xarm_samples"),
+        &e.episode(3),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
-    assert_within(&r, &[("grab", &[115]), ("attach", &[398]), ("extend", &[500]), ("retract", &[625]), ("place", &[811])]);
+    assert_within(
+        &r,
+        &[
+            ("grab", &[115]),
+            ("attach", &[398]),
+            ("extend", &[500]),
+            ("retract", &[625]),
+            ("place", &[811]),
+        ],
+    );
     assert_eq!(r.diagnostics.as_ref().unwrap().values["y_thr"], Some(70.0));
-    assert_eq!(r.diagnostics.as_ref().unwrap().frames["region_end"], Some(712));
+    assert_eq!(
+        r.diagnostics.as_ref().unwrap().frames["region_end"],
+        Some(712)
+    );
     // fixed history delay 51
-    assert!(r.events.iter().all(|e| e.history_from == e.trigger as i64 + 51));
+    assert!(r
+        .events
+        .iter()
+        .all(|e| e.history_from == e.trigger as i64 + 51));
 }
 
 /// BeanScoop at 20 fps, 1200 frames: grab plateau at 115; three cycles with base b = 200, 500, 800:
@@ -80,19 +142,41 @@ fn beanscoop() {
     let (mut y, mut z, mut roll) = (vec![(0, -80.0)], vec![(0, 300.0)], vec![(0, 180.0)]);
     for b in [200, 500, 800] {
         z.extend([(b, 300.0), (b + 50, 200.0), (b + 100, 300.0)]);
-        y.extend([(b + 110, -80.0), (b + 130, -300.0), (b + 230, -300.0), (b + 250, -80.0)]);
+        y.extend([
+            (b + 110, -80.0),
+            (b + 130, -300.0),
+            (b + 230, -300.0),
+            (b + 250, -80.0),
+        ]);
         roll.extend([(b + 140, 180.0), (b + 180, 100.0), (b + 220, 180.0)]);
     }
     e.y = ramp(n, &y);
     e.z = ramp(n, &z);
     e.roll = ramp(n, &roll);
-    let r = label_episode(&task("BeanScoop"), &labeler("xarm_samples"), &e.episode(1), &opts()).unwrap();
+    let r = label_episode(
+        &task("BeanScoop"),
+        &labeler("xarm_samples"),
+        &e.episode(1),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
-    assert_within(&r, &[("grab", &[115]), ("scoop", &[280, 580, 880]), ("pour", &[380, 680, 980]), ("place", &[1061])]);
+    assert_within(
+        &r,
+        &[
+            ("grab", &[115]),
+            ("scoop", &[280, 580, 880]),
+            ("pour", &[380, 680, 980]),
+            ("place", &[1061]),
+        ],
+    );
     // written in trigger-sequence order 0,1,2,1,2,1,2,3
     let ids: Vec<i64> = r.events.iter().map(|e| e.id).collect();
     assert_eq!(ids, vec![0, 1, 2, 1, 2, 1, 2, 3]);
-    assert!(r.history.frame(1199).ends_with("scooped beans, poured beans, scooped beans, poured beans, placed spoon"));
+    assert!(r
+        .history
+        .frame(1199)
+        .ends_with("scooped beans, poured beans, scooped beans, poured beans, placed spoon"));
 }
 
 #[test]
@@ -103,13 +187,24 @@ fn beanscoop_two_cycles_is_a_missing_event() {
     let (mut y, mut z, mut roll) = (vec![(0, -80.0)], vec![(0, 300.0)], vec![(0, 180.0)]);
     for b in [200, 500] {
         z.extend([(b, 300.0), (b + 50, 200.0), (b + 100, 300.0)]);
-        y.extend([(b + 110, -80.0), (b + 130, -300.0), (b + 230, -300.0), (b + 250, -80.0)]);
+        y.extend([
+            (b + 110, -80.0),
+            (b + 130, -300.0),
+            (b + 230, -300.0),
+            (b + 250, -80.0),
+        ]);
         roll.extend([(b + 140, 180.0), (b + 180, 100.0), (b + 220, 180.0)]);
     }
     e.y = ramp(n, &y);
     e.z = ramp(n, &z);
     e.roll = ramp(n, &roll);
-    let r = label_episode(&task("BeanScoop"), &labeler("xarm_samples"), &e.episode(1), &opts()).unwrap();
+    let r = label_episode(
+        &task("BeanScoop"),
+        &labeler("xarm_samples"),
+        &e.episode(1),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Warned);
     assert_eq!(r.missing, vec!["scoop#2", "pour#2"]);
     // place follows the last found pour
@@ -124,9 +219,23 @@ fn tableclean() {
     let mut e = Xarm::new(n);
     e.grip = gripper(n, &[(100, 300), (400, 800)]);
     e.z = ramp(n, &[(550, 300.0), (600, 100.0), (650, 300.0)]);
-    let r = label_episode(&task("TableClean"), &labeler("xarm_samples"), &e.episode(2), &opts()).unwrap();
+    let r = label_episode(
+        &task("TableClean"),
+        &labeler("xarm_samples"),
+        &e.episode(2),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
-    assert_within(&r, &[("grab_bottle", &[115]), ("grab_sponge", &[415]), ("wipe", &[600]), ("place", &[811])]);
+    assert_within(
+        &r,
+        &[
+            ("grab_bottle", &[115]),
+            ("grab_sponge", &[415]),
+            ("wipe", &[600]),
+            ("place", &[811]),
+        ],
+    );
 }
 
 /// UpDown at 10 fps, 200 frames: close flip at 50; dz +0.5 over [60, 80), -0.5 over [80, 100),
@@ -137,9 +246,18 @@ fn updown() {
     let mut e = Panda::new(n);
     e.grip_cmd = steps(n, -1.0, &[(50, 1.0), (150, -1.0)]);
     e.dz = steps(n, 0.0, &[(60, 0.5), (80, -0.5), (100, 0.0)]);
-    let r = label_episode(&task("UpDown"), &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
+    let r = label_episode(
+        &task("UpDown"),
+        &labeler("panda_samples"),
+        &e.episode(0),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
-    assert_within(&r, &[("grab", &[50]), ("retract", &[80]), ("place", &[100])]);
+    assert_within(
+        &r,
+        &[("grab", &[50]), ("retract", &[80]), ("place", &[100])],
+    );
     // LIBERO window [t-25, t+15], phrase at t+8 (inside the window)
     assert_eq!(r.events[0].window, Some([25, 65]));
     assert_eq!(r.history.frame(57), "History: none");
@@ -160,9 +278,28 @@ fn updown3times() {
     }
     e.grip_cmd = steps(n, -1.0, &g);
     e.dz = steps(n, 0.0, &dz);
-    let r = label_episode(&task("UpDown3Times"), &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
-    assert_eq!(r.outcome, Outcome::Complete, "{:?} {:?}", r.warnings, r.missing); // a 4th cycle is optional
-    assert_within(&r, &[("grab", &[30, 130, 230]), ("retract", &[60, 160, 260]), ("place", &[90, 190, 290])]);
+    let r = label_episode(
+        &task("UpDown3Times"),
+        &labeler("panda_samples"),
+        &e.episode(0),
+        &opts(),
+    )
+    .unwrap();
+    assert_eq!(
+        r.outcome,
+        Outcome::Complete,
+        "{:?} {:?}",
+        r.warnings,
+        r.missing
+    ); // a 4th cycle is optional
+    assert_within(
+        &r,
+        &[
+            ("grab", &[30, 130, 230]),
+            ("retract", &[60, 160, 260]),
+            ("place", &[90, 190, 290]),
+        ],
+    );
     // written all grabs, then all retracts, then all places
     let ids: Vec<i64> = r.events.iter().map(|e| e.id).collect();
     assert_eq!(ids, vec![0, 0, 0, 3, 3, 3, 6, 6, 6]);
@@ -180,9 +317,25 @@ fn occludedtap_both_sides() {
     e.x = ramp(n, &[(0, 0.3), (100, 0.6), (150, 0.2), (200, 0.4)]);
     let t = task("OccludedTap");
     let r = label_episode(&t, &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
-    assert_within(&r, &[("grab", &[40]), ("drop_left", &[100]), ("retract", &[150]), ("tap_left", &[180])]);
+    assert_within(
+        &r,
+        &[
+            ("grab", &[40]),
+            ("drop_left", &[100]),
+            ("retract", &[150]),
+            ("tap_left", &[180]),
+        ],
+    );
     assert_eq!(r.events[3].window, Some([155, 180])); // [t-25, t]
-    let t = t.configure(None, &[("drop_side".into(), "right".into()), ("tap_side".into(), "right".into())]).unwrap();
+    let t = t
+        .configure(
+            None,
+            &[
+                ("drop_side".into(), "right".into()),
+                ("tap_side".into(), "right".into()),
+            ],
+        )
+        .unwrap();
     let r = label_episode(&t, &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
     assert_within(&r, &[("drop_right", &[100]), ("tap_right", &[180])]);
     let ids: Vec<i64> = r.events.iter().map(|e| e.id).collect();
@@ -196,9 +349,18 @@ fn updownspatial() {
     let mut e = Panda::new(n);
     e.grip_cmd = steps(n, -1.0, &[(50, 1.0), (120, -1.0)]);
     e.dz = steps(n, 0.0, &[(60, 0.5), (80, -0.5), (100, 0.0)]);
-    let r = label_episode(&task("UpDownSpatial"), &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
+    let r = label_episode(
+        &task("UpDownSpatial"),
+        &labeler("panda_samples"),
+        &e.episode(0),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
-    assert_within(&r, &[("grab", &[50]), ("retract", &[80]), ("place", &[120])]);
+    assert_within(
+        &r,
+        &[("grab", &[50]), ("retract", &[80]), ("place", &[120])],
+    );
 }
 
 /// PlateRecall: close at 50 (got butter); z lowest over the last 30 frames at 190 (tap); an even
@@ -208,8 +370,24 @@ fn platerecall() {
     let n = 200;
     let mut e = Panda::new(n);
     e.grip_cmd = steps(n, -1.0, &[(50, 1.0), (120, -1.0)]);
-    e.z = ramp(n, &[(80, 1.0), (100, 0.8), (120, 1.0), (180, 1.0), (190, 0.95), (199, 1.0)]);
-    let r = label_episode(&task("PlateRecall"), &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
+    e.z = ramp(
+        n,
+        &[
+            (80, 1.0),
+            (100, 0.8),
+            (120, 1.0),
+            (180, 1.0),
+            (190, 0.95),
+            (199, 1.0),
+        ],
+    );
+    let r = label_episode(
+        &task("PlateRecall"),
+        &labeler("panda_samples"),
+        &e.episode(0),
+        &opts(),
+    )
+    .unwrap();
     assert_eq!(r.outcome, Outcome::Complete, "{:?}", r.warnings);
     assert_within(&r, &[("got_butter", &[50]), ("tap_plate", &[190])]);
 }
@@ -222,13 +400,58 @@ fn tapscooppour_on_authors_layout() {
     let e = tapscooppour_episode();
     let rad = |v: &Vec<f64>| v.iter().map(|d| d.to_radians()).collect::<Vec<f64>>();
     let mut columns = BTreeMap::new();
-    columns.insert("state".into(), col(6, &[e.x.clone(), e.y.clone(), e.z.clone(), rad(&e.roll), rad(&e.pitch), rad(&e.yaw)]));
-    columns.insert("gripper_position".into(), col(1, std::slice::from_ref(&e.grip)));
-    columns.insert("human_event".into(), col(1, &[e.human_event.clone().unwrap()]));
-    columns.insert("actions".into(), RawColumn { dim: 7, values: vec![0.0; 7 * e.n] });
-    let ep = RawEpisode { episode_index: 0, fps: 20.0, len: e.n, columns };
-    let r = label_episode(&task("TapScoopPour"), &labeler("xarm_authors"), &ep, &opts()).unwrap();
-    assert_within(&r, &[("tap", &[100]), ("grab", &[215]), ("scoop", &[333]), ("pour", &[650]), ("place", &[911])]);
+    columns.insert(
+        "state".into(),
+        col(
+            6,
+            &[
+                e.x.clone(),
+                e.y.clone(),
+                e.z.clone(),
+                rad(&e.roll),
+                rad(&e.pitch),
+                rad(&e.yaw),
+            ],
+        ),
+    );
+    columns.insert(
+        "gripper_position".into(),
+        col(1, std::slice::from_ref(&e.grip)),
+    );
+    columns.insert(
+        "human_event".into(),
+        col(1, &[e.human_event.clone().unwrap()]),
+    );
+    columns.insert(
+        "actions".into(),
+        RawColumn {
+            dim: 7,
+            values: vec![0.0; 7 * e.n],
+        },
+    );
+    let ep = RawEpisode {
+        episode_index: 0,
+        fps: 20.0,
+        len: e.n,
+        columns,
+    };
+    let r = label_episode(
+        &task("TapScoopPour"),
+        &labeler("xarm_authors"),
+        &ep,
+        &opts(),
+    )
+    .unwrap();
+    assert_within(
+        &r,
+        &[
+            ("tap", &[100]),
+            ("grab", &[215]),
+            ("scoop", &[333]),
+            ("pour", &[650]),
+            ("place", &[911]),
+        ],
+    );
 }
 
 /// Random-walk signals of many lengths through every task: results or errors, never a panic.
@@ -243,13 +466,21 @@ fn random_signals_never_panic() {
     };
     let walk = |n: usize, scale: f64, base: f64, r: &mut dyn FnMut() -> f64| {
         let mut v = base;
-        (0..n).map(|_| {
-            v += (r() - 0.5) * scale;
-            v
-        }).collect::<Vec<f64>>()
+        (0..n)
+            .map(|_| {
+                v += (r() - 0.5) * scale;
+                v
+            })
+            .collect::<Vec<f64>>()
     };
     let xarm = ["HammerMeasure", "BeanScoop", "TableClean", "TapScoopPour"];
-    let sim = ["UpDown", "UpDown3Times", "OccludedTap", "UpDownSpatial", "PlateRecall"];
+    let sim = [
+        "UpDown",
+        "UpDown3Times",
+        "OccludedTap",
+        "UpDownSpatial",
+        "PlateRecall",
+    ];
     let (xl, pl) = (labeler("xarm_samples"), labeler("panda_samples"));
     let (mut ok, mut err) = (0, 0);
     for n in [0usize, 1, 2, 39, 40, 41, 52, 60, 200, 700] {
@@ -261,8 +492,14 @@ fn random_signals_never_panic() {
             e.roll = walk(n, 10.0, 170.0, &mut rnd);
             e.pitch = walk(n, 4.0, 0.0, &mut rnd);
             e.yaw = walk(n, 4.0, 0.0, &mut rnd);
-            e.grip = (0..n).map(|_| if rnd() < 0.5 { 0.01 } else { 0.8 }).collect();
-            e.human_event = Some((0..n).map(|_| if rnd() < 0.01 { 1.0 } else { 0.0 }).collect());
+            e.grip = (0..n)
+                .map(|_| if rnd() < 0.5 { 0.01 } else { 0.8 })
+                .collect();
+            e.human_event = Some(
+                (0..n)
+                    .map(|_| if rnd() < 0.01 { 1.0 } else { 0.0 })
+                    .collect(),
+            );
             for t in xarm {
                 match label_episode(&task(t), &xl, &e.episode(0), &opts()) {
                     Ok(r) => {
@@ -276,8 +513,12 @@ fn random_signals_never_panic() {
             let mut p = Panda::new(n);
             p.x = walk(n, 0.02, 0.5, &mut rnd);
             p.z = walk(n, 0.02, 1.0, &mut rnd);
-            p.dz = (0..n).map(|_| ((rnd() * 3.0).floor() - 1.0) * 0.5).collect();
-            p.grip_cmd = (0..n).map(|_| if rnd() < 0.5 { -1.0 } else { 1.0 }).collect();
+            p.dz = (0..n)
+                .map(|_| ((rnd() * 3.0).floor() - 1.0) * 0.5)
+                .collect();
+            p.grip_cmd = (0..n)
+                .map(|_| if rnd() < 0.5 { -1.0 } else { 1.0 })
+                .collect();
             for t in sim {
                 match label_episode(&task(t), &pl, &p.episode(0), &opts()) {
                     Ok(r) => {
@@ -302,6 +543,21 @@ fn tapscooppour_with_roll_wrapping_at_180() {
         *r = if v > 180.0 { v - 360.0 } else { v };
     }
     assert!(e.roll.iter().any(|&r| r < -179.0));
-    let r = label_episode(&task("TapScoopPour"), &labeler("xarm_samples"), &e.episode(0), &opts()).unwrap();
-    assert_within(&r, &[("tap", &[100]), ("grab", &[215]), ("scoop", &[333]), ("pour", &[650]), ("place", &[911])]);
+    let r = label_episode(
+        &task("TapScoopPour"),
+        &labeler("xarm_samples"),
+        &e.episode(0),
+        &opts(),
+    )
+    .unwrap();
+    assert_within(
+        &r,
+        &[
+            ("tap", &[100]),
+            ("grab", &[215]),
+            ("scoop", &[333]),
+            ("pour", &[650]),
+            ("place", &[911]),
+        ],
+    );
 }

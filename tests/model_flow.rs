@@ -8,7 +8,10 @@ use unimem::model::flow::{flow_loss, flow_loss_sampled, sample_beta, sample_nois
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
 
 fn scalar(t: Tensor<1>) -> f32 {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()[0]
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()[0]
 }
 
 #[test]
@@ -21,10 +24,17 @@ fn time_distribution_is_scaled_beta_1_5_1() {
     // E[Beta(1.5, 1)] = 0.6 -> 0.6 * 0.999 + 0.001
     assert!((mean - (0.6 * 0.999 + 0.001)).abs() < 0.005, "mean {mean}");
     // P(X <= 0.5) = 0.5^1.5 for Beta(a, 1)
-    let below = t.iter().filter(|&&x| ((x as f64) - 0.001) / 0.999 <= 0.5).count() as f64 / t.len() as f64;
+    let below = t
+        .iter()
+        .filter(|&&x| ((x as f64) - 0.001) / 0.999 <= 0.5)
+        .count() as f64
+        / t.len() as f64;
     assert!((below - 0.5f64.powf(1.5)).abs() < 0.01, "cdf(0.5) {below}");
     // a second shape: Beta(2, 3) has mean 0.4
-    let m: f64 = (0..20_000).map(|_| sample_beta(&mut rng, 2.0, 3.0)).sum::<f64>() / 20_000.0;
+    let m: f64 = (0..20_000)
+        .map(|_| sample_beta(&mut rng, 2.0, 3.0))
+        .sum::<f64>()
+        / 20_000.0;
     assert!((m - 0.4).abs() < 0.01, "{m}");
     // determinism
     let a = cfg.sample_time(&mut ChaCha8Rng::seed_from_u64(5), 8);
@@ -45,14 +55,21 @@ fn loss_is_mse_against_noise_minus_actions() {
     let t = [0.25f32, 0.75];
     let out = flow_loss(&m, &inp, a.clone(), n.clone(), &t).unwrap();
     // x_t = t·noise + (1−t)·a, checked on host
-    let (av, nv, xv) = (a.to_data().try_to_vec::<f32>().unwrap(), n.to_data().try_to_vec::<f32>().unwrap(), out.x_t.to_data().try_to_vec::<f32>().unwrap());
+    let (av, nv, xv) = (
+        a.to_data().try_to_vec::<f32>().unwrap(),
+        n.to_data().try_to_vec::<f32>().unwrap(),
+        out.x_t.to_data().try_to_vec::<f32>().unwrap(),
+    );
     let per = cfg.action_horizon * cfg.expert.action_dim;
     for i in 0..av.len() {
         let tt = t[i / per];
         assert!((xv[i] - (tt * nv[i] + (1.0 - tt) * av[i])).abs() < 1e-6);
     }
     let vv = out.v_t.to_data().try_to_vec::<f32>().unwrap();
-    let mse: f64 = (0..av.len()).map(|i| ((vv[i] - (nv[i] - av[i])) as f64).powi(2)).sum::<f64>() / av.len() as f64;
+    let mse: f64 = (0..av.len())
+        .map(|i| ((vv[i] - (nv[i] - av[i])) as f64).powi(2))
+        .sum::<f64>()
+        / av.len() as f64;
     assert!((scalar(out.loss) as f64 - mse).abs() < 1e-5 * mse.max(1.0));
 }
 
@@ -70,17 +87,37 @@ fn loss_decreases_with_adam() {
     let mut opt = AdamConfig::new().init();
     let mut losses = Vec::new();
     for step in 0..6 {
-        let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &t).unwrap().loss;
+        let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &t)
+            .unwrap()
+            .loss;
         losses.push(scalar(loss.clone()));
         let raw = loss.backward();
         if step == 0 {
             // gradients reach every part: vision patch kernel, text embedding, expert adaRMS, time MLP
-            let nonzero = |g: Option<Tensor<2>>| g.map(|g| g.abs().sum().into_scalar::<f32>() > 0.0).unwrap_or(false);
-            assert!(nonzero(model.siglip.patch.weight.grad(&raw)), "no grad for the patch kernel");
-            assert!(nonzero(model.gemma.embed.grad(&raw)), "no grad for the embedding");
-            assert!(nonzero(model.expert.layers[0].pre_attn.dense.weight.grad(&raw)), "no grad for adaRMS");
-            assert!(nonzero(model.expert.time_in.weight.grad(&raw)), "no grad for time_mlp_in");
-            assert!(nonzero(model.gemma.layers[0].block.q.weight.grad(&raw)), "no grad for gemma q_proj");
+            let nonzero = |g: Option<Tensor<2>>| {
+                g.map(|g| g.abs().sum().into_scalar::<f32>() > 0.0)
+                    .unwrap_or(false)
+            };
+            assert!(
+                nonzero(model.siglip.patch.weight.grad(&raw)),
+                "no grad for the patch kernel"
+            );
+            assert!(
+                nonzero(model.gemma.embed.grad(&raw)),
+                "no grad for the embedding"
+            );
+            assert!(
+                nonzero(model.expert.layers[0].pre_attn.dense.weight.grad(&raw)),
+                "no grad for adaRMS"
+            );
+            assert!(
+                nonzero(model.expert.time_in.weight.grad(&raw)),
+                "no grad for time_mlp_in"
+            );
+            assert!(
+                nonzero(model.gemma.layers[0].block.q.weight.grad(&raw)),
+                "no grad for gemma q_proj"
+            );
         }
         let grads = GradientsParams::from_grads(raw, &model);
         model = opt.step(2e-3, model, grads);
@@ -88,7 +125,11 @@ fn loss_decreases_with_adam() {
     let last = losses[losses.len() - 1];
     assert!(last < losses[0] * 0.8, "losses {losses:?}");
     // the sampled-noise variant runs and is finite
-    let l = scalar(flow_loss_sampled(&model, &inp, actions, &mut rng).unwrap().loss);
+    let l = scalar(
+        flow_loss_sampled(&model, &inp, actions, &mut rng)
+            .unwrap()
+            .loss,
+    );
     assert!(l.is_finite());
 }
 
@@ -110,7 +151,9 @@ fn lora_on_expert_q_v_trains_adapters_only() {
     let mut opt = AdamConfig::new().init();
     let mut losses = Vec::new();
     for _ in 0..6 {
-        let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &[0.4, 0.7]).unwrap().loss;
+        let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &[0.4, 0.7])
+            .unwrap()
+            .loss;
         losses.push(scalar(loss.clone()));
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = opt.step(5e-3, model, grads);
@@ -135,7 +178,9 @@ fn gradient_checkpointing_gives_the_same_steps() {
         let mut opt = AdamConfig::new().init();
         let mut out = Vec::new();
         for _ in 0..3 {
-            let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &[0.5]).unwrap().loss;
+            let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &[0.5])
+                .unwrap()
+                .loss;
             out.push(scalar(loss.clone()));
             let grads = GradientsParams::from_grads(loss.backward(), &model);
             model = opt.step(1e-3, model, grads);

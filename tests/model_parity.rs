@@ -29,7 +29,9 @@ fn tiny_dir() -> PathBuf {
 
 fn env_target() -> (String, PathBuf) {
     let preset = std::env::var("PI05_PARITY_PRESET").unwrap_or_else(|_| "tiny".into());
-    let dir = std::env::var("PI05_PARITY_DIR").map(PathBuf::from).unwrap_or_else(|_| tiny_dir());
+    let dir = std::env::var("PI05_PARITY_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| tiny_dir());
     (preset, dir)
 }
 
@@ -40,17 +42,35 @@ fn make_parity_fixture() {
     let (preset, dir) = env_target();
     let cfg = Pi05Config::load(&preset).unwrap();
     std::fs::create_dir_all(&dir).unwrap();
-    let cfg_path = if dir == tiny_dir() { root().join("configs/pi05_tiny.json") } else { dir.join("config.json") };
+    let cfg_path = if dir == tiny_dir() {
+        root().join("configs/pi05_tiny.json")
+    } else {
+        dir.join("config.json")
+    };
     std::fs::write(cfg_path, serde_json::to_string_pretty(&cfg).unwrap()).unwrap();
     if dir == tiny_dir() {
         for p in ["pi05_base", "pi05_libero", "mid"] {
             let c = Pi05Config::preset(p).unwrap();
-            let name = if p == "mid" { "pi05_mid".to_string() } else { p.to_string() };
-            std::fs::write(root().join(format!("configs/{name}.json")), serde_json::to_string_pretty(&c).unwrap()).unwrap();
+            let name = if p == "mid" {
+                "pi05_mid".to_string()
+            } else {
+                p.to_string()
+            };
+            std::fs::write(
+                root().join(format!("configs/{name}.json")),
+                serde_json::to_string_pretty(&c).unwrap(),
+            )
+            .unwrap();
         }
     }
     let m = Pi05::random(&cfg, 2026, &d).unwrap();
-    save_pi05(&m, &dir.join("ckpt_f32.safetensors"), KeyLayout::Openpi, StoreDtype::F32).unwrap();
+    save_pi05(
+        &m,
+        &dir.join("ckpt_f32.safetensors"),
+        KeyLayout::Openpi,
+        StoreDtype::F32,
+    )
+    .unwrap();
     let inp = synthetic_inputs(&cfg, 2, 31, &d).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
     let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
@@ -58,13 +78,42 @@ fn make_parity_fixture() {
     let actions = sample_noise(&mut rng, shape, &d).mul_scalar(0.5);
     let f = |t: burn::tensor::Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
     let mut map = TensorMap::new();
-    map.insert("images".into(), HostTensor::f32(inp.images.dims().to_vec(), inp.images.to_data().try_to_vec::<f32>().unwrap()));
-    let b2u = |v: &Vec<Vec<bool>>| v.iter().flat_map(|r| r.iter().map(|&x| x as u8)).collect::<Vec<u8>>();
-    map.insert("image_masks".into(), HostTensor::u8(vec![2, cfg.num_cameras], b2u(&inp.image_masks)));
-    map.insert("tokens".into(), HostTensor::i64(inp.tokens.dims().to_vec(), inp.tokens.to_data().convert::<i64>().try_to_vec::<i64>().unwrap()));
-    map.insert("token_masks".into(), HostTensor::u8(vec![2, cfg.max_token_len], b2u(&inp.token_masks)));
+    map.insert(
+        "images".into(),
+        HostTensor::f32(
+            inp.images.dims().to_vec(),
+            inp.images.to_data().try_to_vec::<f32>().unwrap(),
+        ),
+    );
+    let b2u = |v: &Vec<Vec<bool>>| {
+        v.iter()
+            .flat_map(|r| r.iter().map(|&x| x as u8))
+            .collect::<Vec<u8>>()
+    };
+    map.insert(
+        "image_masks".into(),
+        HostTensor::u8(vec![2, cfg.num_cameras], b2u(&inp.image_masks)),
+    );
+    map.insert(
+        "tokens".into(),
+        HostTensor::i64(
+            inp.tokens.dims().to_vec(),
+            inp.tokens
+                .to_data()
+                .convert::<i64>()
+                .try_to_vec::<i64>()
+                .unwrap(),
+        ),
+    );
+    map.insert(
+        "token_masks".into(),
+        HostTensor::u8(vec![2, cfg.max_token_len], b2u(&inp.token_masks)),
+    );
     map.insert("noise".into(), HostTensor::f32(shape.to_vec(), f(noise)));
-    map.insert("actions".into(), HostTensor::f32(shape.to_vec(), f(actions)));
+    map.insert(
+        "actions".into(),
+        HostTensor::f32(shape.to_vec(), f(actions)),
+    );
     map.insert("t".into(), HostTensor::f32(vec![2], vec![0.35, 0.9]));
     write_tensors(&dir.join("inputs.safetensors"), &map).unwrap();
 }
@@ -72,17 +121,29 @@ fn make_parity_fixture() {
 /// `(name, max |rust - ref|, max(1, max |ref|))` for every reference tensor.
 fn compare(cfg: &Pi05Config, dir: &Path) -> Vec<(String, f32, f32)> {
     let d = Device::flex();
-    let (m, _) = load_pi05(&dir.join("ckpt_f32.safetensors"), cfg, &d, &LoadOptions::default()).unwrap();
+    let (m, _) = load_pi05(
+        &dir.join("ckpt_f32.safetensors"),
+        cfg,
+        &d,
+        &LoadOptions::default(),
+    )
+    .unwrap();
     let inputs = read_tensors(&dir.join("inputs.safetensors")).unwrap();
     let got = infer_map(&m, &inputs, "inputs.safetensors", true, &d).unwrap();
     let want = read_tensors(&dir.join("reference.safetensors")).unwrap();
     let mut out = Vec::new();
     for (name, w) in &want {
-        let g = got.get(name).unwrap_or_else(|| panic!("rust output lacks `{name}`"));
+        let g = got
+            .get(name)
+            .unwrap_or_else(|| panic!("rust output lacks `{name}`"));
         assert_eq!(g.shape, w.shape, "{name} shape");
         let (gv, wv) = (g.to_f32(), w.to_f32());
         let scale = wv.iter().fold(0f32, |a, x| a.max(x.abs())).max(1.0);
-        let err = gv.iter().zip(&wv).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let err = gv
+            .iter()
+            .zip(&wv)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         eprintln!("{name}: max|diff| {err:.2e} (max|ref| {scale:.2})");
         out.push((name.clone(), err, scale));
     }
@@ -95,10 +156,19 @@ fn compare(cfg: &Pi05Config, dir: &Path) -> Vec<(String, f32, f32)> {
 
 #[test]
 fn config_files_equal_presets() {
-    for (file, preset) in [("pi05_tiny", "tiny"), ("pi05_base", "pi05_base"), ("pi05_libero", "pi05_libero"), ("pi05_mid", "mid")] {
+    for (file, preset) in [
+        ("pi05_tiny", "tiny"),
+        ("pi05_base", "pi05_base"),
+        ("pi05_libero", "pi05_libero"),
+        ("pi05_mid", "mid"),
+    ] {
         let path = root().join(format!("configs/{file}.json"));
         let cfg = Pi05Config::load(path.to_str().unwrap()).unwrap();
-        assert_eq!(cfg, Pi05Config::preset(preset).unwrap(), "{file}.json drifted from the `{preset}` preset");
+        assert_eq!(
+            cfg,
+            Pi05Config::preset(preset).unwrap(),
+            "{file}.json drifted from the `{preset}` preset"
+        );
     }
     assert!(Pi05Config::load("no_such_preset_or_file").is_err());
 }
@@ -106,9 +176,16 @@ fn config_files_equal_presets() {
 #[test]
 fn tiny_matches_numpy_reference() {
     let cfg = Pi05Config::load(root().join("configs/pi05_tiny.json").to_str().unwrap()).unwrap();
-    assert_eq!(cfg, Pi05Config::tiny(), "configs/pi05_tiny.json drifted from Pi05Config::tiny()");
+    assert_eq!(
+        cfg,
+        Pi05Config::tiny(),
+        "configs/pi05_tiny.json drifted from Pi05Config::tiny()"
+    );
     for (name, err, scale) in compare(&cfg, &tiny_dir()) {
-        assert!(err <= 1e-4 * scale, "{name}: max abs diff {err} > 1e-4 x {scale}");
+        assert!(
+            err <= 1e-4 * scale,
+            "{name}: max abs diff {err} > 1e-4 x {scale}"
+        );
     }
 }
 
@@ -118,7 +195,10 @@ fn compare_parity_dir() {
     let (preset, dir) = env_target();
     let cfg = Pi05Config::load(&preset).unwrap();
     for (name, err, scale) in compare(&cfg, &dir) {
-        assert!(err <= 1e-4 * scale, "{name}: max abs diff {err} > 1e-4 x {scale}");
+        assert!(
+            err <= 1e-4 * scale,
+            "{name}: max abs diff {err} > 1e-4 x {scale}"
+        );
     }
 }
 
@@ -143,8 +223,19 @@ fn run_infer_writes_named_outputs() {
     // a missing input tensor is an error naming it
     let mut inputs = read_tensors(&tiny_dir().join("inputs.safetensors")).unwrap();
     inputs.remove("token_masks");
-    let bad = std::env::temp_dir().join(format!("unimem_infer_bad_{}.safetensors", std::process::id()));
+    let bad = std::env::temp_dir().join(format!(
+        "unimem_infer_bad_{}.safetensors",
+        std::process::id()
+    ));
     write_tensors(&bad, &inputs).unwrap();
-    let e = unimem::model::infer::run_infer(&tiny_dir().join("ckpt_f32.safetensors"), "tiny", &bad, &out, false, &Device::flex()).unwrap_err();
+    let e = unimem::model::infer::run_infer(
+        &tiny_dir().join("ckpt_f32.safetensors"),
+        "tiny",
+        &bad,
+        &out,
+        false,
+        &Device::flex(),
+    )
+    .unwrap_err();
     assert!(format!("{e:#}").contains("token_masks"), "{e:#}");
 }

@@ -4,26 +4,38 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use unimem::model::event_head::{event_loss, gather_z, EventHead, EventHeadConfig, EventLossConfig, EventReduction};
+use unimem::model::event_head::{
+    event_loss, gather_z, EventHead, EventHeadConfig, EventLossConfig, EventReduction,
+};
 use unimem::model::flow::{sample_actions, sample_noise};
-use unimem::model::memory_prompt::{build_memory_prompt, history_string, memory_text, HISTORY_NONE};
+use unimem::model::memory_prompt::{
+    build_memory_prompt, history_string, memory_text, HISTORY_NONE,
+};
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
 use unimem::model::prompt::{PromptBuilder, PromptConfig};
 use unimem::model::unimem::{joint_loss_inputs, sample_with_events};
 
 fn v<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
 }
 
 fn head_cfg(cfg: &Pi05Config) -> EventHeadConfig {
-    EventHeadConfig { hidden: 24, ..EventHeadConfig::reference(cfg.gemma.width, 5) }
+    EventHeadConfig {
+        hidden: 24,
+        ..EventHeadConfig::reference(cfg.gemma.width, 5)
+    }
 }
 
 #[test]
 fn class_weighting_matches_the_reference_formula() {
     let d = Device::flex();
     let c = 4; // 3 events + null
-    let logits: Vec<f32> = (0..3 * c).map(|i| ((i * 7 % 5) as f32 - 2.0) * 0.7).collect();
+    let logits: Vec<f32> = (0..3 * c)
+        .map(|i| ((i * 7 % 5) as f32 - 2.0) * 0.7)
+        .collect();
     let lt = || Tensor::<2>::from_data(TensorData::new(logits.clone(), [3, c]), &d);
     let labels = [1i64, -1, 2];
     // host CE per example
@@ -37,21 +49,33 @@ fn class_weighting_matches_the_reference_formula() {
         })
         .collect();
     let cfg = EventLossConfig::default();
-    assert_eq!((cfg.lambda, cfg.event_weight, cfg.null_weight), (0.1, 1.0, 0.02));
+    assert_eq!(
+        (cfg.lambda, cfg.event_weight, cfg.null_weight),
+        (0.1, 1.0, 0.02)
+    );
     let got = v(event_loss(lt(), &labels, 3, &cfg).unwrap())[0] as f64;
     let want = 0.1 * (ce[0] + 0.02 * ce[1] + ce[2]) / 3.0;
     assert!((got - want).abs() < 1e-6, "{got} vs {want}");
     // the null weight scales only the null example's term
-    let heavy = EventLossConfig { null_weight: 1.0, ..cfg.clone() };
+    let heavy = EventLossConfig {
+        null_weight: 1.0,
+        ..cfg.clone()
+    };
     let got_h = v(event_loss(lt(), &labels, 3, &heavy).unwrap())[0] as f64;
     assert!((got_h - got - 0.1 * 0.98 * ce[1] / 3.0).abs() < 1e-6);
     // all-null batch: 0.02 of the unweighted loss with BatchMean, the unweighted loss when normalised
     let nulls = [-1i64, -1, -1];
-    let plain = EventLossConfig { null_weight: 1.0, ..cfg.clone() };
+    let plain = EventLossConfig {
+        null_weight: 1.0,
+        ..cfg.clone()
+    };
     let u = v(event_loss(lt(), &nulls, 3, &plain).unwrap())[0];
     let w = v(event_loss(lt(), &nulls, 3, &cfg).unwrap())[0];
     assert!((w - 0.02 * u).abs() < 1e-7);
-    let norm = EventLossConfig { reduction: EventReduction::WeightNormalized, ..cfg.clone() };
+    let norm = EventLossConfig {
+        reduction: EventReduction::WeightNormalized,
+        ..cfg.clone()
+    };
     let n = v(event_loss(lt(), &nulls, 3, &norm).unwrap())[0];
     assert!((n - u).abs() < 1e-6);
     let got_n = v(event_loss(lt(), &labels, 3, &norm).unwrap())[0] as f64;
@@ -69,7 +93,11 @@ fn events_come_from_the_same_pass_as_the_actions() {
     let m = Pi05::random(&cfg, 3, &d).unwrap();
     let head = EventHead::random(&head_cfg(&cfg), 4, &d).unwrap();
     let inp = synthetic_inputs(&cfg, 2, 5, &d).unwrap();
-    let noise = sample_noise(&mut ChaCha8Rng::seed_from_u64(1), [2, cfg.action_horizon, cfg.expert.action_dim], &d);
+    let noise = sample_noise(
+        &mut ChaCha8Rng::seed_from_u64(1),
+        [2, cfg.action_horizon, cfg.expert.action_dim],
+        &d,
+    );
     let prefix = m.embed_prefix(&inp).unwrap();
     let (a, p) = sample_with_events(&m, &head, &prefix, noise.clone(), 4).unwrap();
     let want = v(sample_actions(&m, &inp, noise, 4).unwrap());
@@ -87,9 +115,15 @@ fn events_come_from_the_same_pass_as_the_actions() {
     let z = v(gather_z(po.clone(), &prefix.valid).unwrap());
     let last1 = prefix.valid[1].iter().rposition(|&x| x).unwrap();
     assert!(last1 < cfg.prefix_len() - 1);
-    let row = v(po.narrow(0, 1, 1).narrow(1, last1, 1).reshape([cfg.gemma.width]));
+    let row = v(po
+        .narrow(0, 1, 1)
+        .narrow(1, last1, 1)
+        .reshape([cfg.gemma.width]));
     assert_eq!(&z[cfg.gemma.width..], &row[..]);
-    let direct = v(head.probs(Tensor::from_data(TensorData::new(z, [2, cfg.gemma.width]), &d)));
+    let direct = v(head.probs(Tensor::from_data(
+        TensorData::new(z, [2, cfg.gemma.width]),
+        &d,
+    )));
     assert!(direct.iter().zip(&probs).all(|(x, y)| (x - y).abs() < 1e-6));
 }
 
@@ -105,15 +139,41 @@ fn event_loss_gradient_reaches_the_backbone() {
     let actions = sample_noise(&mut rng, shape, &d);
     let noise = sample_noise(&mut rng, shape, &d);
     // event-only objective: λ = 1, and flow removed below by using the event term alone
-    let lc = EventLossConfig { lambda: 1.0, ..EventLossConfig::default() };
-    let out = joint_loss_inputs(&m, &head, &inp, actions.clone(), noise.clone(), &[0.3, 0.6], &[2, -1], &lc, Some(&mut rng)).unwrap();
+    let lc = EventLossConfig {
+        lambda: 1.0,
+        ..EventLossConfig::default()
+    };
+    let out = joint_loss_inputs(
+        &m,
+        &head,
+        &inp,
+        actions.clone(),
+        noise.clone(),
+        &[0.3, 0.6],
+        &[2, -1],
+        &lc,
+        Some(&mut rng),
+    )
+    .unwrap();
     let total = v(out.total.clone())[0];
     assert!((total - v(out.flow.clone())[0] - v(out.event.clone())[0]).abs() < 1e-6);
     let raw = out.event.backward();
-    let nz = |g: Option<Tensor<2>>| g.map(|g| g.abs().sum().into_scalar::<f32>() > 0.0).unwrap_or(false);
-    assert!(nz(m.gemma.layers[0].block.q.weight.grad(&raw)), "event loss does not reach gemma layer 0");
-    assert!(nz(m.gemma.embed.grad(&raw)), "event loss does not reach the embedding");
-    assert!(nz(m.siglip.patch.weight.grad(&raw)), "event loss does not reach SigLIP");
+    let nz = |g: Option<Tensor<2>>| {
+        g.map(|g| g.abs().sum().into_scalar::<f32>() > 0.0)
+            .unwrap_or(false)
+    };
+    assert!(
+        nz(m.gemma.layers[0].block.q.weight.grad(&raw)),
+        "event loss does not reach gemma layer 0"
+    );
+    assert!(
+        nz(m.gemma.embed.grad(&raw)),
+        "event loss does not reach the embedding"
+    );
+    assert!(
+        nz(m.siglip.patch.weight.grad(&raw)),
+        "event loss does not reach SigLIP"
+    );
     assert!(nz(head.fc1.weight.grad(&raw)));
     // the expert does not feed z_t: no gradient there from the event term
     assert!(!nz(m.expert.layers[0].block.q.weight.grad(&raw)));
@@ -122,7 +182,18 @@ fn event_loss_gradient_reaches_the_backbone() {
     let mut opt_h = AdamConfig::new().init();
     let mut ev = Vec::new();
     for _ in 0..5 {
-        let o = joint_loss_inputs::<ChaCha8Rng>(&m, &head, &inp, actions.clone(), noise.clone(), &[0.3, 0.6], &[2, 0], &lc, None).unwrap();
+        let o = joint_loss_inputs::<ChaCha8Rng>(
+            &m,
+            &head,
+            &inp,
+            actions.clone(),
+            noise.clone(),
+            &[0.3, 0.6],
+            &[2, 0],
+            &lc,
+            None,
+        )
+        .unwrap();
         ev.push(v(o.event.clone())[0]);
         let mut raw = o.total.backward();
         let gm = GradientsParams::from_module(&mut raw, &m);
@@ -132,7 +203,15 @@ fn event_loss_gradient_reaches_the_backbone() {
     }
     assert!(ev[4] < ev[0], "event losses {ev:?}");
     // dropout is reproducible from its seed and active only with an RNG
-    let z = Tensor::<2>::from_data(TensorData::new((0..2 * cfg.gemma.width).map(|i| (i as f32 * 0.1).sin()).collect::<Vec<f32>>(), [2, cfg.gemma.width]), &d);
+    let z = Tensor::<2>::from_data(
+        TensorData::new(
+            (0..2 * cfg.gemma.width)
+                .map(|i| (i as f32 * 0.1).sin())
+                .collect::<Vec<f32>>(),
+            [2, cfg.gemma.width],
+        ),
+        &d,
+    );
     let l1 = v(head.logits(z.clone(), Some(&mut ChaCha8Rng::seed_from_u64(7))));
     let l2 = v(head.logits(z.clone(), Some(&mut ChaCha8Rng::seed_from_u64(7))));
     let l0 = v(head.logits::<ChaCha8Rng>(z, None));
@@ -143,16 +222,37 @@ fn event_loss_gradient_reaches_the_backbone() {
 #[test]
 fn memory_prompt_format() {
     assert_eq!(history_string::<&str>(&[]), "History: none");
-    assert_eq!(history_string(&["scooped beans", "poured beans"]), "History: scooped beans, poured beans");
+    assert_eq!(
+        history_string(&["scooped beans", "poured beans"]),
+        "History: scooped beans, poured beans"
+    );
     assert_eq!(
         memory_text(" pick_up\ncup", Some("History: grabbed box"), &[0.0, -1.0]),
         "Task: pick up cup, History: grabbed box, State: 128 0;\nAction: "
     );
-    assert_eq!(memory_text("a", Some(HISTORY_NONE), &[1.0]), "Task: a, History: none, State: 255;\nAction: ");
-    assert_eq!(memory_text("a", None, &[1.0]), "Task: a, State: 255;\nAction: ");
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json");
-    let path = if path.exists() { path } else { "/work/shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json".into() };
-    let pb = PromptBuilder::from_file(&path, PromptConfig { max_len: 64, ..Default::default() }).unwrap();
+    assert_eq!(
+        memory_text("a", Some(HISTORY_NONE), &[1.0]),
+        "Task: a, History: none, State: 255;\nAction: "
+    );
+    assert_eq!(
+        memory_text("a", None, &[1.0]),
+        "Task: a, State: 255;\nAction: "
+    );
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json");
+    let path = if path.exists() {
+        path
+    } else {
+        "/work/shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json".into()
+    };
+    let pb = PromptBuilder::from_file(
+        &path,
+        PromptConfig {
+            max_len: 64,
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let with = build_memory_prompt(&pb, "pick cup", Some("History: grabbed box"), &[0.1]).unwrap();
     let without = build_memory_prompt(&pb, "pick cup", None, &[0.1]).unwrap();
     assert_eq!(with.ids.len(), 64);
@@ -160,6 +260,17 @@ fn memory_prompt_format() {
     // no history key = exactly the plain pi0.5 prompt
     assert_eq!(without.ids, pb.build("pick cup", Some(&[0.1])).unwrap().ids);
     assert!(with.mask.iter().filter(|&&m| m).count() > without.mask.iter().filter(|&&m| m).count());
-    let short = PromptBuilder::from_file(&path, PromptConfig { max_len: 6, ..Default::default() }).unwrap();
-    assert!(build_memory_prompt(&short, "pick cup", Some("History: grabbed box"), &[0.1]).unwrap().truncated);
+    let short = PromptBuilder::from_file(
+        &path,
+        PromptConfig {
+            max_len: 6,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        build_memory_prompt(&short, "pick cup", Some("History: grabbed box"), &[0.1])
+            .unwrap()
+            .truncated
+    );
 }

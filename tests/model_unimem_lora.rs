@@ -6,12 +6,17 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use unimem::model::event_head::{EventHead, EventHeadConfig, EventLossConfig};
 use unimem::model::flow::sample_noise;
-use unimem::model::lora::{apply_lora, count_adapters, load_adapters, merge, save_adapters, LoraConfig, LoraInit, LoraPart};
+use unimem::model::lora::{
+    apply_lora, count_adapters, load_adapters, merge, save_adapters, LoraConfig, LoraInit, LoraPart,
+};
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config, Pi05Inputs};
 use unimem::model::unimem::joint_loss_inputs;
 
 fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap()
 }
 
 fn v_t(m: &Pi05, inp: &Pi05Inputs, x: Tensor<3>) -> Vec<f32> {
@@ -20,22 +25,40 @@ fn v_t(m: &Pi05, inp: &Pi05Inputs, x: Tensor<3>) -> Vec<f32> {
 }
 
 fn maxdiff(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 fn setup(d: &Device) -> (Pi05Config, Pi05, Pi05Inputs, Tensor<3>) {
     let cfg = Pi05Config::tiny();
     let m = Pi05::random(&cfg, 23, d).unwrap();
     let inp = synthetic_inputs(&cfg, 2, 3, d).unwrap();
-    let x = sample_noise(&mut ChaCha8Rng::seed_from_u64(4), [2, cfg.action_horizon, cfg.expert.action_dim], d);
+    let x = sample_noise(
+        &mut ChaCha8Rng::seed_from_u64(4),
+        [2, cfg.action_horizon, cfg.expert.action_dim],
+        d,
+    );
     (cfg, m, inp, x)
 }
 
 fn small_ranks() -> LoraConfig {
-    let t: Vec<String> = ["q", "kv", "o", "gate", "up", "down"].iter().map(|s| s.to_string()).collect();
+    let t: Vec<String> = ["q", "kv", "o", "gate", "up", "down"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     LoraConfig {
-        gemma: Some(LoraPart { rank: 4, alpha: 4.0, targets: t.clone() }),
-        expert: Some(LoraPart { rank: 8, alpha: 8.0, targets: t }),
+        gemma: Some(LoraPart {
+            rank: 4,
+            alpha: 4.0,
+            targets: t.clone(),
+        }),
+        expert: Some(LoraPart {
+            rank: 8,
+            alpha: 8.0,
+            targets: t,
+        }),
         init_std: 0.05,
         ..LoraConfig::default()
     }
@@ -46,8 +69,23 @@ fn defaults_match_the_reference() {
     let c = LoraConfig::default();
     let (g, e) = (c.gemma.unwrap(), c.expert.unwrap());
     assert_eq!((g.rank, g.alpha, e.rank, e.alpha), (16, 16.0, 32, 32.0));
-    assert_eq!((c.init, c.init_std, c.train_vision, c.train_action_projections), (LoraInit::Openpi, 0.01, true, true));
-    let bad = LoraConfig { gemma: Some(LoraPart { rank: 2, alpha: 2.0, targets: vec!["qkv".into()] }), ..LoraConfig::default() };
+    assert_eq!(
+        (
+            c.init,
+            c.init_std,
+            c.train_vision,
+            c.train_action_projections
+        ),
+        (LoraInit::Openpi, 0.01, true, true)
+    );
+    let bad = LoraConfig {
+        gemma: Some(LoraPart {
+            rank: 2,
+            alpha: 2.0,
+            targets: vec!["qkv".into()],
+        }),
+        ..LoraConfig::default()
+    };
     let d = Device::flex();
     assert!(apply_lora(Pi05::random(&Pi05Config::tiny(), 1, &d).unwrap(), &bad).is_err());
 }
@@ -59,7 +97,15 @@ fn frozen_base_is_bitwise_unchanged_and_adapters_train() {
     let m = apply_lora(base, &small_ranks()).unwrap();
     // 7 matrices (q, k, v, o, gate, up, down) per layer, both experts
     assert_eq!(count_adapters(&m), 7 * 2 * cfg.gemma.depth);
-    let mut head = EventHead::init(&EventHeadConfig { hidden: 16, ..EventHeadConfig::reference(cfg.gemma.width, 3) }, 1, &d).unwrap();
+    let mut head = EventHead::init(
+        &EventHeadConfig {
+            hidden: 16,
+            ..EventHeadConfig::reference(cfg.gemma.width, 3)
+        },
+        1,
+        &d,
+    )
+    .unwrap();
     let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let actions = sample_noise(&mut rng, shape, &d);
@@ -70,29 +116,94 @@ fn frozen_base_is_bitwise_unchanged_and_adapters_train() {
     let embed = host(m.gemma.embed.val());
     let ada = host(m.expert.layers[0].pre_attn.dense.weight.val());
     let a0 = host(m.gemma.layers[0].block.q.weight.adapter().unwrap().a.val());
-    let b0 = host(m.expert.layers[1].block.down.weight.adapter().unwrap().b.val());
+    let b0 = host(
+        m.expert.layers[1]
+            .block
+            .down
+            .weight
+            .adapter()
+            .unwrap()
+            .b
+            .val(),
+    );
     let patch = host(m.siglip.patch.weight.val());
     let proj = host(m.siglip.proj.weight.val());
     let act_in = host(m.expert.action_in.weight.val());
     let fc1 = host(head.fc1.weight.val());
     let mut opt = AdamConfig::new().init();
     let mut opt_h = AdamConfig::new().init();
-    let out = joint_loss_inputs(&m, &head, &inp, actions, noise, &[0.3, 0.6], &[1, -1], &EventLossConfig::default(), Some(&mut rng)).unwrap();
+    let out = joint_loss_inputs(
+        &m,
+        &head,
+        &inp,
+        actions,
+        noise,
+        &[0.3, 0.6],
+        &[1, -1],
+        &EventLossConfig::default(),
+        Some(&mut rng),
+    )
+    .unwrap();
     let mut raw = out.total.backward();
     let g = GradientsParams::from_module(&mut raw, &m);
     let gh = GradientsParams::from_module(&mut raw, &head);
     let m = opt.step(1e-2, m, g);
     head = opt_h.step(1e-2, head, gh);
-    assert_eq!(host(m.gemma.layers[0].block.q.weight.base()), q_base, "frozen Gemma q changed");
-    assert_eq!(host(m.expert.layers[1].block.down.weight.base()), down_base, "frozen expert down changed");
-    assert_eq!(host(m.gemma.layers[0].pre_attn.weight.val()), norm, "frozen norm changed");
+    assert_eq!(
+        host(m.gemma.layers[0].block.q.weight.base()),
+        q_base,
+        "frozen Gemma q changed"
+    );
+    assert_eq!(
+        host(m.expert.layers[1].block.down.weight.base()),
+        down_base,
+        "frozen expert down changed"
+    );
+    assert_eq!(
+        host(m.gemma.layers[0].pre_attn.weight.val()),
+        norm,
+        "frozen norm changed"
+    );
     assert_eq!(host(m.gemma.embed.val()), embed, "frozen embedding changed");
-    assert_eq!(host(m.expert.layers[0].pre_attn.dense.weight.val()), ada, "frozen adaRMS changed");
-    assert_ne!(host(m.gemma.layers[0].block.q.weight.adapter().unwrap().a.val()), a0, "Gemma adapter A did not train");
-    assert_ne!(host(m.expert.layers[1].block.down.weight.adapter().unwrap().b.val()), b0, "expert adapter B did not train");
-    assert_ne!(host(m.siglip.patch.weight.val()), patch, "SigLIP must train fully");
-    assert_ne!(host(m.siglip.proj.weight.val()), proj, "the vision projector must train");
-    assert_ne!(host(m.expert.action_in.weight.val()), act_in, "action_in must train");
+    assert_eq!(
+        host(m.expert.layers[0].pre_attn.dense.weight.val()),
+        ada,
+        "frozen adaRMS changed"
+    );
+    assert_ne!(
+        host(m.gemma.layers[0].block.q.weight.adapter().unwrap().a.val()),
+        a0,
+        "Gemma adapter A did not train"
+    );
+    assert_ne!(
+        host(
+            m.expert.layers[1]
+                .block
+                .down
+                .weight
+                .adapter()
+                .unwrap()
+                .b
+                .val()
+        ),
+        b0,
+        "expert adapter B did not train"
+    );
+    assert_ne!(
+        host(m.siglip.patch.weight.val()),
+        patch,
+        "SigLIP must train fully"
+    );
+    assert_ne!(
+        host(m.siglip.proj.weight.val()),
+        proj,
+        "the vision projector must train"
+    );
+    assert_ne!(
+        host(m.expert.action_in.weight.val()),
+        act_in,
+        "action_in must train"
+    );
     assert_ne!(host(head.fc1.weight.val()), fc1, "event head must train");
 }
 
@@ -100,14 +211,19 @@ fn frozen_base_is_bitwise_unchanged_and_adapters_train() {
 fn vision_can_be_frozen_by_config() {
     let d = Device::flex().autodiff();
     let (cfg, base, inp, _) = setup(&d);
-    let lc = LoraConfig { train_vision: false, ..small_ranks() };
+    let lc = LoraConfig {
+        train_vision: false,
+        ..small_ranks()
+    };
     let m = apply_lora(base, &lc).unwrap();
     let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let a = sample_noise(&mut rng, shape, &d);
     let n = sample_noise(&mut rng, shape, &d);
     let patch = host(m.siglip.patch.weight.val());
-    let loss = unimem::model::flow::flow_loss(&m, &inp, a, n, &[0.5, 0.5]).unwrap().loss;
+    let loss = unimem::model::flow::flow_loss(&m, &inp, a, n, &[0.5, 0.5])
+        .unwrap()
+        .loss;
     let g = GradientsParams::from_grads(loss.backward(), &m);
     let m = AdamConfig::new().init().step(1e-2, m, g);
     assert_eq!(host(m.siglip.patch.weight.val()), patch);
@@ -119,12 +235,22 @@ fn merged_equals_unmerged_and_adapters_round_trip() {
     let (cfg, base, inp, x) = setup(&d);
     let plain = v_t(&base, &inp, x.clone());
     // zero-B starts exactly at the base; the openpi init does not
-    let zb = apply_lora(Pi05::random(&cfg, 23, &d).unwrap(), &LoraConfig { init: LoraInit::ZeroB, ..small_ranks() }).unwrap();
+    let zb = apply_lora(
+        Pi05::random(&cfg, 23, &d).unwrap(),
+        &LoraConfig {
+            init: LoraInit::ZeroB,
+            ..small_ranks()
+        },
+    )
+    .unwrap();
     // (float-level: base + 0·… goes through another matmul layout)
     assert!(maxdiff(&v_t(&zb, &inp, x.clone()), &plain) < 1e-6);
     let m = apply_lora(base, &small_ranks()).unwrap();
     let adapted = v_t(&m, &inp, x.clone());
-    assert!(maxdiff(&adapted, &plain) > 1e-4, "openpi init should move the outputs");
+    assert!(
+        maxdiff(&adapted, &plain) > 1e-4,
+        "openpi init should move the outputs"
+    );
     // save the adapters apart, reload onto a fresh base: same outputs
     let path = std::env::temp_dir().join(format!("unimem_lora_{}.safetensors", std::process::id()));
     let n = save_adapters(&m, &path).unwrap();
@@ -132,13 +258,22 @@ fn merged_equals_unmerged_and_adapters_round_trip() {
     let re = load_adapters(Pi05::random(&cfg, 23, &d).unwrap(), &small_ranks(), &path).unwrap();
     assert!(maxdiff(&v_t(&re, &inp, x.clone()), &adapted) < 1e-6);
     // a config with other ranks does not fit the file
-    assert!(load_adapters(Pi05::random(&cfg, 23, &d).unwrap(), &LoraConfig::default(), &path).is_err());
+    assert!(load_adapters(
+        Pi05::random(&cfg, 23, &d).unwrap(),
+        &LoraConfig::default(),
+        &path
+    )
+    .is_err());
     let _ = std::fs::remove_file(&path);
     // merge for export: no adapters left, same outputs, and the exported weights rebuild it
     let merged = merge(m);
     assert_eq!(count_adapters(&merged), 0);
     let mv = v_t(&merged, &inp, x.clone());
-    assert!(maxdiff(&mv, &adapted) < 1e-5, "merged vs unmerged: {}", maxdiff(&mv, &adapted));
+    assert!(
+        maxdiff(&mv, &adapted) < 1e-5,
+        "merged vs unmerged: {}",
+        maxdiff(&mv, &adapted)
+    );
     let mut w = merged.export();
     let rebuilt = Pi05::from_weights(&cfg, &mut w, &d).unwrap();
     assert!(maxdiff(&v_t(&rebuilt, &inp, x), &mv) < 1e-6);

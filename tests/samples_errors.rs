@@ -11,9 +11,18 @@ fn unlabeled_dataset_names_unimem_label() {
     let cfg = config("TapScoopPour");
     let ds = Dataset::open(&root().join("data-samples/xarm_tapscooppour_v21")).unwrap();
     let e = format!("{:#}", SampleIndex::load(&ds, &cfg).unwrap_err());
-    assert!(e.contains("not labeled") && e.contains("unimem label"), "{e}");
+    assert!(
+        e.contains("not labeled") && e.contains("unimem label"),
+        "{e}"
+    );
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_unimem"))
-        .args(["samples", "--task", "TapScoopPour", "--dataset", "data-samples/xarm_tapscooppour_v21"])
+        .args([
+            "samples",
+            "--task",
+            "TapScoopPour",
+            "--dataset",
+            "data-samples/xarm_tapscooppour_v21",
+        ])
         .current_dir(root())
         .output()
         .unwrap();
@@ -26,12 +35,21 @@ fn decisive_range_with_unknown_event_fails_at_load_with_its_line() {
     let tmp = tempfile::tempdir().unwrap();
     let p = tmp.path().join("bad.yaml");
     std::fs::write(&p, "task: TapScoopPour\nnum_frames: 4\ndecisive:\n  - {after: scoop, frames: 10}\n  - {after: scooop, offset: 2, frames: 10}\n").unwrap();
-    let e = unimem::cli::samples::resolve_config(None, Some(&p), Some(&root().join("tasks"))).unwrap_err().to_string();
-    assert!(e.contains("bad.yaml:5:") && e.contains("scooop") && e.contains("scoop"), "{e}");
+    let e = unimem::cli::samples::resolve_config(None, Some(&p), Some(&root().join("tasks")))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("bad.yaml:5:") && e.contains("scooop") && e.contains("scoop"),
+        "{e}"
+    );
     // Unknown keys and bad values are load errors too.
-    let e = SamplesConfig::parse("num_frame: 4\n", &p).unwrap_err().to_string();
+    let e = SamplesConfig::parse("num_frame: 4\n", &p)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("num_frame"), "{e}");
-    let e = SamplesConfig::parse("text_dropout: 1.5\n", &p).unwrap_err().to_string();
+    let e = SamplesConfig::parse("text_dropout: 1.5\n", &p)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains(":1:") && e.contains("probability"), "{e}");
 }
 
@@ -41,7 +59,8 @@ fn every_shipped_config_loads_against_its_task() {
     let mut n = 0;
     for e in std::fs::read_dir(&dir).unwrap() {
         let p = e.unwrap().path();
-        let c = unimem::cli::samples::resolve_config(None, Some(&p), Some(&root().join("tasks"))).unwrap();
+        let c = unimem::cli::samples::resolve_config(None, Some(&p), Some(&root().join("tasks")))
+            .unwrap();
         assert_eq!(c.task.as_deref(), p.file_stem().and_then(|s| s.to_str()));
         n += 1;
     }
@@ -87,12 +106,21 @@ fn corrupt_frames_fail_with_episode_and_timestamp_or_are_counted() {
     cfg.mode = unimem::samples::Mode::NoMemory;
     let idx = index(&dst, &cfg);
     let n = idx.episodes[0].len;
-    let plans: Vec<_> = (0..n).step_by(3).map(|t| plan_at(&idx, &cfg, 0, t, 0)).collect();
+    let plans: Vec<_> = (0..n)
+        .step_by(3)
+        .map(|t| plan_at(&idx, &cfg, 0, t, 0))
+        .collect();
     let strict = Loader::new(idx.clone(), cfg.clone(), 1, false).unwrap();
     let e = format!("{:#}", strict.load(plans.clone()).unwrap_err());
-    assert!(e.contains("episode 0") && e.contains("timestamp") && e.contains("--skip-bad-frames"), "{e}");
+    assert!(
+        e.contains("episode 0") && e.contains("timestamp") && e.contains("--skip-bad-frames"),
+        "{e}"
+    );
     let lenient = Loader::new(idx, cfg, 1, true).unwrap();
     let b = lenient.load(plans).unwrap();
     assert!(b.skipped_frames > 0, "bad frames are counted");
-    assert!(b.skipped_frames < b.plans.len() * 2, "good frames still decode");
+    assert!(
+        b.skipped_frames < b.plans.len() * 2,
+        "good frames still decode"
+    );
 }

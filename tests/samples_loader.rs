@@ -31,10 +31,25 @@ fn same_batches_for_any_thread_count_cache_or_prefetch() {
     b.reverse();
     for (x, y) in a.iter().zip(&b) {
         assert_eq!(x.plans, y.plans);
-        assert!(x.images == y.images, "batch {} differs between 1 and 2 threads", x.number);
-        assert_eq!(x.images, nocache.batch(x.number).unwrap().images, "the cache changes no bytes");
+        assert!(
+            x.images == y.images,
+            "batch {} differs between 1 and 2 threads",
+            x.number
+        );
+        assert_eq!(
+            x.images,
+            nocache.batch(x.number).unwrap().images,
+            "the cache changes no bytes"
+        );
     }
-    assert!(two.stats.cache_hits.load(std::sync::atomic::Ordering::Relaxed) > 0 && two.cache_bytes().0 > 0 && two.cache_bytes().1 > 0);
+    assert!(
+        two.stats
+            .cache_hits
+            .load(std::sync::atomic::Ordering::Relaxed)
+            > 0
+            && two.cache_bytes().0 > 0
+            && two.cache_bytes().1 > 0
+    );
     assert_eq!(nocache.cache_bytes(), (0, 0));
     // The prefetching stream yields the same batches in order.
     let l = Arc::new(Loader::new(idx, cfg, 2, false).unwrap());
@@ -63,7 +78,10 @@ fn stream_is_endless_and_drops_cleanly() {
         let got: Vec<_> = s.take(3).map(|b| b.unwrap().number).collect();
         assert_eq!(got, vec![frames / 2 - 1, frames / 2, frames / 2 + 1]);
     } // dropped while the producer is blocked on a full channel: must join, not hang
-    assert!(Arc::strong_count(&l) == 1, "the producer thread released the loader");
+    assert!(
+        Arc::strong_count(&l) == 1,
+        "the producer thread released the loader"
+    );
 }
 
 #[test]
@@ -79,8 +97,14 @@ fn images_are_letterboxed_frames_of_the_right_source() {
     // 96x72 fits as 224x168: 28 black rows above and below.
     for c in 0..2 {
         let cur = b.image(0, c, 3);
-        assert!(cur[..28 * 224 * 3].iter().all(|&x| x == 0) && cur[196 * 224 * 3..].iter().all(|&x| x == 0));
-        assert!(cur[28 * 224 * 3..196 * 224 * 3].iter().any(|&x| x > 16), "picture content");
+        assert!(
+            cur[..28 * 224 * 3].iter().all(|&x| x == 0)
+                && cur[196 * 224 * 3..].iter().all(|&x| x == 0)
+        );
+        assert!(
+            cur[28 * 224 * 3..196 * 224 * 3].iter().any(|&x| x > 16),
+            "picture content"
+        );
         for (j, s) in p.slots[c].iter().enumerate() {
             let img = b.image(0, c, j);
             match *s {
@@ -89,7 +113,10 @@ fn images_are_letterboxed_frames_of_the_right_source() {
                     // The same pixels as that frame loaded as a current frame.
                     let q = plan_at(&idx, &cfg, 1, frame, 0);
                     let bq = l.load(vec![q]).unwrap();
-                    assert!(bq.image(0, c, 3) == img, "camera {c} slot {j}: keyframe pixels are frame {frame}'s");
+                    assert!(
+                        bq.image(0, c, 3) == img,
+                        "camera {c} slot {j}: keyframe pixels are frame {frame}'s"
+                    );
                 }
                 _ => {}
             }
@@ -132,7 +159,14 @@ fn cli_prints_counts_and_writes_a_contact_sheet() {
     let tmp = tempfile::tempdir().unwrap();
     let sheet = tmp.path().join("sheet.png");
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_unimem"))
-        .args(["samples", "--task", "TapScoopPour", "--draws", "2000", "--sheet"])
+        .args([
+            "samples",
+            "--task",
+            "TapScoopPour",
+            "--draws",
+            "2000",
+            "--sheet",
+        ])
         .arg(&sheet)
         .arg("--dataset")
         .arg(xarm())
@@ -140,11 +174,21 @@ fn cli_prints_counts_and_writes_a_contact_sheet() {
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{}\n{}", stdout, String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        stdout,
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(stdout.contains("effective decisive share"), "{stdout}");
-    assert!(stdout.contains("History: human tap, grabbed spoon"), "{stdout}");
+    assert!(
+        stdout.contains("History: human tap, grabbed spoon"),
+        "{stdout}"
+    );
     assert!(stdout.contains("scoop"), "{stdout}");
-    let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&sheet).unwrap()));
+    let dec = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(&sheet).unwrap(),
+    ));
     let r = dec.read_info().unwrap();
     assert!(r.info().width > 224 * 4 && r.info().height > 4 * 112);
 }
@@ -152,8 +196,18 @@ fn cli_prints_counts_and_writes_a_contact_sheet() {
 #[test]
 fn frame_cache_stays_within_budget_and_evicts_least_recently_used() {
     use unimem::samples::loader::{FrameCache, FrameKey, Native};
-    let frame = |v: u8| Arc::new(Native { width: 10, height: 10, data: vec![v; 300] });
-    let key = |f: usize| FrameKey { camera: 0, episode: 0, frame: f };
+    let frame = |v: u8| {
+        Arc::new(Native {
+            width: 10,
+            height: 10,
+            data: vec![v; 300],
+        })
+    };
+    let key = |f: usize| FrameKey {
+        camera: 0,
+        episode: 0,
+        frame: f,
+    };
     let mut c = FrameCache::new(1000); // room for 3 frames of 300 bytes
     for f in 0..3 {
         c.insert(key(f), frame(f as u8));
@@ -161,7 +215,10 @@ fn frame_cache_stays_within_budget_and_evicts_least_recently_used() {
     assert!(c.get(&key(0)).is_some()); // 0 is now the most recent
     c.insert(key(3), frame(3));
     assert_eq!((c.len(), c.bytes()), (3, 900));
-    assert!(c.get(&key(1)).is_none(), "the least recently used frame went first");
+    assert!(
+        c.get(&key(1)).is_none(),
+        "the least recently used frame went first"
+    );
     assert!(c.get(&key(0)).is_some() && c.get(&key(2)).is_some() && c.get(&key(3)).is_some());
     let mut none = FrameCache::new(0);
     none.insert(key(0), frame(0));

@@ -7,7 +7,9 @@ use std::collections::BTreeMap;
 
 use samples_support::*;
 use unimem::samples::build::HISTORY_NONE;
-use unimem::samples::{memory_at, plan_at, plan_draw, windows_from_labels, ActionPad, Mode, Padding, Slot, Window};
+use unimem::samples::{
+    memory_at, plan_at, plan_draw, windows_from_labels, ActionPad, Mode, Padding, Slot, Window,
+};
 
 fn phrases(h: &str) -> Vec<String> {
     let body = h.strip_prefix("History: ").expect("History prefix");
@@ -25,17 +27,44 @@ fn window_scan_follows_the_reference() {
     assert_eq!(
         w,
         vec![
-            Window { id: 0, frames: vec![1, 2] },
-            Window { id: 1, frames: vec![5, 6] },
-            Window { id: 0, frames: vec![9, 10] },
+            Window {
+                id: 0,
+                frames: vec![1, 2]
+            },
+            Window {
+                id: 1,
+                frames: vec![5, 6]
+            },
+            Window {
+                id: 0,
+                frames: vec![9, 10]
+            },
         ]
     );
     let w1 = windows_from_labels(&[-1, 3, 3, -1, 3, 4], 5);
-    assert_eq!(w1, vec![Window { id: 3, frames: vec![1, 2, 4] }, Window { id: 4, frames: vec![5] }]);
+    assert_eq!(
+        w1,
+        vec![
+            Window {
+                id: 3,
+                frames: vec![1, 2, 4]
+            },
+            Window {
+                id: 4,
+                frames: vec![5]
+            }
+        ]
+    );
     // Memory at t: windows started before t, newest `cap`.
     assert!(memory_at(&w, 1, 3).is_empty());
     assert_eq!(memory_at(&w, 2, 3).len(), 1);
-    assert_eq!(memory_at(&w, 11, 2).iter().map(|x| x.frames[0]).collect::<Vec<_>>(), vec![5, 9]);
+    assert_eq!(
+        memory_at(&w, 11, 2)
+            .iter()
+            .map(|x| x.frames[0])
+            .collect::<Vec<_>>(),
+        vec![5, 9]
+    );
     assert_eq!(w[0].candidates(2), &[1]);
 }
 
@@ -53,9 +82,19 @@ fn no_future_leakage() {
                 for slot in &s[..s.len() - 1] {
                     if let Slot::Keyframe { frame, event } = *slot {
                         keyframes += 1;
-                        assert!(frame < t, "episode {e} t {t}: keyframe {frame} is not in the past");
-                        assert_eq!(ep.labels[frame], event, "keyframe {frame} carries its event's label");
-                        let w = ep.windows.iter().find(|w| w.frames.contains(&frame)).expect("keyframe inside a window");
+                        assert!(
+                            frame < t,
+                            "episode {e} t {t}: keyframe {frame} is not in the past"
+                        );
+                        assert_eq!(
+                            ep.labels[frame], event,
+                            "keyframe {frame} carries its event's label"
+                        );
+                        let w = ep
+                            .windows
+                            .iter()
+                            .find(|w| w.frames.contains(&frame))
+                            .expect("keyframe inside a window");
                         assert!(w.frames.len() <= cfg.keyframe_window);
                     }
                 }
@@ -74,11 +113,17 @@ fn no_future_leakage() {
                 phrases_seen += 1;
             }
             for (ph, n) in shown {
-                assert!(have.get(&ph).copied().unwrap_or(0) >= n, "episode {e} t {t}: History shows {ph:?} before its window ended");
+                assert!(
+                    have.get(&ph).copied().unwrap_or(0) >= n,
+                    "episode {e} t {t}: History shows {ph:?} before its window ended"
+                );
             }
         }
     }
-    assert!(keyframes > 10_000 && phrases_seen > 5_000, "the check saw real keyframes ({keyframes}) and phrases ({phrases_seen})");
+    assert!(
+        keyframes > 10_000 && phrases_seen > 5_000,
+        "the check saw real keyframes ({keyframes}) and phrases ({phrases_seen})"
+    );
 }
 
 #[test]
@@ -89,7 +134,10 @@ fn the_leak_tally_catches_a_history_inside_its_window() {
     let r = unimem::cli::samples::tally(&idx, &cfg, 100);
     assert!(r.history_before_window_end > 0);
     let x = config("TapScoopPour");
-    assert_eq!(unimem::cli::samples::tally(&index(xarm(), &x), &x, 100).history_before_window_end, 0);
+    assert_eq!(
+        unimem::cli::samples::tally(&index(xarm(), &x), &x, 100).history_before_window_end,
+        0
+    );
 }
 
 #[test]
@@ -104,7 +152,11 @@ fn cap_and_drop_oldest() {
                 let p = plan_at(&idx, &cfg, e, t, t as u64);
                 let started: Vec<&Window> = ep.windows.iter().filter(|w| w.frames[0] < t).collect();
                 let keep = &started[started.len().saturating_sub(k - 1)..];
-                assert_eq!(p.memory, keep.iter().map(|w| w.id).collect::<Vec<_>>(), "K={k} episode {e} t {t}");
+                assert_eq!(
+                    p.memory,
+                    keep.iter().map(|w| w.id).collect::<Vec<_>>(),
+                    "K={k} episode {e} t {t}"
+                );
                 full_memories += (started.len() > k - 1) as usize;
                 for s in &p.slots {
                     assert_eq!(s.len(), k);
@@ -114,7 +166,10 @@ fn cap_and_drop_oldest() {
                         match s[pads + j] {
                             Slot::Keyframe { frame, event } => {
                                 assert_eq!(event, w.id);
-                                assert!(w.candidates(t).contains(&frame), "keyframe from its own window, oldest first");
+                                assert!(
+                                    w.candidates(t).contains(&frame),
+                                    "keyframe from its own window, oldest first"
+                                );
                             }
                             other => panic!("expected a keyframe, got {other:?}"),
                         }
@@ -123,7 +178,10 @@ fn cap_and_drop_oldest() {
             }
         }
         if (2..=4).contains(&k) {
-            assert!(full_memories > 0, "K={k}: some samples had to drop old events");
+            assert!(
+                full_memories > 0,
+                "K={k}: some samples had to drop old events"
+            );
         }
     }
 }
@@ -137,7 +195,17 @@ fn keyframes_are_drawn_independently_per_camera() {
         .episodes
         .iter()
         .enumerate()
-        .flat_map(|(e, ep)| (0..ep.len).map(move |t| (memory_at(&ep.windows, t, 3).last().map_or(0, |w| w.candidates(t).len()), e, t)))
+        .flat_map(|(e, ep)| {
+            (0..ep.len).map(move |t| {
+                (
+                    memory_at(&ep.windows, t, 3)
+                        .last()
+                        .map_or(0, |w| w.candidates(t).len()),
+                    e,
+                    t,
+                )
+            })
+        })
         .max()
         .unwrap();
     assert!(c >= 20, "a window with {c} candidates");
@@ -145,7 +213,11 @@ fn keyframes_are_drawn_independently_per_camera() {
     let (mut same, mut hist0, mut hist1) = (0u64, BTreeMap::new(), BTreeMap::new());
     for d in 0..n {
         let p = plan_at(&idx, &cfg, e, t, d);
-        let (Slot::Keyframe { frame: a, .. }, Slot::Keyframe { frame: b, .. }) = (p.slots[0][2], p.slots[1][2]) else { panic!("keyframes expected") };
+        let (Slot::Keyframe { frame: a, .. }, Slot::Keyframe { frame: b, .. }) =
+            (p.slots[0][2], p.slots[1][2])
+        else {
+            panic!("keyframes expected")
+        };
         same += (a == b) as u64;
         *hist0.entry(a).or_insert(0u64) += 1;
         *hist1.entry(b).or_insert(0u64) += 1;
@@ -153,11 +225,17 @@ fn keyframes_are_drawn_independently_per_camera() {
     // Independent uniform draws agree with p = 1/c (binomial); a shared draw would agree always.
     let p = 1.0 / c as f64;
     let (mean, sd) = (n as f64 * p, (n as f64 * p * (1.0 - p)).sqrt());
-    assert!((same as f64 - mean).abs() < 5.0 * sd, "cameras agree {same} times out of {n}, expected {mean:.0} ± 5·{sd:.1}");
+    assert!(
+        (same as f64 - mean).abs() < 5.0 * sd,
+        "cameras agree {same} times out of {n}, expected {mean:.0} ± 5·{sd:.1}"
+    );
     // Each camera's marginal covers all c candidates uniformly, each count within 5 sd.
     for h in [&hist0, &hist1] {
         assert_eq!(h.len(), c);
-        assert!(h.values().all(|&k| (k as f64 - mean).abs() < 5.0 * sd), "{h:?}");
+        assert!(
+            h.values().all(|&k| (k as f64 - mean).abs() < 5.0 * sd),
+            "{h:?}"
+        );
     }
 }
 
@@ -189,11 +267,19 @@ fn decisive_ranges_and_upweighting_in_empirical_frequencies() {
     assert!((s - 4.0 * nd / (4.0 * nd + nn)).abs() < 1e-12);
     let share = x as f64 / n as f64;
     let sd = (s * (1.0 - s) / n as f64).sqrt();
-    assert!((share - s).abs() < 5.0 * sd, "drawn share {share} vs expected {s} (5 sd = {})", 5.0 * sd);
+    assert!(
+        (share - s).abs() < 5.0 * sd,
+        "drawn share {share} vs expected {s} (5 sd = {})",
+        5.0 * sd
+    );
     // Per-frame frequency ratio decisive : other estimates the factor; sd(log ratio) ≈ 1/sqrt(N s (1-s)).
     let ratio = (x as f64 / nd) / ((n - x) as f64 / nn);
     let tol = 5.0 / (n as f64 * s * (1.0 - s)).sqrt();
-    assert!((ratio / 4.0).ln().abs() < tol, "empirical factor {ratio} vs 4 (tolerance ±{:.1}%)", 100.0 * tol);
+    assert!(
+        (ratio / 4.0).ln().abs() < tol,
+        "empirical factor {ratio} vs 4 (tolerance ±{:.1}%)",
+        100.0 * tol
+    );
 }
 
 #[test]
@@ -201,8 +287,15 @@ fn sampler_is_deterministic_and_seeded() {
     let cfg = config("TapScoopPour");
     let idx = index(xarm(), &cfg);
     let a: Vec<_> = (0..500).map(|d| plan_draw(&idx, &cfg, d)).collect();
-    let b: Vec<_> = (0..500).rev().map(|d| plan_draw(&idx, &cfg, d)).rev().collect();
-    assert_eq!(a, b, "a draw does not depend on the order draws are made in");
+    let b: Vec<_> = (0..500)
+        .rev()
+        .map(|d| plan_draw(&idx, &cfg, d))
+        .rev()
+        .collect();
+    assert_eq!(
+        a, b,
+        "a draw does not depend on the order draws are made in"
+    );
     let mut other = cfg.clone();
     other.seed = 1;
     let c: Vec<_> = (0..500).map(|d| plan_draw(&idx, &other, d).t).collect();
@@ -229,21 +322,32 @@ fn each_mode_produces_exactly_its_inputs() {
                 match mode {
                     Mode::Full | Mode::KeyframeOnly => {
                         assert_eq!(s.len(), 4);
-                        assert!(past.iter().all(|x| matches!(x, Slot::Pad | Slot::Keyframe { .. })));
+                        assert!(past
+                            .iter()
+                            .all(|x| matches!(x, Slot::Pad | Slot::Keyframe { .. })));
                     }
                     Mode::TextOnly | Mode::NoMemory => assert!(past.is_empty()),
                     Mode::Video => {
                         assert_eq!(s.len(), 4);
                         for (i, x) in past.iter().enumerate() {
                             let back = ((3 - i) as f64 * 6.0 * fps).round() as usize;
-                            assert_eq!(*x, Slot::Stride { frame: t.saturating_sub(back) });
+                            assert_eq!(
+                                *x,
+                                Slot::Stride {
+                                    frame: t.saturating_sub(back)
+                                }
+                            );
                         }
                     }
                 }
             }
             match mode {
-                Mode::Full | Mode::TextOnly => assert_eq!(p.history.as_deref(), Some(ep.history[t].as_str())),
-                Mode::KeyframeOnly | Mode::NoMemory => assert_eq!(p.history.as_deref(), Some(HISTORY_NONE)),
+                Mode::Full | Mode::TextOnly => {
+                    assert_eq!(p.history.as_deref(), Some(ep.history[t].as_str()))
+                }
+                Mode::KeyframeOnly | Mode::NoMemory => {
+                    assert_eq!(p.history.as_deref(), Some(HISTORY_NONE))
+                }
                 Mode::Video => assert_eq!(p.history, None),
             }
         }
@@ -271,14 +375,23 @@ fn dropout_blanks_what_it_should_at_its_rate() {
         }
         for s in &p.slots {
             let pads = 3 - p.memory.len();
-            assert!(s[..pads].iter().all(|x| *x == Slot::Pad), "pad count kept under dropout");
+            assert!(
+                s[..pads].iter().all(|x| *x == Slot::Pad),
+                "pad count kept under dropout"
+            );
             for (j, x) in s[pads..3].iter().enumerate() {
                 match (p.keyframes_dropped, *x) {
-                    (true, Slot::Dropped { event }) | (false, Slot::Keyframe { event, .. }) => assert_eq!(event, p.memory[j]),
+                    (true, Slot::Dropped { event }) | (false, Slot::Keyframe { event, .. }) => {
+                        assert_eq!(event, p.memory[j])
+                    }
                     other => panic!("unexpected slot {other:?}"),
                 }
             }
-            assert_eq!(s[3], Slot::Current { frame: p.t }, "the current frame survives dropout");
+            assert_eq!(
+                s[3],
+                Slot::Current { frame: p.t },
+                "the current frame survives dropout"
+            );
         }
         let want = match (p.text_dropped, p.keyframes_dropped) {
             (false, false) => Mode::Full,
@@ -289,7 +402,9 @@ fn dropout_blanks_what_it_should_at_its_rate() {
         assert_eq!(p.effective, want);
     }
     // Binomial rates within 5 sd; the two dropouts are independent.
-    let close = |k: u64, p: f64| ((k as f64 / n as f64) - p).abs() < 5.0 * (p * (1.0 - p) / n as f64).sqrt();
+    let close = |k: u64, p: f64| {
+        ((k as f64 / n as f64) - p).abs() < 5.0 * (p * (1.0 - p) / n as f64).sqrt()
+    };
     assert!(close(td, 0.3), "text dropout {td}/{n}");
     assert!(close(kd, 0.6), "keyframe dropout {kd}/{n}");
     assert!(close(both, 0.18), "joint dropout {both}/{n}");
@@ -311,7 +426,10 @@ fn short_episode_gets_padded_actions_and_a_mask() {
             assert_eq!(p.action_mask.len(), cfg.action_horizon);
             assert_eq!(p.actions.len(), cfg.action_horizon * ad);
             let valid = ep.len - t;
-            assert!(p.action_mask[..valid].iter().all(|&m| m) && p.action_mask[valid..].iter().all(|&m| !m));
+            assert!(
+                p.action_mask[..valid].iter().all(|&m| m)
+                    && p.action_mask[valid..].iter().all(|&m| !m)
+            );
             assert_eq!(&p.actions[..valid * ad], &ep.actions[t * ad..]);
             let last = &ep.actions[(ep.len - 1) * ad..];
             for s in valid..cfg.action_horizon {
@@ -321,7 +439,10 @@ fn short_episode_gets_padded_actions_and_a_mask() {
                     ActionPad::Zero => assert!(a.iter().all(|&x| x == 0.0)),
                 }
             }
-            assert_eq!(p.state, ep.state[t * idx.state_dim..(t + 1) * idx.state_dim]);
+            assert_eq!(
+                p.state,
+                ep.state[t * idx.state_dim..(t + 1) * idx.state_dim]
+            );
         }
     }
     // Before any event the memory is all padding, black or the initial frame.
@@ -329,7 +450,15 @@ fn short_episode_gets_padded_actions_and_a_mask() {
     cfg.padding = Padding::Initial;
     let idx = index(xarm(), &cfg);
     let p = plan_at(&idx, &cfg, 0, 0, 0);
-    assert_eq!(p.slots[0], vec![Slot::Initial, Slot::Initial, Slot::Initial, Slot::Current { frame: 0 }]);
+    assert_eq!(
+        p.slots[0],
+        vec![
+            Slot::Initial,
+            Slot::Initial,
+            Slot::Initial,
+            Slot::Current { frame: 0 }
+        ]
+    );
 }
 
 #[test]

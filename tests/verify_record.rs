@@ -12,12 +12,20 @@ use unimem::verify::{self, Sink, VerifyOptions};
 use verify_support::*;
 
 fn opts() -> VerifyOptions {
-    VerifyOptions { tasks_dir: repo().join("tasks"), labelers_dir: repo().join("labelers"), ..Default::default() }
+    VerifyOptions {
+        tasks_dir: repo().join("tasks"),
+        labelers_dir: repo().join("labelers"),
+        ..Default::default()
+    }
 }
 
 fn history_changes(ds: &Dataset, ep: usize) -> Vec<(usize, String)> {
     let e = ds.read_episode(ep).unwrap();
-    let c = arrow::compute::cast(e.column("phase_history").unwrap(), &arrow::datatypes::DataType::Utf8).unwrap();
+    let c = arrow::compute::cast(
+        e.column("phase_history").unwrap(),
+        &arrow::datatypes::DataType::Utf8,
+    )
+    .unwrap();
     let s = c.as_string::<i32>();
     let mut out: Vec<(usize, String)> = Vec::new();
     for i in 0..s.len() {
@@ -36,60 +44,136 @@ fn xarm_all_episodes_cameras_signals_events_history() {
     let rep = verify::record(&root, &Sink::File(rrd.clone()), &opts(), &|| {}).unwrap();
     let ds = Dataset::open(&root).unwrap();
     assert_eq!(rep.episodes, ds.num_episodes());
-    assert_eq!(rep.task.as_deref(), Some("TapScoopPour"), "task inferred from events.jsonl");
+    assert_eq!(
+        rep.task.as_deref(),
+        Some("TapScoopPour"),
+        "task inferred from events.jsonl"
+    );
     rrd_verify(&rrd);
     let d = dump(&rrd);
-    assert!(d["blueprints"].as_i64().unwrap() >= 1, "a blueprint is in the file");
+    assert!(
+        d["blueprints"].as_i64().unwrap() >= 1,
+        "a blueprint is in the file"
+    );
 
     let events = verify::read_events(&root.join("meta/events.jsonl")).unwrap();
     assert!(!events.is_empty());
-    let labeler = unimem::label::load_labeler(&repo().join("labelers"), rep.labeler.as_deref().unwrap()).unwrap();
+    let labeler =
+        unimem::label::load_labeler(&repo().join("labelers"), rep.labeler.as_deref().unwrap())
+            .unwrap();
     for ep in 0..ds.num_episodes() {
         let p = format!("/episode_{ep:06}");
         let len = ds.episode_meta(ep).unwrap().length as i64;
         for cam in ds.meta.info.camera_keys() {
             let c = format!("{p}/cameras/{cam}");
             assert!(has_component(&d, &c, "AssetVideo:blob"), "{c}: video asset");
-            assert!(has_component(&d, &c, "VideoFrameReference:timestamp"), "{c}: frame references");
-            let frames = entity(&d, &c).unwrap()["frames"].as_array().unwrap().iter().filter(|f| !f.is_null()).count() as i64;
+            assert!(
+                has_component(&d, &c, "VideoFrameReference:timestamp"),
+                "{c}: frame references"
+            );
+            let frames = entity(&d, &c).unwrap()["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|f| !f.is_null())
+                .count() as i64;
             assert_eq!(frames, len, "{c}: one frame reference per row");
         }
         for (name, spec) in &labeler.signals {
-            if spec.optional && spec.column.names().iter().all(|c| ds.meta.info.feature(c).is_none()) {
+            if spec.optional
+                && spec
+                    .column
+                    .names()
+                    .iter()
+                    .all(|c| ds.meta.info.feature(c).is_none())
+            {
                 continue;
             }
             let s = format!("{p}/signals");
-            assert!(has_component(&d, &s, "Scalars:scalars"), "{s}: signal series");
+            assert!(
+                has_component(&d, &s, "Scalars:scalars"),
+                "{s}: signal series"
+            );
             let label = format!("{name} [{}]", spec.unit);
-            assert!(entity(&d, &s).unwrap()["names"].as_array().unwrap().iter().any(|x| x == label.as_str()), "{s}: a line named {label:?}");
+            assert!(
+                entity(&d, &s).unwrap()["names"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .any(|x| x == label.as_str()),
+                "{s}: a line named {label:?}"
+            );
         }
         let raw = format!("{p}/raw");
         assert!(has_component(&d, &raw, "Scalars:scalars"));
         let state = ds.meta.info.feature("observation.state").unwrap();
-        assert!(entity(&d, &raw).unwrap()["names"].as_array().unwrap().len() >= state.dim(), "{raw}: a line per dimension");
-        assert!(has_component(&d, &format!("{p}/labels/event_id"), "Scalars:scalars"));
-        assert!(has_component(&d, &format!("{p}/labels/phase"), "StateChange:state"));
+        assert!(
+            entity(&d, &raw).unwrap()["names"].as_array().unwrap().len() >= state.dim(),
+            "{raw}: a line per dimension"
+        );
+        assert!(has_component(
+            &d,
+            &format!("{p}/labels/event_id"),
+            "Scalars:scalars"
+        ));
+        assert!(has_component(
+            &d,
+            &format!("{p}/labels/phase"),
+            "StateChange:state"
+        ));
 
-        let mine: Vec<_> = events.iter().filter(|e| e.episode_index == ep as i64).collect();
+        let mine: Vec<_> = events
+            .iter()
+            .filter(|e| e.episode_index == ep as i64)
+            .collect();
         let got = texts(&d, &format!("{p}/log/events"));
-        assert_eq!(got.len(), mine.len(), "episode {ep}: one text entry per detection");
+        assert_eq!(
+            got.len(),
+            mine.len(),
+            "episode {ep}: one text entry per detection"
+        );
         for (e, (f, t)) in mine.iter().zip(&got) {
             assert_eq!(*f, Some(e.trigger as i64));
-            let w = format!("@ {} (window {}–{})", e.trigger, e.window_start.unwrap(), e.window_end.unwrap());
-            assert!(t.starts_with(&e.phrase) && t.ends_with(&w), "episode {ep}: {t:?} vs {w:?}");
+            let w = format!(
+                "@ {} (window {}–{})",
+                e.trigger,
+                e.window_start.unwrap(),
+                e.window_end.unwrap()
+            );
+            assert!(
+                t.starts_with(&e.phrase) && t.ends_with(&w),
+                "episode {ep}: {t:?} vs {w:?}"
+            );
         }
         let want = history_changes(&ds, ep);
         let got: Vec<(Option<i64>, String)> = texts(&d, &format!("{p}/log/history"));
-        assert_eq!(got, want.iter().map(|(f, h)| (Some(*f as i64), h.clone())).collect::<Vec<_>>(), "episode {ep}: History changes");
+        assert_eq!(
+            got,
+            want.iter()
+                .map(|(f, h)| (Some(*f as i64), h.clone()))
+                .collect::<Vec<_>>(),
+            "episode {ep}: History changes"
+        );
         assert!(want.len() >= 2, "History changes at least once");
         assert!(
             entity(&d, &format!("{p}/rules")).is_some()
-                || d["entities"].as_object().unwrap().keys().any(|k| k.starts_with(&format!("{p}/rules/"))),
+                || d["entities"]
+                    .as_object()
+                    .unwrap()
+                    .keys()
+                    .any(|k| k.starts_with(&format!("{p}/rules/"))),
             "episode {ep}: rule diagnostics"
         );
         if !mine.is_empty() {
             let cam = &ds.meta.info.camera_keys()[0];
-            assert!(has_component(&d, &format!("{p}/cameras/{cam}/keyframe"), "Boxes2D:half_sizes"), "keyframe marks");
+            assert!(
+                has_component(
+                    &d,
+                    &format!("{p}/cameras/{cam}/keyframe"),
+                    "Boxes2D:half_sizes"
+                ),
+                "keyframe marks"
+            );
         }
     }
 }
@@ -99,28 +183,54 @@ fn v30_subset_shares_one_asset_per_file() {
     let tmp = tempfile::tempdir().unwrap();
     let root = labeled(tmp.path(), "panda_sim_v30", "UpDown");
     let rrd = tmp.path().join("p.rrd");
-    let o = VerifyOptions { episodes: Some(vec![1, 2]), task: Some("UpDown".into()), ..opts() };
+    let o = VerifyOptions {
+        episodes: Some(vec![1, 2]),
+        task: Some("UpDown".into()),
+        ..opts()
+    };
     let rep = verify::record(&root, &Sink::File(rrd.clone()), &o, &|| {}).unwrap();
     assert_eq!(rep.episodes, 2);
     rrd_verify(&rrd);
     let d = dump(&rrd);
     let ds = Dataset::open(&root).unwrap();
     let ents = d["entities"].as_object().unwrap();
-    assert!(!ents.keys().any(|k| k.starts_with("/episode_000000")), "episode 0 was not asked for");
+    assert!(
+        !ents.keys().any(|k| k.starts_with("/episode_000000")),
+        "episode 0 was not asked for"
+    );
     for cam in ds.meta.info.camera_keys() {
-        let assets: Vec<_> = ents.keys().filter(|k| k.starts_with(&format!("/videos/{cam}/")) && has_component(&d, k, "AssetVideo:blob")).collect();
-        assert_eq!(assets.len(), 1, "{cam}: the shared mp4 is logged once: {assets:?}");
+        let assets: Vec<_> = ents
+            .keys()
+            .filter(|k| {
+                k.starts_with(&format!("/videos/{cam}/")) && has_component(&d, k, "AssetVideo:blob")
+            })
+            .collect();
+        assert_eq!(
+            assets.len(),
+            1,
+            "{cam}: the shared mp4 is logged once: {assets:?}"
+        );
         for ep in [1, 2] {
             let c = format!("/episode_{ep:06}/cameras/{cam}");
-            assert!(has_component(&d, &c, "VideoFrameReference:video_reference"), "{c} points at the shared asset");
+            assert!(
+                has_component(&d, &c, "VideoFrameReference:video_reference"),
+                "{c} points at the shared asset"
+            );
             assert!(!has_component(&d, &c, "AssetVideo:blob"));
             // The segment starts at from_timestamp inside the shared file, one reference per row.
             let seg = &ds.meta.episodes[ep].videos[&cam];
             let ts = entity(&d, &c).unwrap()["video_ts"].as_array().unwrap();
             assert_eq!(ts.len(), ds.meta.episodes[ep].length, "{c}");
             let first = ts[0].as_i64().unwrap() as f64 / 1e9;
-            assert!((first - seg.from_timestamp).abs() < 0.5 / ds.meta.info.fps, "{c}: first frame at {first}, segment at {}", seg.from_timestamp);
-            assert!(ts.windows(2).all(|w| w[0].as_i64() < w[1].as_i64()), "{c}: references ascend");
+            assert!(
+                (first - seg.from_timestamp).abs() < 0.5 / ds.meta.info.fps,
+                "{c}: first frame at {first}, segment at {}",
+                seg.from_timestamp
+            );
+            assert!(
+                ts.windows(2).all(|w| w[0].as_i64() < w[1].as_i64()),
+                "{c}: references ascend"
+            );
         }
     }
     // The bundled mp4 bytes are in the file once, so the recording is about their size plus signals.
@@ -135,18 +245,32 @@ fn unlabeled_dataset_is_refused_then_shown_with_unlabeled() {
     let rrd = tmp.path().join("u.rrd");
     let err = verify::record(&root, &Sink::File(rrd.clone()), &opts(), &|| {}).unwrap_err();
     let msg = format!("{err:#}");
-    assert!(msg.contains("not labeled") && msg.contains("unimem label") && msg.contains("--unlabeled"), "{msg}");
+    assert!(
+        msg.contains("not labeled") && msg.contains("unimem label") && msg.contains("--unlabeled"),
+        "{msg}"
+    );
 
-    let o = VerifyOptions { unlabeled: true, ..opts() };
+    let o = VerifyOptions {
+        unlabeled: true,
+        ..opts()
+    };
     let rep = verify::record(&root, &Sink::File(rrd.clone()), &o, &|| {}).unwrap();
     assert_eq!(rep.events, 0);
     rrd_verify(&rrd);
     let d = dump(&rrd);
-    assert!(has_component(&d, "/episode_000000/signals", "Scalars:scalars"));
+    assert!(has_component(
+        &d,
+        "/episode_000000/signals",
+        "Scalars:scalars"
+    ));
     assert!(entity(&d, "/episode_000000/log/events").is_none());
 
     // With a task, the live run's detections are shown and flagged as not stored.
-    let o = VerifyOptions { unlabeled: true, task: Some("UpDown".into()), ..opts() };
+    let o = VerifyOptions {
+        unlabeled: true,
+        task: Some("UpDown".into()),
+        ..opts()
+    };
     let rep = verify::record(&root, &Sink::File(rrd.clone()), &o, &|| {}).unwrap();
     assert!(rep.events > 0);
     assert!(rep.warnings.iter().any(|w| w.contains("live run")));
@@ -162,16 +286,32 @@ fn missing_video_is_a_warning_and_the_recording_goes_on() {
     let gone_cam = ds.meta.episodes[2].videos.keys().next().unwrap().clone();
     std::fs::remove_file(root.join(&seg.path)).unwrap();
     let rrd = tmp.path().join("m.rrd");
-    let o = VerifyOptions { episodes: Some(vec![1, 2]), ..opts() };
+    let o = VerifyOptions {
+        episodes: Some(vec![1, 2]),
+        ..opts()
+    };
     let rep = verify::record(&root, &Sink::File(rrd.clone()), &o, &|| {}).unwrap();
-    assert!(rep.warnings.iter().any(|w| w.contains("episode 2") && w.contains("missing")), "{:?}", rep.warnings);
+    assert!(
+        rep.warnings
+            .iter()
+            .any(|w| w.contains("episode 2") && w.contains("missing")),
+        "{:?}",
+        rep.warnings
+    );
     rrd_verify(&rrd);
     let d = dump(&rrd);
     assert!(entity(&d, &format!("/episode_000002/cameras/{gone_cam}")).is_none());
-    assert!(has_component(&d, &format!("/episode_000001/cameras/{gone_cam}"), "AssetVideo:blob"));
+    assert!(has_component(
+        &d,
+        &format!("/episode_000001/cameras/{gone_cam}"),
+        "AssetVideo:blob"
+    ));
     let w = texts(&d, "/episode_000002/log/warnings");
     assert!(w.iter().any(|(_, t)| t.contains("missing")), "{w:?}");
-    assert!(has_component(&d, "/episode_000002/signals", "Scalars:scalars"), "the rest of the episode is there");
+    assert!(
+        has_component(&d, "/episode_000002/signals", "Scalars:scalars"),
+        "the rest of the episode is there"
+    );
 }
 
 #[test]
@@ -179,14 +319,22 @@ fn decoded_frame_fallback() {
     let tmp = tempfile::tempdir().unwrap();
     let root = labeled(tmp.path(), "xarm_tapscooppour_v21", "TapScoopPour");
     let rrd = tmp.path().join("d.rrd");
-    let o = VerifyOptions { episodes: Some(vec![0]), decode_frames: true, ..opts() };
+    let o = VerifyOptions {
+        episodes: Some(vec![0]),
+        decode_frames: true,
+        ..opts()
+    };
     let rep = verify::record(&root, &Sink::File(rrd.clone()), &o, &|| {}).unwrap();
     assert_eq!(rep.video_streams, 0);
     assert!(rep.image_streams >= 1);
     rrd_verify(&rrd);
     let d = dump(&rrd);
     let cam = Dataset::open(&root).unwrap().meta.info.camera_keys()[0].clone();
-    assert!(has_component(&d, &format!("/episode_000000/cameras/{cam}"), "Image:buffer"));
+    assert!(has_component(
+        &d,
+        &format!("/episode_000000/cameras/{cam}"),
+        "Image:buffer"
+    ));
 }
 
 #[test]
@@ -202,8 +350,15 @@ fn cli_writes_a_file_and_prints_how_to_open_it() {
         .output()
         .unwrap();
     let so = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{so}{}", String::from_utf8_lossy(&out.stderr));
-    assert!(so.contains("recorded 3 episode(s)") && so.contains(&format!("rerun {}", rrd.display())), "{so}");
+    assert!(
+        out.status.success(),
+        "{so}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        so.contains("recorded 3 episode(s)") && so.contains(&format!("rerun {}", rrd.display())),
+        "{so}"
+    );
     rrd_verify(&rrd);
 
     let out = Command::new(env!("CARGO_BIN_EXE_unimem"))
@@ -219,27 +374,53 @@ fn cli_writes_a_file_and_prints_how_to_open_it() {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 #[test]
 fn connect_streams_to_a_running_viewer_server_and_fails_cleanly_without_one() {
     let tmp = tempfile::tempdir().unwrap();
     let root = labeled(tmp.path(), "xarm_tapscooppour_v21", "TapScoopPour");
-    let o = VerifyOptions { episodes: Some(vec![0]), ..opts() };
+    let o = VerifyOptions {
+        episodes: Some(vec![0]),
+        ..opts()
+    };
 
     let port = free_port();
-    let err = verify::record(&root, &Sink::Connect(format!("127.0.0.1:{port}")), &o, &|| {}).unwrap_err();
+    let err = verify::record(
+        &root,
+        &Sink::Connect(format!("127.0.0.1:{port}")),
+        &o,
+        &|| {},
+    )
+    .unwrap_err();
     assert!(format!("{err:#}").contains("unable to connect"), "{err:#}");
 
     let port = free_port();
-    let mut server = Command::new(rerun_cli()).args(["--serve-grpc", "--port", &port.to_string()]).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut server = Command::new(rerun_cli())
+        .args(["--serve-grpc", "--port", &port.to_string()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
     let t0 = std::time::Instant::now();
     while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(t0.elapsed().as_secs() < 30, "rerun --serve-grpc did not listen on {port}");
+        assert!(
+            t0.elapsed().as_secs() < 30,
+            "rerun --serve-grpc did not listen on {port}"
+        );
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
-    let res = verify::record(&root, &Sink::Connect(format!("127.0.0.1:{port}")), &o, &|| {});
+    let res = verify::record(
+        &root,
+        &Sink::Connect(format!("127.0.0.1:{port}")),
+        &o,
+        &|| {},
+    );
     server.kill().ok();
     server.wait().ok();
     let rep = res.unwrap();

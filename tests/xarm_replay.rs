@@ -18,8 +18,15 @@ const PI: f64 = std::f64::consts::PI;
 fn config_path() -> PathBuf {
     let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/robots/xarm6.yaml");
     let text = std::fs::read_to_string(&shipped).unwrap();
-    let relaxed = text.replace("hold_after_ms: 30", "hold_after_ms: 2000").replace("stop_after_ms: 45", "stop_after_ms: 3000");
-    assert_ne!(text, relaxed, "watchdog keys not found in {}", shipped.display());
+    let relaxed = text
+        .replace("hold_after_ms: 30", "hold_after_ms: 2000")
+        .replace("stop_after_ms: 45", "stop_after_ms: 3000");
+    assert_ne!(
+        text,
+        relaxed,
+        "watchdog keys not found in {}",
+        shipped.display()
+    );
     let p = std::env::temp_dir().join(format!("unimem-xarm6-relaxed-{}.yaml", std::process::id()));
     std::fs::write(&p, relaxed).unwrap();
     p

@@ -15,9 +15,11 @@ pub enum Which {
 }
 
 #[derive(Args, Debug)]
-#[command(after_help = "Runs each measurement --repeat times and reports the best, with ratios against the \
+#[command(
+    after_help = "Runs each measurement --repeat times and reports the best, with ratios against the \
 baseline measured in the same run.\n\nExample (the 1,000-episode dataset comes from tools/gen_samples.py):\n  \
-unimem bench dataset --dataset out/bench/tapscooppour_1000 --repeat 3")]
+unimem bench dataset --dataset out/bench/tapscooppour_1000 --repeat 3"
+)]
 pub struct BenchArgs {
     #[arg(value_enum, default_value = "dataset")]
     pub which: Which,
@@ -60,8 +62,11 @@ fn run_label(a: BenchArgs) -> Result<()> {
     let labelers = label::load_labelers(&crate::util::repo_dir("labelers"))?;
     let labeler = label::detect_labeler(&labelers, &lrun::feature_names(&ds), Some(&task))?.clone();
     let present = lrun::feature_names(&ds);
-    let signal_cols: Vec<String> =
-        labeler.columns(Some(&task.signal_names())).into_iter().filter(|c| present.contains(c)).collect();
+    let signal_cols: Vec<String> = labeler
+        .columns(Some(&task.signal_names()))
+        .into_iter()
+        .filter(|c| present.contains(c))
+        .collect();
     let cols: Vec<&str> = signal_cols.iter().map(String::as_str).collect();
     let (t_scan, rows) = best(a.repeat, || bench::bare_scan(&root, Some(&cols)))?;
     let opts = lrun::LabelRunOptions::default();
@@ -69,9 +74,18 @@ fn run_label(a: BenchArgs) -> Result<()> {
         let r = lrun::label_dataset(&ds, &task, &labeler, &opts, &|| {})?;
         Ok(r.summary.found.values().sum::<usize>())
     })?;
-    let tmp = crate::dataset::atomic::staging_path(&std::env::temp_dir().join("unimem-bench-label"), "out");
-    let wopts = lrun::LabelRunOptions { out: Some(tmp.clone()), overwrite: true, ..Default::default() };
-    let (t_write, _) = best(a.repeat, || lrun::label_dataset(&ds, &task, &labeler, &wopts, &|| {}).map(|_| ()))?;
+    let tmp = crate::dataset::atomic::staging_path(
+        &std::env::temp_dir().join("unimem-bench-label"),
+        "out",
+    );
+    let wopts = lrun::LabelRunOptions {
+        out: Some(tmp.clone()),
+        overwrite: true,
+        ..Default::default()
+    };
+    let (t_write, _) = best(a.repeat, || {
+        lrun::label_dataset(&ds, &task, &labeler, &wopts, &|| {}).map(|_| ())
+    })?;
     let _ = std::fs::remove_dir_all(&tmp);
     let threads = rayon::current_num_threads();
     let r = serde_json::json!({
@@ -83,10 +97,21 @@ fn run_label(a: BenchArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
-        println!("{} episodes, {rows} rows, task {}, {threads} threads, best of {}", ds.num_episodes(), task.name, a.repeat);
+        println!(
+            "{} episodes, {rows} rows, task {}, {threads} threads, best of {}",
+            ds.num_episodes(),
+            task.name,
+            a.repeat
+        );
         println!("bare scan of {:?}   {t_scan:8.3} s", signal_cols);
-        println!("unimem label (no write)   {t_label:8.3} s  {:.2}x scan  ({events} events)", t_label / t_scan);
-        println!("unimem label + write      {t_write:8.3} s  {:.2}x scan", t_write / t_scan);
+        println!(
+            "unimem label (no write)   {t_label:8.3} s  {:.2}x scan  ({events} events)",
+            t_label / t_scan
+        );
+        println!(
+            "unimem label + write      {t_write:8.3} s  {:.2}x scan",
+            t_write / t_scan
+        );
     }
     Ok(())
 }
@@ -116,10 +141,26 @@ fn run_dataset(a: BenchArgs) -> Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
-        println!("{} episodes, {rows} rows, {} numeric features, {threads} threads, best of {}", ds.num_episodes(), feats.len(), a.repeat);
-        println!("bare parquet scan   {t_scan:8.3} s  {:>12.0} rows/s", rows as f64 / t_scan);
-        println!("dataset read        {t_read:8.3} s  {:>12.0} rows/s  {:.2}x scan", rows as f64 / t_read, t_read / t_scan);
-        println!("unimem stats        {t_stats:8.3} s  {:>12.0} rows/s  {:.2}x scan", rows as f64 / t_stats, t_stats / t_scan);
+        println!(
+            "{} episodes, {rows} rows, {} numeric features, {threads} threads, best of {}",
+            ds.num_episodes(),
+            feats.len(),
+            a.repeat
+        );
+        println!(
+            "bare parquet scan   {t_scan:8.3} s  {:>12.0} rows/s",
+            rows as f64 / t_scan
+        );
+        println!(
+            "dataset read        {t_read:8.3} s  {:>12.0} rows/s  {:.2}x scan",
+            rows as f64 / t_read,
+            t_read / t_scan
+        );
+        println!(
+            "unimem stats        {t_stats:8.3} s  {:>12.0} rows/s  {:.2}x scan",
+            rows as f64 / t_stats,
+            t_stats / t_scan
+        );
     }
     Ok(())
 }

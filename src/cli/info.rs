@@ -29,11 +29,21 @@ pub fn run(a: InfoArgs) -> Result<()> {
     println!("frames    {}", m.total_frames());
     println!("features");
     for f in &m.info.features {
-        let names = f.dim_names().map(|n| format!("  [{}]", n.join(", "))).unwrap_or_default();
+        let names = f
+            .dim_names()
+            .map(|n| format!("  [{}]", n.join(", ")))
+            .unwrap_or_default();
         println!("  {:<36} {:<8} {:?}{names}", f.name, f.dtype, f.shape);
     }
     let cams = m.info.camera_keys();
-    println!("cameras   {}", if cams.is_empty() { "-".to_string() } else { cams.join(", ") });
+    println!(
+        "cameras   {}",
+        if cams.is_empty() {
+            "-".to_string()
+        } else {
+            cams.join(", ")
+        }
+    );
     println!("tasks");
     for (i, t) in m.tasks.iter().enumerate() {
         println!("  {i:>3}  {t}");

@@ -80,8 +80,14 @@ pub struct LabelArgs {
 }
 
 pub fn run(a: LabelArgs) -> Result<()> {
-    let tasks_dir = a.tasks_dir.clone().unwrap_or_else(|| crate::util::repo_dir("tasks"));
-    let labelers_dir = a.labelers_dir.clone().unwrap_or_else(|| crate::util::repo_dir("labelers"));
+    let tasks_dir = a
+        .tasks_dir
+        .clone()
+        .unwrap_or_else(|| crate::util::repo_dir("tasks"));
+    let labelers_dir = a
+        .labelers_dir
+        .clone()
+        .unwrap_or_else(|| crate::util::repo_dir("labelers"));
     if a.list {
         println!("tasks ({}):", tasks_dir.display());
         for (n, _) in label::list_tasks(&tasks_dir)? {
@@ -97,10 +103,18 @@ pub fn run(a: LabelArgs) -> Result<()> {
     let sets: Vec<(String, String)> = a
         .sets
         .iter()
-        .map(|s| s.split_once('=').map(|(k, v)| (k.to_string(), v.to_string())).with_context(|| format!("--set {s:?}: expected KEY=VALUE")))
+        .map(|s| {
+            s.split_once('=')
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .with_context(|| format!("--set {s:?}: expected KEY=VALUE"))
+        })
         .collect::<Result<_>>()?;
     let task = label::load_task(&tasks_dir, name)?;
-    let task = if a.profile.is_some() || !sets.is_empty() { task.configure(a.profile.as_deref(), &sets)? } else { task };
+    let task = if a.profile.is_some() || !sets.is_empty() {
+        task.configure(a.profile.as_deref(), &sets)?
+    } else {
+        task
+    };
 
     let ds = Dataset::open(&a.dataset.path())?;
     let labelers = label::load_labelers(&labelers_dir)?;
@@ -111,7 +125,12 @@ pub fn run(a: LabelArgs) -> Result<()> {
     if a.check {
         task.check_labeler(&labeler)?;
         println!("{}", task.describe());
-        println!("ok: task {} fits labeler {} on {}", task.name, labeler.name, ds.root().display());
+        println!(
+            "ok: task {} fits labeler {} on {}",
+            task.name,
+            labeler.name,
+            ds.root().display()
+        );
         return Ok(());
     }
 
@@ -124,7 +143,12 @@ pub fn run(a: LabelArgs) -> Result<()> {
     };
     let write = !(a.no_write || a.truth.is_some());
     let out = a.out.clone().unwrap_or_else(|| {
-        PathBuf::from("out/labeled").join(ds.root().file_name().map(|n| n.to_os_string()).unwrap_or_else(|| "dataset".into()))
+        PathBuf::from("out/labeled").join(
+            ds.root()
+                .file_name()
+                .map(|n| n.to_os_string())
+                .unwrap_or_else(|| "dataset".into()),
+        )
     });
     let opts = run::LabelRunOptions {
         out: write.then(|| out.clone()),
@@ -154,10 +178,21 @@ pub fn run(a: LabelArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&res.summary)?);
     } else {
         eprint!("{}", res.summary.render());
-        println!("task {} with labeler {}: {} episodes labeled", task.name, labeler.name, res.results.len());
+        println!(
+            "task {} with labeler {}: {} episodes labeled",
+            task.name,
+            labeler.name,
+            res.results.len()
+        );
     }
     if let Some(w) = &res.written {
-        println!("wrote {} ({} episodes, {} frames, new columns {})", out.display(), w.episodes, w.frames, w.new_features.join(", "));
+        println!(
+            "wrote {} ({} episodes, {} frames, new columns {})",
+            out.display(),
+            w.episodes,
+            w.frames,
+            w.new_features.join(", ")
+        );
     }
     Ok(())
 }

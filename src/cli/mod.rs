@@ -6,11 +6,12 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 mod bench;
-mod info;
 mod infer;
+mod info;
 mod label;
 pub mod samples;
 mod stats;
+mod train;
 mod verify;
 pub mod xarm;
 
@@ -44,6 +45,10 @@ pub enum Command {
     XarmSim(xarm::XarmSimArgs),
     /// Talk to an xArm6 or the simulator: status | home | estop | replay | bench.
     Xarm(xarm::XarmArgs),
+    /// LoRA fine-tune pi0.5 with the event head and keyframe encoder from one YAML config (resumable).
+    Train(train::TrainArgs),
+    /// Write the bundle the runtime loads (merged weights, configs, tokenizer, norm stats, manifest).
+    Export(train::ExportArgs),
     /// Run pi0.5 once on stored input tensors (parity checks, latency).
     Infer(infer::InferArgs),
     /// Measure throughput against baselines run in the same process.
@@ -60,7 +65,9 @@ pub struct DatasetArg {
 
 impl DatasetArg {
     pub fn path(&self) -> PathBuf {
-        self.dataset.clone().unwrap_or_else(crate::util::default_dataset)
+        self.dataset
+            .clone()
+            .unwrap_or_else(crate::util::default_dataset)
     }
 }
 
@@ -72,6 +79,8 @@ pub fn main() -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Label(a) => label::run(a),
         Command::Infer(a) => infer::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Export(a) => train::run_export(a),
         Command::Verify(a) => verify::run(a),
         Command::Samples(a) => samples::run(a),
         Command::XarmSim(a) => xarm::run_sim(&a),

@@ -67,22 +67,36 @@ fn config_dir() -> PathBuf {
 }
 
 /// The config of `--config` or `--task`, checked against the task file's event vocabulary.
-pub fn resolve_config(task: Option<&str>, config: Option<&Path>, tasks_dir: Option<&Path>) -> Result<SamplesConfig> {
+pub fn resolve_config(
+    task: Option<&str>,
+    config: Option<&Path>,
+    tasks_dir: Option<&Path>,
+) -> Result<SamplesConfig> {
     let path = match (config, task) {
         (Some(p), _) => p.to_path_buf(),
         (None, Some(t)) => {
             let p = config_dir().join(format!("{t}.yaml"));
             if !p.is_file() {
-                bail!("no sample config {} (available: {})", p.display(), list_configs().join(", "));
+                bail!(
+                    "no sample config {} (available: {})",
+                    p.display(),
+                    list_configs().join(", ")
+                );
             }
             p
         }
-        (None, None) => bail!("name a sample config with --task NAME or --config FILE (available: {})", list_configs().join(", ")),
+        (None, None) => bail!(
+            "name a sample config with --task NAME or --config FILE (available: {})",
+            list_configs().join(", ")
+        ),
     };
     let cfg = SamplesConfig::load(&path)?;
     if let Some(name) = cfg.task.clone().or_else(|| task.map(str::to_string)) {
-        let dir = tasks_dir.map(Path::to_path_buf).unwrap_or_else(|| crate::util::repo_dir("tasks"));
-        let t = crate::label::load_task(&dir, &name).with_context(|| format!("{}: task {name:?}", path.display()))?;
+        let dir = tasks_dir
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| crate::util::repo_dir("tasks"));
+        let t = crate::label::load_task(&dir, &name)
+            .with_context(|| format!("{}: task {name:?}", path.display()))?;
         let vocab: Vec<(String, i64)> = t.events.values().map(|e| (e.name.clone(), e.id)).collect();
         cfg.check_events(&vocab, &t.path.display().to_string())?;
     } else if !cfg.decisive.is_empty() {
@@ -92,7 +106,9 @@ pub fn resolve_config(task: Option<&str>, config: Option<&Path>, tasks_dir: Opti
 }
 
 fn list_configs() -> Vec<String> {
-    crate::label::list_tasks(&config_dir()).map(|v| v.into_iter().map(|(n, _)| n).collect()).unwrap_or_default()
+    crate::label::list_tasks(&config_dir())
+        .map(|v| v.into_iter().map(|(n, _)| n).collect())
+        .unwrap_or_default()
 }
 
 fn peak_rss_mib() -> Option<f64> {
@@ -102,9 +118,17 @@ fn peak_rss_mib() -> Option<f64> {
 }
 
 pub fn run(a: SamplesArgs) -> Result<()> {
-    let mut cfg = resolve_config(a.task.as_deref(), a.config.as_deref(), a.tasks_dir.as_deref())?;
+    let mut cfg = resolve_config(
+        a.task.as_deref(),
+        a.config.as_deref(),
+        a.tasks_dir.as_deref(),
+    )?;
     if let Some(m) = &a.mode {
-        cfg.mode = Mode::parse(m).ok_or_else(|| anyhow!("--mode {m:?}: expected one of full, text_only, keyframe_only, no_memory, video"))?;
+        cfg.mode = Mode::parse(m).ok_or_else(|| {
+            anyhow!(
+                "--mode {m:?}: expected one of full, text_only, keyframe_only, no_memory, video"
+            )
+        })?;
     }
     if let Some(s) = a.seed {
         cfg.seed = s;
@@ -113,7 +137,10 @@ pub fn run(a: SamplesArgs) -> Result<()> {
         cfg.loader.batch_size = b.max(1);
     }
     let root = a.dataset.clone().unwrap_or_else(|| {
-        let name = crate::util::default_dataset().file_name().map(|s| s.to_owned()).unwrap_or_default();
+        let name = crate::util::default_dataset()
+            .file_name()
+            .map(|s| s.to_owned())
+            .unwrap_or_default();
         PathBuf::from("out/labeled").join(name)
     });
     if !root.is_dir() {
@@ -129,9 +156,16 @@ pub fn run(a: SamplesArgs) -> Result<()> {
         print_report(&report);
     }
     if a.sheet.is_some() || a.bench.is_some() {
-        let loader = Arc::new(Loader::new(index.clone(), cfg.clone(), a.threads.unwrap_or(0), a.skip_bad_frames)?);
+        let loader = Arc::new(Loader::new(
+            index.clone(),
+            cfg.clone(),
+            a.threads.unwrap_or(0),
+            a.skip_bad_frames,
+        )?);
         if let Some(p) = &a.sheet {
-            let plans = (0..a.sheet_samples.max(1) as u64).map(|d| samples::plan_draw(&index, &cfg, d)).collect();
+            let plans = (0..a.sheet_samples.max(1) as u64)
+                .map(|d| samples::plan_draw(&index, &cfg, d))
+                .collect();
             let b = loader.load(plans)?;
             warn_skipped(b.skipped_frames);
             samples::sheet::write_sheet(p, &index, &b, a.sheet_samples)?;
@@ -150,9 +184,16 @@ fn warn_skipped(n: usize) {
     }
 }
 
-fn bench(loader: &Arc<Loader>, cfg: &SamplesConfig, batches: u64, plans_out: Option<&Path>) -> Result<()> {
+fn bench(
+    loader: &Arc<Loader>,
+    cfg: &SamplesConfig,
+    batches: u64,
+    plans_out: Option<&Path>,
+) -> Result<()> {
     let mut out = match plans_out {
-        Some(p) => Some(std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("{}: cannot create", p.display()))?)),
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("{}: cannot create", p.display()))?,
+        )),
         None => None,
     };
     let mut stream = loader.stream(0);
@@ -161,7 +202,9 @@ fn bench(loader: &Arc<Loader>, cfg: &SamplesConfig, batches: u64, plans_out: Opt
     let mut n = 0usize;
     let mut skipped = 0;
     for b in 0..batches {
-        let batch = stream.next().ok_or_else(|| anyhow!("the loader stopped"))??;
+        let batch = stream
+            .next()
+            .ok_or_else(|| anyhow!("the loader stopped"))??;
         if b == 0 {
             first_s = t0.elapsed().as_secs_f64();
         }
@@ -169,15 +212,27 @@ fn bench(loader: &Arc<Loader>, cfg: &SamplesConfig, batches: u64, plans_out: Opt
         skipped += batch.skipped_frames;
         if let Some(w) = out.as_mut() {
             for p in &batch.plans {
-                let frames: Vec<Vec<Option<usize>>> = p.slots.iter().map(|s| s.iter().map(|x| x.source()).collect()).collect();
-                writeln!(w, "{}", serde_json::json!({"draw": p.draw, "episode": p.episode, "t": p.t, "frames": frames}))?;
+                let frames: Vec<Vec<Option<usize>>> = p
+                    .slots
+                    .iter()
+                    .map(|s| s.iter().map(|x| x.source()).collect())
+                    .collect();
+                writeln!(
+                    w,
+                    "{}",
+                    serde_json::json!({"draw": p.draw, "episode": p.episode, "t": p.t, "frames": frames})
+                )?;
             }
         }
     }
     let total = t0.elapsed().as_secs_f64();
     stream.shutdown();
     warn_skipped(skipped);
-    let steady = if batches > 1 { (n - cfg.loader.batch_size) as f64 / (total - first_s) } else { n as f64 / total };
+    let steady = if batches > 1 {
+        (n - cfg.loader.batch_size) as f64 / (total - first_s)
+    } else {
+        n as f64 / total
+    };
     println!(
         "bench: {n} samples in {total:.2}s = {:.1} samples/s overall, {steady:.1} samples/s after the first batch \
          ({} threads, batch {}, {}x{}, {} camera(s), {} frame(s) each, mode {})",
@@ -255,7 +310,11 @@ pub fn tally(index: &SampleIndex, cfg: &SamplesConfig, draws: u64) -> Report {
     let mut leaks = 0;
     for ep in &index.episodes {
         for t in 0..ep.len {
-            if ep.events.iter().any(|e| e.history_from <= t as i64 && e.window_end.is_some_and(|we| we >= t)) {
+            if ep
+                .events
+                .iter()
+                .any(|e| e.history_from <= t as i64 && e.window_end.is_some_and(|we| we >= t))
+            {
                 leaks += 1;
             }
         }
@@ -271,7 +330,11 @@ pub fn tally(index: &SampleIndex, cfg: &SamplesConfig, draws: u64) -> Report {
         per_mode,
         decisive_frames: index.decisive_frames(),
         decisive_share_expected: index.decisive_share(),
-        decisive_share_drawn: if draws > 0 { decisive as f64 / draws as f64 } else { 0.0 },
+        decisive_share_drawn: if draws > 0 {
+            decisive as f64 / draws as f64
+        } else {
+            0.0
+        },
         memory_sizes,
         histories,
         history_before_window_end: leaks,
@@ -285,15 +348,32 @@ pub fn tally(index: &SampleIndex, cfg: &SamplesConfig, draws: u64) -> Report {
 }
 
 fn print_report(r: &Report) {
-    println!("{}: {} episodes, {} frames = {} samples (one per frame); mode {}, K = {}", r.dataset, r.episodes, r.frames, r.frames, r.mode, r.num_frames);
+    println!(
+        "{}: {} episodes, {} frames = {} samples (one per frame); mode {}, K = {}",
+        r.dataset, r.episodes, r.frames, r.frames, r.mode, r.num_frames
+    );
     println!("tallied {} weighted draws (with replacement)", r.draws);
-    println!("  {:<24} {:>8} {:>8} {:>8}", "event label", "frames", "draws", "share");
+    println!(
+        "  {:<24} {:>8} {:>8} {:>8}",
+        "event label", "frames", "draws", "share"
+    );
     for (e, (f, d)) in &r.per_event {
-        println!("  {:<24} {:>8} {:>8} {:>7.1}%", e, f, d, 100.0 * *d as f64 / r.draws.max(1) as f64);
+        println!(
+            "  {:<24} {:>8} {:>8} {:>7.1}%",
+            e,
+            f,
+            d,
+            100.0 * *d as f64 / r.draws.max(1) as f64
+        );
     }
     println!("  inputs after dropout:");
     for (m, d) in &r.per_mode {
-        println!("  {:<24} {:>8} draws {:>7.1}%", m, d, 100.0 * *d as f64 / r.draws.max(1) as f64);
+        println!(
+            "  {:<24} {:>8} draws {:>7.1}%",
+            m,
+            d,
+            100.0 * *d as f64 / r.draws.max(1) as f64
+        );
     }
     println!(
         "decisive frames: {} of {} ({:.1}% of frames); effective decisive share of draws: {:.1}% expected, {:.1}% drawn",
@@ -305,7 +385,11 @@ fn print_report(r: &Report) {
     );
     println!(
         "memory entries per sample: {}",
-        r.memory_sizes.iter().map(|(k, v)| format!("{k}: {v}")).collect::<Vec<_>>().join(", ")
+        r.memory_sizes
+            .iter()
+            .map(|(k, v)| format!("{k}: {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     for e in &r.decisive_events_absent {
         println!("warning: decisive event `{e}` never occurs in this dataset's meta/events.jsonl, so its range marks nothing");

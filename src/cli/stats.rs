@@ -7,9 +7,11 @@ use super::DatasetArg;
 use crate::dataset::{stats, Dataset};
 
 #[derive(Args, Debug)]
-#[command(after_help = "Writes <out>/stats.json (lerobot's meta/stats.json format) and <out>/norm_stats.json \
+#[command(
+    after_help = "Writes <out>/stats.json (lerobot's meta/stats.json format) and <out>/norm_stats.json \
 (openpi's format, from --state-key and --action-key). Only parquet is read: no video is decoded.\n\n\
-Example:\n  unimem stats --dataset data-samples/panda_sim_v30 --out out/stats/panda")]
+Example:\n  unimem stats --dataset data-samples/panda_sim_v30 --out out/stats/panda"
+)]
 pub struct StatsArgs {
     #[command(flatten)]
     pub dataset: DatasetArg,
@@ -38,7 +40,11 @@ pub fn run(a: StatsArgs) -> Result<()> {
     let st = stats::dataset_stats(&ds, &features, &|| pb.inc(1))?;
     pb.finish_and_clear();
     let out = a.out.clone().unwrap_or_else(|| {
-        PathBuf::from("out/stats").join(root.file_name().map(|n| n.to_os_string()).unwrap_or_else(|| "dataset".into()))
+        PathBuf::from("out/stats").join(
+            root.file_name()
+                .map(|n| n.to_os_string())
+                .unwrap_or_else(|| "dataset".into()),
+        )
     });
     let lerobot = stats::lerobot_stats_json(&st);
     stats::write_json_pretty(&out.join("stats.json"), &lerobot)?;

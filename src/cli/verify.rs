@@ -75,16 +75,27 @@ pub fn run(a: VerifyArgs) -> Result<()> {
             d
         }
     };
-    let ds_name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
+    let ds_name = root
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "dataset".into());
     let sink = if a.spawn {
         Sink::Spawn
     } else if let Some(c) = &a.connect {
         Sink::Connect(c.clone())
     } else {
-        Sink::File(a.out.clone().unwrap_or_else(|| PathBuf::from("out/verify").join(format!("{ds_name}.rrd"))))
+        Sink::File(
+            a.out
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("out/verify").join(format!("{ds_name}.rrd"))),
+        )
     };
     let meta = crate::dataset::meta::Meta::load(&root)?;
-    let episodes = a.episodes.as_deref().map(|e| crate::label::run::parse_episode_list(e, meta.episodes.len())).transpose()?;
+    let episodes = a
+        .episodes
+        .as_deref()
+        .map(|e| crate::label::run::parse_episode_list(e, meta.episodes.len()))
+        .transpose()?;
     let n = episodes.as_ref().map_or(meta.episodes.len(), Vec::len);
     let mut opts = VerifyOptions {
         task: a.task.clone(),
@@ -128,7 +139,12 @@ pub fn run(a: VerifyArgs) -> Result<()> {
     match sink {
         Sink::File(p) => {
             let size = std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
-            println!("wrote {} ({:.1} KiB, of which mp4 {:.1} KiB)", p.display(), size as f64 / 1024.0, r.video_bytes as f64 / 1024.0);
+            println!(
+                "wrote {} ({:.1} KiB, of which mp4 {:.1} KiB)",
+                p.display(),
+                size as f64 / 1024.0,
+                r.video_bytes as f64 / 1024.0
+            );
             println!("open it with:  rerun {}    (viewer {RERUN_VERSION}: pip install rerun-sdk=={RERUN_VERSION})", p.display());
         }
         Sink::Spawn => println!("streamed to the spawned viewer"),

@@ -334,7 +334,14 @@ pub fn load_xarm_episode(root: &Path, episode: usize) -> Result<(Vec<ReplayActio
     let acts = v
         .chunks_exact(dim)
         .map(|a| ReplayAction {
-            pose: [a[0], a[1], a[2], a[3].to_radians(), a[4].to_radians(), a[5].to_radians()],
+            pose: [
+                a[0],
+                a[1],
+                a[2],
+                a[3].to_radians(),
+                a[4].to_radians(),
+                a[5].to_radians(),
+            ],
             gripper: (dim > 6).then(|| a[6]),
         })
         .collect();

@@ -68,8 +68,18 @@ impl Feature {
     pub fn is_numeric(&self) -> bool {
         matches!(
             self.dtype.as_str(),
-            "float16" | "float32" | "float64" | "int8" | "int16" | "int32" | "int64" | "uint8" | "uint16"
-                | "uint32" | "uint64" | "bool"
+            "float16"
+                | "float32"
+                | "float64"
+                | "int8"
+                | "int16"
+                | "int32"
+                | "int64"
+                | "uint8"
+                | "uint16"
+                | "uint32"
+                | "uint64"
+                | "bool"
         )
     }
     /// Number of values per frame (product of the shape).
@@ -84,7 +94,10 @@ impl Feature {
             Value::Object(o) if o.len() == 1 => o.values().next()?.as_array()?.clone(),
             _ => return None,
         };
-        let out: Vec<String> = list.iter().filter_map(|v| v.as_str().map(str::to_string)).collect();
+        let out: Vec<String> = list
+            .iter()
+            .filter_map(|v| v.as_str().map(str::to_string))
+            .collect();
         (out.len() == self.dim()).then_some(out)
     }
 }
@@ -107,10 +120,13 @@ pub struct Info {
 impl Info {
     pub fn load(path: &Path) -> Result<Info> {
         let text = fs::read_to_string(path).with_context(|| {
-            format!("{}: cannot read info.json (is this a LeRobot dataset folder?)", path.display())
+            format!(
+                "{}: cannot read info.json (is this a LeRobot dataset folder?)",
+                path.display()
+            )
         })?;
-        let raw: Map<String, Value> =
-            serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+        let raw: Map<String, Value> = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not valid JSON", path.display()))?;
         Info::from_raw(raw).with_context(|| format!("{}", path.display()))
     }
 
@@ -122,11 +138,17 @@ impl Info {
         let version = Version::parse(v).ok_or_else(|| {
             anyhow!("unknown codebase_version {v:?}: unimem reads \"v2.1\" and \"v3.0\" (convert older datasets with lerobot first)")
         })?;
-        let fps = raw.get("fps").and_then(Value::as_f64).ok_or_else(|| anyhow!("missing or non-numeric \"fps\""))?;
+        let fps = raw
+            .get("fps")
+            .and_then(Value::as_f64)
+            .ok_or_else(|| anyhow!("missing or non-numeric \"fps\""))?;
         if !(fps > 0.0) {
             bail!("\"fps\" must be > 0, got {fps}");
         }
-        let feats = raw.get("features").and_then(Value::as_object).ok_or_else(|| anyhow!("missing \"features\""))?;
+        let feats = raw
+            .get("features")
+            .and_then(Value::as_object)
+            .ok_or_else(|| anyhow!("missing \"features\""))?;
         let mut features = Vec::with_capacity(feats.len());
         for (name, f) in feats {
             let dtype = f
@@ -139,21 +161,41 @@ impl Info {
                 .and_then(Value::as_array)
                 .ok_or_else(|| anyhow!("feature {name:?} has no \"shape\""))?
                 .iter()
-                .map(|d| d.as_u64().map(|d| d as usize).ok_or_else(|| anyhow!("feature {name:?}: bad shape entry {d}")))
+                .map(|d| {
+                    d.as_u64()
+                        .map(|d| d as usize)
+                        .ok_or_else(|| anyhow!("feature {name:?}: bad shape entry {d}"))
+                })
                 .collect::<Result<Vec<_>>>()?;
-            features.push(Feature { name: name.clone(), dtype, shape, raw: f.clone() });
+            features.push(Feature {
+                name: name.clone(),
+                dtype,
+                shape,
+                raw: f.clone(),
+            });
         }
-        let get_usize = |k: &str, default: usize| raw.get(k).and_then(Value::as_u64).map(|x| x as usize).unwrap_or(default);
+        let get_usize = |k: &str, default: usize| {
+            raw.get(k)
+                .and_then(Value::as_u64)
+                .map(|x| x as usize)
+                .unwrap_or(default)
+        };
         let data_path = raw
             .get("data_path")
             .and_then(Value::as_str)
             .map(str::to_string)
             .unwrap_or_else(|| default_data_path(version).to_string());
-        let video_path = raw.get("video_path").and_then(Value::as_str).map(str::to_string);
+        let video_path = raw
+            .get("video_path")
+            .and_then(Value::as_str)
+            .map(str::to_string);
         Ok(Info {
             version,
             fps,
-            robot_type: raw.get("robot_type").and_then(Value::as_str).map(str::to_string),
+            robot_type: raw
+                .get("robot_type")
+                .and_then(Value::as_str)
+                .map(str::to_string),
             total_episodes: get_usize("total_episodes", 0),
             total_frames: get_usize("total_frames", 0),
             chunks_size: get_usize("chunks_size", 1000).max(1),
@@ -168,10 +210,18 @@ impl Info {
         self.features.iter().find(|f| f.name == name)
     }
     pub fn video_keys(&self) -> Vec<String> {
-        self.features.iter().filter(|f| f.is_video()).map(|f| f.name.clone()).collect()
+        self.features
+            .iter()
+            .filter(|f| f.is_video())
+            .map(|f| f.name.clone())
+            .collect()
     }
     pub fn camera_keys(&self) -> Vec<String> {
-        self.features.iter().filter(|f| f.is_camera()).map(|f| f.name.clone()).collect()
+        self.features
+            .iter()
+            .filter(|f| f.is_camera())
+            .map(|f| f.name.clone())
+            .collect()
     }
 }
 
@@ -183,18 +233,29 @@ fn default_data_path(v: Version) -> &'static str {
 }
 
 /// Fills a Python `str.format` template such as `episode_{episode_index:06d}` (only `{k}` and `{k:0Nd}`).
-pub fn format_template(template: &str, vars: &[(&str, &str)], ints: &[(&str, i64)]) -> Result<String> {
+pub fn format_template(
+    template: &str,
+    vars: &[(&str, &str)],
+    ints: &[(&str, i64)],
+) -> Result<String> {
     let mut out = String::with_capacity(template.len() + 16);
     let mut rest = template;
     while let Some(open) = rest.find('{') {
         out.push_str(&rest[..open]);
-        let close = rest[open..].find('}').ok_or_else(|| anyhow!("unclosed '{{' in path template {template:?}"))? + open;
+        let close = rest[open..]
+            .find('}')
+            .ok_or_else(|| anyhow!("unclosed '{{' in path template {template:?}"))?
+            + open;
         let field = &rest[open + 1..close];
         let (key, spec) = field.split_once(':').unwrap_or((field, ""));
         if let Some((_, v)) = vars.iter().find(|(k, _)| *k == key) {
             out.push_str(v);
         } else if let Some((_, v)) = ints.iter().find(|(k, _)| *k == key) {
-            let width: usize = spec.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
+            let width: usize = spec
+                .trim_start_matches('0')
+                .trim_end_matches('d')
+                .parse()
+                .unwrap_or(0);
             out.push_str(&format!("{v:0width$}"));
         } else {
             bail!("path template {template:?} uses unknown field {key:?}");
@@ -279,7 +340,12 @@ impl Meta {
                 info.total_frames
             );
         }
-        Ok(Meta { root: root.to_path_buf(), info, tasks, episodes })
+        Ok(Meta {
+            root: root.to_path_buf(),
+            info,
+            tasks,
+            episodes,
+        })
     }
 
     pub fn total_frames(&self) -> usize {
@@ -288,12 +354,14 @@ impl Meta {
 }
 
 fn read_jsonl(path: &Path) -> Result<Vec<Map<String, Value>>> {
-    let text = fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let text =
+        fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            serde_json::from_str(l).with_context(|| format!("{}:{}: not a JSON object", path.display(), i + 1))
+            serde_json::from_str(l)
+                .with_context(|| format!("{}:{}: not a JSON object", path.display(), i + 1))
         })
         .collect()
 }
@@ -308,7 +376,11 @@ fn load_tasks_v21(root: &Path) -> Result<Vec<String>> {
             let task = m.get("task").and_then(Value::as_str);
             match (idx, task) {
                 (Some(idx), Some(t)) => Ok((idx, t.to_string())),
-                _ => Err(anyhow!("{}:{}: needs \"task_index\" and \"task\"", path.display(), i + 1)),
+                _ => Err(anyhow!(
+                    "{}:{}: needs \"task_index\" and \"task\"",
+                    path.display(),
+                    i + 1
+                )),
             }
         })
         .collect::<Result<_>>()?;
@@ -321,7 +393,10 @@ fn dense_tasks(path: &Path, rows: Vec<(i64, String)>) -> Result<Vec<String>> {
         .enumerate()
         .map(|(pos, (idx, t))| {
             if idx != pos as i64 {
-                bail!("{}: task indices must be dense from 0; position {pos} has task_index {idx}", path.display());
+                bail!(
+                    "{}: task indices must be dense from 0; position {pos} has task_index {idx}",
+                    path.display()
+                );
             }
             Ok(t)
         })
@@ -331,7 +406,11 @@ fn dense_tasks(path: &Path, rows: Vec<(i64, String)>) -> Result<Vec<String>> {
 fn load_episodes_v21(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
     let path = root.join("meta/episodes.jsonl");
     let mut rows = read_jsonl(&path)?;
-    rows.sort_by_key(|m| m.get("episode_index").and_then(Value::as_i64).unwrap_or(i64::MAX));
+    rows.sort_by_key(|m| {
+        m.get("episode_index")
+            .and_then(Value::as_i64)
+            .unwrap_or(i64::MAX)
+    });
     let video_keys = info.video_keys();
     let mut from = 0i64;
     let mut out = Vec::with_capacity(rows.len());
@@ -339,25 +418,48 @@ fn load_episodes_v21(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
         let index = m
             .get("episode_index")
             .and_then(Value::as_i64)
-            .ok_or_else(|| anyhow!("{}: entry {} has no episode_index", path.display(), line + 1))?;
+            .ok_or_else(|| {
+                anyhow!(
+                    "{}: entry {} has no episode_index",
+                    path.display(),
+                    line + 1
+                )
+            })?;
         let length = m
             .get("length")
             .and_then(Value::as_u64)
-            .ok_or_else(|| anyhow!("{}: episode {index} has no length", path.display()))? as usize;
+            .ok_or_else(|| anyhow!("{}: episode {index} has no length", path.display()))?
+            as usize;
         let tasks = m
             .get("tasks")
             .and_then(Value::as_array)
-            .map(|a| a.iter().filter_map(|t| t.as_str().map(str::to_string)).collect())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|t| t.as_str().map(str::to_string))
+                    .collect()
+            })
             .unwrap_or_default();
         let chunk = index / info.chunks_size as i64;
-        let data_path = format_template(&info.data_path, &[], &[("episode_chunk", chunk), ("episode_index", index)])?;
+        let data_path = format_template(
+            &info.data_path,
+            &[],
+            &[("episode_chunk", chunk), ("episode_index", index)],
+        )?;
         let mut videos = BTreeMap::new();
         if let Some(vp) = &info.video_path {
             for key in &video_keys {
-                let p = format_template(vp, &[("video_key", key)], &[("episode_chunk", chunk), ("episode_index", index)])?;
+                let p = format_template(
+                    vp,
+                    &[("video_key", key)],
+                    &[("episode_chunk", chunk), ("episode_index", index)],
+                )?;
                 videos.insert(
                     key.clone(),
-                    VideoSegment { path: p.into(), from_timestamp: 0.0, to_timestamp: length as f64 / info.fps },
+                    VideoSegment {
+                        path: p.into(),
+                        from_timestamp: 0.0,
+                        to_timestamp: length as f64 / info.fps,
+                    },
                 );
             }
         }
@@ -383,8 +485,10 @@ fn load_tasks_v30(root: &Path) -> Result<Vec<String>> {
     for b in &batches {
         let idx = column(b, "task_index", &path)?;
         let task = column(b, "task", &path)?;
-        let idx = as_i64_vec(&idx).with_context(|| format!("{}: column task_index", path.display()))?;
-        let task = as_string_vec(&task).with_context(|| format!("{}: column task", path.display()))?;
+        let idx =
+            as_i64_vec(&idx).with_context(|| format!("{}: column task_index", path.display()))?;
+        let task =
+            as_string_vec(&task).with_context(|| format!("{}: column task", path.display()))?;
         rows.extend(idx.into_iter().zip(task));
     }
     rows.sort_by_key(|r| r.0);
@@ -394,14 +498,18 @@ fn load_tasks_v30(root: &Path) -> Result<Vec<String>> {
 fn load_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
     let files = parquet_io::glob_sorted(&root.join("meta/episodes"))?;
     if files.is_empty() {
-        bail!("{}: no episode metadata files (meta/episodes/chunk-*/file-*.parquet)", root.join("meta/episodes").display());
+        bail!(
+            "{}: no episode metadata files (meta/episodes/chunk-*/file-*.parquet)",
+            root.join("meta/episodes").display()
+        );
     }
     let video_keys = info.video_keys();
     let mut out = Vec::new();
     for path in &files {
         for b in parquet_io::read_all(path)? {
             let get_i64 = |name: &str| -> Result<Vec<i64>> {
-                as_i64_vec(&column(&b, name, path)?).with_context(|| format!("{}: column {name}", path.display()))
+                as_i64_vec(&column(&b, name, path)?)
+                    .with_context(|| format!("{}: column {name}", path.display()))
             };
             let index = get_i64("episode_index")?;
             let length = get_i64("length")?;
@@ -426,15 +534,26 @@ fn load_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
                 }
             }
             for r in 0..b.num_rows() {
-                let data_path =
-                    format_template(&info.data_path, &[], &[("chunk_index", chunk[r]), ("file_index", file[r])])?;
+                let data_path = format_template(
+                    &info.data_path,
+                    &[],
+                    &[("chunk_index", chunk[r]), ("file_index", file[r])],
+                )?;
                 let mut videos = BTreeMap::new();
                 for (key, c, f, from_ts, to_ts) in &vids {
                     let vp = info.video_path.as_deref().unwrap_or_default();
-                    let p = format_template(vp, &[("video_key", key)], &[("chunk_index", c[r]), ("file_index", f[r])])?;
+                    let p = format_template(
+                        vp,
+                        &[("video_key", key)],
+                        &[("chunk_index", c[r]), ("file_index", f[r])],
+                    )?;
                     videos.insert(
                         key.clone(),
-                        VideoSegment { path: p.into(), from_timestamp: from_ts[r], to_timestamp: to_ts[r] },
+                        VideoSegment {
+                            path: p.into(),
+                            from_timestamp: from_ts[r],
+                            to_timestamp: to_ts[r],
+                        },
                     );
                 }
                 if length[r] < 0 || to[r] - from[r] != length[r] {
@@ -464,7 +583,9 @@ fn load_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
     // Row offset inside a shared data file: episodes of one file are contiguous in global index.
     let mut first_in_file: BTreeMap<PathBuf, i64> = BTreeMap::new();
     for e in &out {
-        let v = first_in_file.entry(e.data_path.clone()).or_insert(e.from_index);
+        let v = first_in_file
+            .entry(e.data_path.clone())
+            .or_insert(e.from_index);
         *v = (*v).min(e.from_index);
     }
     for e in &mut out {

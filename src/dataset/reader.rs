@@ -31,11 +31,16 @@ impl Dataset {
         for ep in &ds.meta.episodes {
             let p = ds.path(&ep.data_path);
             if !p.is_file() {
-                bail!("{}: data file of episode {} is missing", p.display(), ep.index);
+                bail!(
+                    "{}: data file of episode {} is missing",
+                    p.display(),
+                    ep.index
+                );
             }
             for (key, seg) in &ep.videos {
                 let vp = ds.path(&seg.path);
-                mp4::check_structure(&vp).with_context(|| format!("episode {}, camera {key}", ep.index))?;
+                mp4::check_structure(&vp)
+                    .with_context(|| format!("episode {}, camera {key}", ep.index))?;
             }
         }
         Ok(ds)
@@ -52,7 +57,11 @@ impl Dataset {
     }
     pub fn episode_meta(&self, index: usize) -> Result<&EpisodeMeta> {
         self.meta.episodes.get(index).ok_or_else(|| {
-            anyhow!("{}: no episode {index} (the dataset has {})", self.root().display(), self.num_episodes())
+            anyhow!(
+                "{}: no episode {index} (the dataset has {})",
+                self.root().display(),
+                self.num_episodes()
+            )
         })
     }
 
@@ -75,8 +84,9 @@ impl Dataset {
             }
             v
         });
-        let batch = parquet_io::read_rows(&path, ep.file_row_offset, ep.length, with_index.as_deref())
-            .with_context(|| format!("episode {}", ep.index))?;
+        let batch =
+            parquet_io::read_rows(&path, ep.file_row_offset, ep.length, with_index.as_deref())
+                .with_context(|| format!("episode {}", ep.index))?;
         let episode = Episode { meta: ep, batch };
         self.validate(&episode, &path, columns)?;
         Ok(episode)
@@ -102,15 +112,23 @@ impl Dataset {
             }
         }
         if let Some(col) = ep.batch.column_by_name("episode_index") {
-            let v = as_i64_vec(col).with_context(|| format!("{}: column episode_index", path.display()))?;
+            let v = as_i64_vec(col)
+                .with_context(|| format!("{}: column episode_index", path.display()))?;
             if let Some((row, bad)) = v.iter().enumerate().find(|(_, &x)| x != e) {
-                bail!("{}: episode {e}: frame {row} has episode_index {bad}", path.display());
+                bail!(
+                    "{}: episode {e}: frame {row} has episode_index {bad}",
+                    path.display()
+                );
             }
         }
         if let Some(col) = ep.batch.column_by_name("frame_index") {
-            let v = as_i64_vec(col).with_context(|| format!("{}: column frame_index", path.display()))?;
+            let v = as_i64_vec(col)
+                .with_context(|| format!("{}: column frame_index", path.display()))?;
             if let Some((row, bad)) = v.iter().enumerate().find(|(i, &x)| x != *i as i64) {
-                bail!("{}: episode {e}: row {row} has frame_index {bad}, expected {row}", path.display());
+                bail!(
+                    "{}: episode {e}: row {row} has frame_index {bad}, expected {row}",
+                    path.display()
+                );
             }
         }
         for f in &self.meta.info.features {
@@ -139,7 +157,13 @@ impl Dataset {
 
     /// Numeric features stored in parquet (not cameras, not strings).
     pub fn numeric_features(&self) -> Vec<String> {
-        self.meta.info.features.iter().filter(|f| f.is_numeric()).map(|f| f.name.clone()).collect()
+        self.meta
+            .info
+            .features
+            .iter()
+            .filter(|f| f.is_numeric())
+            .map(|f| f.name.clone())
+            .collect()
     }
 }
 
@@ -159,21 +183,33 @@ impl Episode {
     /// A numeric column as row-major f64 values and its per-frame width. Scalars, fixed-size
     /// lists and variable lists (of equal length) are all accepted.
     pub fn numeric(&self, name: &str) -> Result<(usize, Vec<f64>)> {
-        numeric_values(self.column(name)?).with_context(|| format!("episode {}, column {name:?}", self.meta.index))
+        numeric_values(self.column(name)?)
+            .with_context(|| format!("episode {}, column {name:?}", self.meta.index))
     }
 
     /// The PNG bytes of an image-dtype column at `row`.
     pub fn image_png(&self, name: &str, row: usize) -> Result<&[u8]> {
         let col = self.column(name)?;
-        let s = col
-            .as_struct_opt()
-            .ok_or_else(|| anyhow!("episode {}, column {name:?}: not an image struct column", self.meta.index))?;
-        let bytes = s
-            .column_by_name("bytes")
-            .ok_or_else(|| anyhow!("episode {}, column {name:?}: image struct has no \"bytes\"", self.meta.index))?;
-        let bin = bytes.as_binary_opt::<i32>().ok_or_else(|| anyhow!("column {name:?}: \"bytes\" is not binary"))?;
+        let s = col.as_struct_opt().ok_or_else(|| {
+            anyhow!(
+                "episode {}, column {name:?}: not an image struct column",
+                self.meta.index
+            )
+        })?;
+        let bytes = s.column_by_name("bytes").ok_or_else(|| {
+            anyhow!(
+                "episode {}, column {name:?}: image struct has no \"bytes\"",
+                self.meta.index
+            )
+        })?;
+        let bin = bytes
+            .as_binary_opt::<i32>()
+            .ok_or_else(|| anyhow!("column {name:?}: \"bytes\" is not binary"))?;
         if row >= bin.len() || bin.is_null(row) {
-            bail!("episode {}, column {name:?}, frame {row}: no image", self.meta.index);
+            bail!(
+                "episode {}, column {name:?}, frame {row}: no image",
+                self.meta.index
+            );
         }
         Ok(bin.value(row))
     }
@@ -181,7 +217,8 @@ impl Episode {
     /// Decodes the image of an image-dtype column at `row` to RGB8 (HWC).
     pub fn image_rgb(&self, name: &str, row: usize) -> Result<(u32, u32, Vec<u8>)> {
         let bytes = self.image_png(name, row)?;
-        decode_png_rgb(bytes).with_context(|| format!("episode {}, column {name:?}, frame {row}", self.meta.index))
+        decode_png_rgb(bytes)
+            .with_context(|| format!("episode {}, column {name:?}, frame {row}", self.meta.index))
     }
 }
 
@@ -195,7 +232,10 @@ pub fn numeric_values(col: &ArrayRef) -> Result<(usize, Vec<f64>)> {
                 bail!("has null rows");
             }
             let vals = flat_f64(l.values())?;
-            Ok((*w as usize, vals[l.offset() * *w as usize..(l.offset() + n) * *w as usize].to_vec()))
+            Ok((
+                *w as usize,
+                vals[l.offset() * *w as usize..(l.offset() + n) * *w as usize].to_vec(),
+            ))
         }
         DataType::List(_) | DataType::LargeList(_) => {
             let mut out = Vec::new();
@@ -222,7 +262,8 @@ fn flat_f64(a: &ArrayRef) -> Result<Vec<f64>> {
     if a.null_count() > 0 {
         bail!("has nulls");
     }
-    let c = arrow::compute::cast(a, &DataType::Float64).map_err(|e| anyhow!("not numeric ({}): {e}", a.data_type()))?;
+    let c = arrow::compute::cast(a, &DataType::Float64)
+        .map_err(|e| anyhow!("not numeric ({}): {e}", a.data_type()))?;
     Ok(c.as_primitive::<Float64Type>().values().to_vec())
 }
 
@@ -237,9 +278,15 @@ pub fn decode_png_rgb(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>)> {
     let (w, h) = (info.width, info.height);
     let rgb = match info.color_type {
         png::ColorType::Rgb => buf,
-        png::ColorType::Rgba => buf.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect(),
+        png::ColorType::Rgba => buf
+            .chunks_exact(4)
+            .flat_map(|p| [p[0], p[1], p[2]])
+            .collect(),
         png::ColorType::Grayscale => buf.iter().flat_map(|&g| [g, g, g]).collect(),
-        png::ColorType::GrayscaleAlpha => buf.chunks_exact(2).flat_map(|p| [p[0], p[0], p[0]]).collect(),
+        png::ColorType::GrayscaleAlpha => buf
+            .chunks_exact(2)
+            .flat_map(|p| [p[0], p[0], p[0]])
+            .collect(),
         png::ColorType::Indexed => bail!("indexed PNG was not expanded"),
     };
     Ok((w, h, rgb))

@@ -15,7 +15,13 @@ use serde_json::{json, Map, Value};
 
 use super::reader::{Dataset, Episode};
 
-pub const QUANTILES: [(&str, f64); 5] = [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)];
+pub const QUANTILES: [(&str, f64); 5] = [
+    ("q01", 0.01),
+    ("q10", 0.10),
+    ("q50", 0.50),
+    ("q90", 0.90),
+    ("q99", 0.99),
+];
 
 /// Statistics of one feature, per dimension.
 #[derive(Clone, Debug, PartialEq)]
@@ -110,7 +116,10 @@ fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
     let quantiles_of = |d: usize| -> Vec<f64> {
         let mut col: Vec<f64> = values.iter().skip(d).step_by(dim).copied().collect();
         col.sort_unstable_by(f64::total_cmp);
-        QUANTILES.iter().map(|(_, q)| quantile_sorted(&col, *q)).collect()
+        QUANTILES
+            .iter()
+            .map(|(_, q)| quantile_sorted(&col, *q))
+            .collect()
     };
     // Dimensions sort independently: in parallel when there is enough to sort.
     let per_dim: Vec<Vec<f64>> = if values.len() > 1 << 16 {
@@ -124,8 +133,25 @@ fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
             quantiles[qi][d] = *v;
         }
     }
-    let std = m.m2.iter().map(|s| if m.count > 0 { (s / m.count as f64).sqrt() } else { 0.0 }).collect();
-    FeatureStats { dim, count: m.count, min: m.min.clone(), max: m.max.clone(), mean: m.mean.clone(), std, quantiles }
+    let std =
+        m.m2.iter()
+            .map(|s| {
+                if m.count > 0 {
+                    (s / m.count as f64).sqrt()
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+    FeatureStats {
+        dim,
+        count: m.count,
+        min: m.min.clone(),
+        max: m.max.clone(),
+        mean: m.mean.clone(),
+        std,
+        quantiles,
+    }
 }
 
 /// Stats of the given numeric columns of one episode.
@@ -171,7 +197,10 @@ pub fn dataset_stats(
             let mut all = Vec::with_capacity(per_episode.iter().map(|e| e[fi].2.len()).sum());
             for e in &per_episode {
                 if e[fi].0 != dim {
-                    anyhow::bail!("feature {f:?} has width {} in one episode and {dim} in another", e[fi].0);
+                    anyhow::bail!(
+                        "feature {f:?} has width {} in one episode and {dim} in another",
+                        e[fi].0
+                    );
                 }
                 total.merge(&e[fi].1);
                 all.extend_from_slice(&e[fi].2);
@@ -214,17 +243,31 @@ impl FeatureStats {
 
 /// `meta/stats.json` in lerobot's v3.0 format (floats for every feature, integer ones included).
 pub fn lerobot_stats_json(stats: &BTreeMap<String, FeatureStats>) -> Value {
-    Value::Object(stats.iter().map(|(name, s)| (name.clone(), s.to_lerobot(false, true))).collect())
+    Value::Object(
+        stats
+            .iter()
+            .map(|(name, s)| (name.clone(), s.to_lerobot(false, true)))
+            .collect(),
+    )
 }
 
 /// openpi's `norm_stats.json`: `{"norm_stats": {"state": …, "actions": …}}`.
-pub fn openpi_norm_stats_json(stats: &BTreeMap<String, FeatureStats>, state_key: &str, action_key: &str) -> Result<Value> {
+pub fn openpi_norm_stats_json(
+    stats: &BTreeMap<String, FeatureStats>,
+    state_key: &str,
+    action_key: &str,
+) -> Result<Value> {
     let get = |k: &str| {
         stats.get(k).with_context(|| {
-            format!("no numeric feature {k:?} for openpi norm stats (available: {})", stats.keys().cloned().collect::<Vec<_>>().join(", "))
+            format!(
+                "no numeric feature {k:?} for openpi norm stats (available: {})",
+                stats.keys().cloned().collect::<Vec<_>>().join(", ")
+            )
         })
     };
-    Ok(json!({"norm_stats": {"state": get(state_key)?.to_openpi(), "actions": get(action_key)?.to_openpi()}}))
+    Ok(
+        json!({"norm_stats": {"state": get(state_key)?.to_openpi(), "actions": get(action_key)?.to_openpi()}}),
+    )
 }
 
 /// Writes JSON the way Python's `json.dump(indent=4)` lays it out, atomically.

@@ -9,8 +9,8 @@ use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
 use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListBuilder, Float64Builder, Int64Builder,
-    RecordBatch, StringArray,
+    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Float64Builder, Int64Array,
+    Int64Builder, ListBuilder, RecordBatch, StringArray,
 };
 use arrow::datatypes::{DataType, Field, Schema};
 use rayon::prelude::*;
@@ -30,7 +30,10 @@ pub enum ColumnData {
     F64(Vec<f64>),
     Str(Vec<String>),
     /// Row-major, `values.len() == rows * dim`.
-    F32List { dim: usize, values: Vec<f32> },
+    F32List {
+        dim: usize,
+        values: Vec<f32>,
+    },
 }
 
 impl ColumnData {
@@ -60,7 +63,12 @@ impl ColumnData {
             ColumnData::Str(v) => Arc::new(StringArray::from(v.clone())),
             ColumnData::F32List { dim, values } => {
                 let field = Arc::new(Field::new("element", DataType::Float32, true));
-                Arc::new(FixedSizeListArray::new(field, *dim as i32, Arc::new(Float32Array::from(values.clone())), None))
+                Arc::new(FixedSizeListArray::new(
+                    field,
+                    *dim as i32,
+                    Arc::new(Float32Array::from(values.clone())),
+                    None,
+                ))
             }
         }
     }
@@ -77,7 +85,11 @@ pub struct NewColumn {
 
 impl NewColumn {
     pub fn new(name: impl Into<String>, data: ColumnData) -> NewColumn {
-        NewColumn { name: name.into(), data, feature_extra: Map::new() }
+        NewColumn {
+            name: name.into(),
+            data,
+            feature_extra: Map::new(),
+        }
     }
 }
 
@@ -98,13 +110,26 @@ pub struct WriteSummary {
 
 /// Writes `src` to `out` in the same version, adding the columns that `add` returns per episode.
 /// `add` runs in parallel; the result does not depend on the thread count.
-pub fn write_dataset<F>(src: &Dataset, out: &Path, opts: &WriteOptions, add: F, progress: &(dyn Fn() + Sync)) -> Result<WriteSummary>
+pub fn write_dataset<F>(
+    src: &Dataset,
+    out: &Path,
+    opts: &WriteOptions,
+    add: F,
+    progress: &(dyn Fn() + Sync),
+) -> Result<WriteSummary>
 where
     F: Fn(&Episode) -> Result<Vec<NewColumn>> + Sync,
 {
     atomic::check_output(out, opts.overwrite)?;
-    if out.canonicalize().ok().is_some_and(|o| src.root().canonicalize().ok() == Some(o)) {
-        bail!("{}: output and input are the same folder; write to a new folder", out.display());
+    if out
+        .canonicalize()
+        .ok()
+        .is_some_and(|o| src.root().canonicalize().ok() == Some(o))
+    {
+        bail!(
+            "{}: output and input are the same folder; write to a new folder",
+            out.display()
+        );
     }
     let stage = StagingDir::new(out)?;
     let root = stage.path.clone();
@@ -121,18 +146,28 @@ where
 
     let extras_seen: std::sync::Mutex<BTreeMap<String, Value>> = Default::default();
     // Each file is read, extended and written on its own; episodes within a file in parallel.
-    type FileResult = (Vec<(String, &'static str, usize)>, Vec<BTreeMap<String, FeatureStats>>, Vec<usize>);
+    type FileResult = (
+        Vec<(String, &'static str, usize)>,
+        Vec<BTreeMap<String, FeatureStats>>,
+        Vec<usize>,
+    );
     let results: Vec<FileResult> = files
         .par_iter()
         .map(|(rel, eps)| -> Result<FileResult> {
-            let built: Vec<(RecordBatch, Vec<(String, &'static str, usize)>, BTreeMap<String, FeatureStats>)> = eps
+            let built: Vec<(
+                RecordBatch,
+                Vec<(String, &'static str, usize)>,
+                BTreeMap<String, FeatureStats>,
+            )> = eps
                 .par_iter()
                 .map(|&i| {
                     let ep = src.read_episode(i)?;
                     let cols = add(&ep).with_context(|| format!("episode {}", ep.meta.index))?;
                     let r = extend_batch(&ep, &cols, &src.meta.info.features, version)?;
-                    let extras: Map<String, Value> =
-                        cols.iter().map(|c| (c.name.clone(), Value::Object(c.feature_extra.clone()))).collect();
+                    let extras: Map<String, Value> = cols
+                        .iter()
+                        .map(|c| (c.name.clone(), Value::Object(c.feature_extra.clone())))
+                        .collect();
                     let mut extras_lock = extras_seen.lock().unwrap();
                     for (k, v) in extras {
                         extras_lock.entry(k).or_insert(v);
@@ -147,7 +182,12 @@ where
             let schema_sig = built.first().map(|b| b.1.clone()).unwrap_or_default();
             for (b, sig, _) in &built {
                 if *sig != schema_sig {
-                    bail!("new columns differ between episodes of {}: {:?} vs {:?}", rel.display(), sig, schema_sig);
+                    bail!(
+                        "new columns differ between episodes of {}: {:?} vs {:?}",
+                        rel.display(),
+                        sig,
+                        schema_sig
+                    );
                 }
                 let _ = b;
             }
@@ -161,7 +201,11 @@ where
             if let Some(s) = sink {
                 s.finish()?;
             }
-            Ok((schema_sig, built.into_iter().map(|b| b.2).collect(), eps.clone()))
+            Ok((
+                schema_sig,
+                built.into_iter().map(|b| b.2).collect(),
+                eps.clone(),
+            ))
         })
         .collect::<Vec<_>>()
         .into_iter()
@@ -169,9 +213,14 @@ where
 
     let sig = results.first().map(|r| r.0.clone()).unwrap_or_default();
     if let Some(r) = results.iter().find(|r| r.0 != sig) {
-        bail!("new columns differ between data files: {:?} vs {:?}", r.0, sig);
+        bail!(
+            "new columns differ between data files: {:?} vs {:?}",
+            r.0,
+            sig
+        );
     }
-    let mut ep_stats: Vec<BTreeMap<String, FeatureStats>> = vec![BTreeMap::new(); src.num_episodes()];
+    let mut ep_stats: Vec<BTreeMap<String, FeatureStats>> =
+        vec![BTreeMap::new(); src.num_episodes()];
     for (_, stats, eps) in &results {
         for (s, &i) in stats.iter().zip(eps) {
             ep_stats[i] = s.clone();
@@ -181,7 +230,10 @@ where
     // Features: drop replaced ones, append the new ones.
     let new_names: BTreeSet<&str> = sig.iter().map(|(n, _, _)| n.as_str()).collect();
     let mut info = src.meta.info.raw.clone();
-    let feats = info.get_mut("features").and_then(Value::as_object_mut).ok_or_else(|| anyhow!("info.json has no features"))?;
+    let feats = info
+        .get_mut("features")
+        .and_then(Value::as_object_mut)
+        .ok_or_else(|| anyhow!("info.json has no features"))?;
     feats.retain(|k, _| !new_names.contains(k.as_str()));
     let first_extra = extras_seen.into_inner().unwrap();
     for (name, dtype, dim) in &sig {
@@ -198,17 +250,35 @@ where
 
     // Dataset-level stats of the new numeric columns (merging per-episode values exactly would need
     // the raw values; the columns are re-read from the staged output, parquet only).
-    let numeric_new: Vec<String> = sig.iter().filter(|(_, d, _)| *d != "string").map(|(n, _, _)| n.clone()).collect();
+    let numeric_new: Vec<String> = sig
+        .iter()
+        .filter(|(_, d, _)| *d != "string")
+        .map(|(n, _, _)| n.clone())
+        .collect();
 
     // Copy every other file unchanged.
-    let rewritten: BTreeSet<PathBuf> = files.keys().cloned().chain(
-        ["meta/info.json", "meta/episodes_stats.jsonl", "meta/stats.json"].iter().map(PathBuf::from),
-    ).collect();
+    let rewritten: BTreeSet<PathBuf> = files
+        .keys()
+        .cloned()
+        .chain(
+            [
+                "meta/info.json",
+                "meta/episodes_stats.jsonl",
+                "meta/stats.json",
+            ]
+            .iter()
+            .map(PathBuf::from),
+        )
+        .collect();
     copy_tree(src.root(), &root, &rewritten, version)?;
 
     match version {
         Version::V21 => {
-            let ints: BTreeSet<&str> = sig.iter().filter(|(_, d, _)| d.starts_with("int")).map(|(n, _, _)| n.as_str()).collect();
+            let ints: BTreeSet<&str> = sig
+                .iter()
+                .filter(|(_, d, _)| d.starts_with("int"))
+                .map(|(n, _, _)| n.as_str())
+                .collect();
             write_episodes_stats_v21(src, &root, &ep_stats, &new_names, &ints)?
         }
         Version::V30 => {
@@ -225,7 +295,11 @@ where
     // The staged folder must read back as a valid dataset before it replaces anything.
     let staged = Dataset::open(&root).context("the staged output does not read back")?;
     if staged.meta.total_frames() != src.meta.total_frames() {
-        bail!("staged output has {} frames, input {}", staged.meta.total_frames(), src.meta.total_frames());
+        bail!(
+            "staged output has {} frames, input {}",
+            staged.meta.total_frames(),
+            src.meta.total_frames()
+        );
     }
     stage.commit(out, opts.overwrite)?;
     Ok(WriteSummary {
@@ -236,9 +310,18 @@ where
     })
 }
 
-type ExtendResult = (RecordBatch, Vec<(String, &'static str, usize)>, BTreeMap<String, FeatureStats>);
+type ExtendResult = (
+    RecordBatch,
+    Vec<(String, &'static str, usize)>,
+    BTreeMap<String, FeatureStats>,
+);
 
-fn extend_batch(ep: &Episode, cols: &[NewColumn], features: &[Feature], version: Version) -> Result<ExtendResult> {
+fn extend_batch(
+    ep: &Episode,
+    cols: &[NewColumn],
+    features: &[Feature],
+    version: Version,
+) -> Result<ExtendResult> {
     let n = ep.len();
     let replaced: BTreeSet<&str> = cols.iter().map(|c| c.name.as_str()).collect();
     let old = ep.batch.schema();
@@ -254,10 +337,18 @@ fn extend_batch(ep: &Episode, cols: &[NewColumn], features: &[Feature], version:
     let mut st = BTreeMap::new();
     for c in cols {
         if c.data.rows() != n {
-            bail!("episode {}: new column {:?} has {} rows, the episode has {n}", ep.meta.index, c.name, c.data.rows());
+            bail!(
+                "episode {}: new column {:?} has {} rows, the episode has {n}",
+                ep.meta.index,
+                c.name,
+                c.data.rows()
+            );
         }
         if c.name.contains('/') {
-            bail!("new column {:?}: LeRobot feature names must not contain '/'", c.name);
+            bail!(
+                "new column {:?}: LeRobot feature names must not contain '/'",
+                c.name
+            );
         }
         let a = c.data.to_arrow();
         fields.push(Arc::new(Field::new(&c.name, a.data_type().clone(), true)));
@@ -265,13 +356,27 @@ fn extend_batch(ep: &Episode, cols: &[NewColumn], features: &[Feature], version:
         if dtype != "string" {
             let (d, v) = numeric_values(&a)?;
             if let Some(p) = v.iter().position(|x| !x.is_finite()) {
-                bail!("episode {}, new column {:?}, frame {}: value is not finite", ep.meta.index, c.name, p / d);
+                bail!(
+                    "episode {}, new column {:?}, frame {}: value is not finite",
+                    ep.meta.index,
+                    c.name,
+                    p / d
+                );
             }
             let fake = Episode {
                 meta: ep.meta.clone(),
-                batch: RecordBatch::try_new(Arc::new(Schema::new(vec![Field::new("x", a.data_type().clone(), true)])), vec![a.clone()])?,
+                batch: RecordBatch::try_new(
+                    Arc::new(Schema::new(vec![Field::new(
+                        "x",
+                        a.data_type().clone(),
+                        true,
+                    )])),
+                    vec![a.clone()],
+                )?,
             };
-            let s = stats::episode_stats(&fake, &["x".to_string()])?.remove("x").unwrap();
+            let s = stats::episode_stats(&fake, &["x".to_string()])?
+                .remove("x")
+                .unwrap();
             st.insert(c.name.clone(), s);
         }
         arrays.push(a);
@@ -281,7 +386,10 @@ fn extend_batch(ep: &Episode, cols: &[NewColumn], features: &[Feature], version:
     if !cols.is_empty() || !md.contains_key("huggingface") {
         md.remove("pandas");
         let bare = Schema::new(fields.clone());
-        md.insert("huggingface".into(), huggingface_metadata(&bare, features, version));
+        md.insert(
+            "huggingface".into(),
+            huggingface_metadata(&bare, features, version),
+        );
     }
     let schema = Schema::new(fields).with_metadata(md);
     let schema = Arc::new(schema);
@@ -300,8 +408,12 @@ pub fn huggingface_metadata(schema: &Schema, features: &[Feature], version: Vers
         let feat = features.iter().find(|x| &x.name == f.name());
         let v = match (feat, f.data_type()) {
             (Some(x), _) if x.is_image() => json!({"_type": "Image"}),
-            (_, DataType::FixedSizeList(inner, n)) => json!({"feature": {"dtype": arrow_dtype_name(inner.data_type()), "_type": "Value"}, "length": n, "_type": list_type}),
-            (_, DataType::List(inner)) => json!({"feature": {"dtype": arrow_dtype_name(inner.data_type()), "_type": "Value"}, "_type": list_type}),
+            (_, DataType::FixedSizeList(inner, n)) => {
+                json!({"feature": {"dtype": arrow_dtype_name(inner.data_type()), "_type": "Value"}, "length": n, "_type": list_type})
+            }
+            (_, DataType::List(inner)) => {
+                json!({"feature": {"dtype": arrow_dtype_name(inner.data_type()), "_type": "Value"}, "_type": list_type})
+            }
             (_, dt) => json!({"dtype": arrow_dtype_name(dt), "_type": "Value"}),
         };
         m.insert(f.name().clone(), v);
@@ -363,13 +475,32 @@ fn write_json_file(path: &Path, v: &Value) -> Result<()> {
 pub fn python_json_line(v: &Value) -> String {
     struct PyFmt;
     impl serde_json::ser::Formatter for PyFmt {
-        fn begin_array_value<W: ?Sized + std::io::Write>(&mut self, w: &mut W, first: bool) -> std::io::Result<()> {
-            if first { Ok(()) } else { w.write_all(b", ") }
+        fn begin_array_value<W: ?Sized + std::io::Write>(
+            &mut self,
+            w: &mut W,
+            first: bool,
+        ) -> std::io::Result<()> {
+            if first {
+                Ok(())
+            } else {
+                w.write_all(b", ")
+            }
         }
-        fn begin_object_key<W: ?Sized + std::io::Write>(&mut self, w: &mut W, first: bool) -> std::io::Result<()> {
-            if first { Ok(()) } else { w.write_all(b", ") }
+        fn begin_object_key<W: ?Sized + std::io::Write>(
+            &mut self,
+            w: &mut W,
+            first: bool,
+        ) -> std::io::Result<()> {
+            if first {
+                Ok(())
+            } else {
+                w.write_all(b", ")
+            }
         }
-        fn begin_object_value<W: ?Sized + std::io::Write>(&mut self, w: &mut W) -> std::io::Result<()> {
+        fn begin_object_value<W: ?Sized + std::io::Write>(
+            &mut self,
+            w: &mut W,
+        ) -> std::io::Result<()> {
             w.write_all(b": ")
         }
     }
@@ -396,15 +527,28 @@ fn write_episodes_stats_v21(
         return atomic::write_file(&root.join("meta/episodes_stats.jsonl"), text.as_bytes());
     }
     let mut out = String::with_capacity(text.len() * 2);
-    for (ln, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let mut v: Value = serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), ln + 1))?;
-        let e = v.get("episode_index").and_then(Value::as_u64).ok_or_else(|| anyhow!("{}:{}: no episode_index", path.display(), ln + 1))? as usize;
-        let st = v.get_mut("stats").and_then(Value::as_object_mut).ok_or_else(|| anyhow!("{}:{}: no stats", path.display(), ln + 1))?;
+    for (ln, line) in text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+    {
+        let mut v: Value =
+            serde_json::from_str(line).with_context(|| format!("{}:{}", path.display(), ln + 1))?;
+        let e = v
+            .get("episode_index")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| anyhow!("{}:{}: no episode_index", path.display(), ln + 1))?
+            as usize;
+        let st = v
+            .get_mut("stats")
+            .and_then(Value::as_object_mut)
+            .ok_or_else(|| anyhow!("{}:{}: no stats", path.display(), ln + 1))?;
         st.retain(|k, _| !replaced.contains(k.as_str()));
         if let Some(s) = ep_stats.get(e) {
             for (name, fs) in s {
                 // lerobot 0.3.3 keeps integer features' min/max as integers in this file.
-                let integer = fs.min.iter().chain(&fs.max).all(|x| x.fract() == 0.0) && int_columns.contains(name.as_str());
+                let integer = fs.min.iter().chain(&fs.max).all(|x| x.fract() == 0.0)
+                    && int_columns.contains(name.as_str());
                 st.insert(name.clone(), fs.to_lerobot(integer, false));
             }
         }
@@ -425,33 +569,55 @@ fn write_episodes_v30(
         let batches = parquet_io::read_all(&path)?;
         let mut sink: Option<ParquetSink> = None;
         for b in batches {
-            let idx = super::meta::as_i64_vec(b.column_by_name("episode_index").ok_or_else(|| anyhow!("{}: no episode_index", path.display()))?)?;
+            let idx = super::meta::as_i64_vec(
+                b.column_by_name("episode_index")
+                    .ok_or_else(|| anyhow!("{}: no episode_index", path.display()))?,
+            )?;
             let schema = b.schema();
             let mut fields: Vec<Arc<Field>> = Vec::new();
             let mut arrays: Vec<ArrayRef> = Vec::new();
             for (i, f) in schema.fields().iter().enumerate() {
-                let stale = f.name().strip_prefix("stats/").and_then(|r| r.rsplit_once('/')).is_some_and(|(feat, _)| replaced.contains(feat));
+                let stale = f
+                    .name()
+                    .strip_prefix("stats/")
+                    .and_then(|r| r.rsplit_once('/'))
+                    .is_some_and(|(feat, _)| replaced.contains(feat));
                 if !stale {
                     fields.push(f.clone());
                     arrays.push(b.column(i).clone());
                 }
             }
-            let names: Vec<String> = ep_stats.iter().flat_map(|s| s.keys().cloned()).collect::<BTreeSet<_>>().into_iter().collect();
+            let names: Vec<String> = ep_stats
+                .iter()
+                .flat_map(|s| s.keys().cloned())
+                .collect::<BTreeSet<_>>()
+                .into_iter()
+                .collect();
             for name in &names {
-                let keys: Vec<&str> = ["min", "max", "mean", "std", "count"].into_iter().chain(QUANTILES.iter().map(|q| q.0)).collect();
+                let keys: Vec<&str> = ["min", "max", "mean", "std", "count"]
+                    .into_iter()
+                    .chain(QUANTILES.iter().map(|q| q.0))
+                    .collect();
                 for key in keys {
                     if key == "count" {
-                        let mut lb = ListBuilder::new(Int64Builder::new()).with_field(Arc::new(Field::new("element", DataType::Int64, true)));
+                        let mut lb = ListBuilder::new(Int64Builder::new())
+                            .with_field(Arc::new(Field::new("element", DataType::Int64, true)));
                         for &e in &idx {
                             let s = ep_stats.get(e as usize).and_then(|m| m.get(name));
-                            lb.values().append_value(s.map(|s| s.count as i64).unwrap_or(0));
+                            lb.values()
+                                .append_value(s.map(|s| s.count as i64).unwrap_or(0));
                             lb.append(true);
                         }
                         let a = lb.finish();
-                        fields.push(Arc::new(Field::new(format!("stats/{name}/count"), a.data_type().clone(), true)));
+                        fields.push(Arc::new(Field::new(
+                            format!("stats/{name}/count"),
+                            a.data_type().clone(),
+                            true,
+                        )));
                         arrays.push(Arc::new(a));
                     } else {
-                        let mut lb = ListBuilder::new(Float64Builder::new()).with_field(Arc::new(Field::new("element", DataType::Float64, true)));
+                        let mut lb = ListBuilder::new(Float64Builder::new())
+                            .with_field(Arc::new(Field::new("element", DataType::Float64, true)));
                         for &e in &idx {
                             let s = ep_stats.get(e as usize).and_then(|m| m.get(name));
                             let v: Vec<f64> = match (s, key) {
@@ -459,7 +625,9 @@ fn write_episodes_v30(
                                 (Some(s), "max") => s.max.clone(),
                                 (Some(s), "mean") => s.mean.clone(),
                                 (Some(s), "std") => s.std.clone(),
-                                (Some(s), q) => s.quantiles[QUANTILES.iter().position(|x| x.0 == q).unwrap()].clone(),
+                                (Some(s), q) => s.quantiles
+                                    [QUANTILES.iter().position(|x| x.0 == q).unwrap()]
+                                .clone(),
                                 (None, _) => vec![],
                             };
                             for x in v {
@@ -468,12 +636,19 @@ fn write_episodes_v30(
                             lb.append(true);
                         }
                         let a = lb.finish();
-                        fields.push(Arc::new(Field::new(format!("stats/{name}/{key}"), a.data_type().clone(), true)));
+                        fields.push(Arc::new(Field::new(
+                            format!("stats/{name}/{key}"),
+                            a.data_type().clone(),
+                            true,
+                        )));
                         arrays.push(Arc::new(a));
                     }
                 }
             }
-            let nb = RecordBatch::try_new(Arc::new(Schema::new(fields).with_metadata(schema.metadata().clone())), arrays)?;
+            let nb = RecordBatch::try_new(
+                Arc::new(Schema::new(fields).with_metadata(schema.metadata().clone())),
+                arrays,
+            )?;
             if sink.is_none() {
                 sink = Some(ParquetSink::create(&root.join(&rel), nb.schema())?);
             }
@@ -486,10 +661,16 @@ fn write_episodes_v30(
     Ok(())
 }
 
-fn update_stats_json(src: &Dataset, root: &Path, numeric_new: &[String], replaced: &BTreeSet<&str>) -> Result<()> {
+fn update_stats_json(
+    src: &Dataset,
+    root: &Path,
+    numeric_new: &[String],
+    replaced: &BTreeSet<&str>,
+) -> Result<()> {
     let path = src.root().join("meta/stats.json");
     let mut m: Map<String, Value> = match fs::read_to_string(&path) {
-        Ok(t) => serde_json::from_str(&t).with_context(|| format!("{}: not valid JSON", path.display()))?,
+        Ok(t) => serde_json::from_str(&t)
+            .with_context(|| format!("{}: not valid JSON", path.display()))?,
         Err(_) if src.meta.info.version == Version::V21 => return Ok(()), // lerobot 0.3.3 writes none
         Err(_) => Map::new(),
     };

@@ -105,7 +105,10 @@ impl expr::Scope for Env<'_> {
             "fps" => return Some(self.sig.fps),
             _ => {}
         }
-        let v = self.local.get(name).or_else(|| self.outer.and_then(|o| o.get(name)))?;
+        let v = self
+            .local
+            .get(name)
+            .or_else(|| self.outer.and_then(|o| o.get(name)))?;
         match v {
             Val::Frame(f) => f.map(|x| x as f64),
             Val::Scalar(s) => *s,
@@ -123,7 +126,9 @@ impl expr::Scope for Env<'_> {
             }
             None
         };
-        get(self.local).or_else(|| self.outer.and_then(get)).unwrap_or_default()
+        get(self.local)
+            .or_else(|| self.outer.and_then(get))
+            .unwrap_or_default()
     }
 }
 
@@ -144,17 +149,26 @@ impl<'a> Env<'a> {
     }
     /// A range bound: rounded down, clamped to `[0, n]`.
     fn bound(&self, e: &Option<ExprSrc>, default: usize) -> Option<usize> {
-        self.opt_num(e, default as f64).map(|v| v.floor().clamp(0.0, self.n as f64) as usize)
+        self.opt_num(e, default as f64)
+            .map(|v| v.floor().clamp(0.0, self.n as f64) as usize)
     }
     fn series(&self, name: &str) -> Option<&'a [f64]> {
-        match self.local.get(name).or_else(|| self.outer.and_then(|o| o.get(name))) {
+        match self
+            .local
+            .get(name)
+            .or_else(|| self.outer.and_then(|o| o.get(name)))
+        {
             Some(Val::Series(s)) => Some(s.as_slice()),
             Some(_) => None,
             None => self.sig.map.get(name).map(|v| v.as_slice()),
         }
     }
     fn frames(&self, name: &str) -> Vec<usize> {
-        expr::Scope::list(self, name).into_iter().flatten().map(|x| x as usize).collect()
+        expr::Scope::list(self, name)
+            .into_iter()
+            .flatten()
+            .map(|x| x as usize)
+            .collect()
     }
 }
 
@@ -208,7 +222,13 @@ fn resolve_conds<'a>(env: &Env<'a>, conds: &[Cond]) -> Option<Vec<RCond<'a>>> {
                 None => ok = false,
             }
         }
-        out.push(RCond { sig, rel, abs: c.abs, bounds, ok });
+        out.push(RCond {
+            sig,
+            rel,
+            abs: c.abs,
+            bounds,
+            ok,
+        });
     }
     Some(out)
 }
@@ -227,15 +247,24 @@ struct Run<'t> {
 
 impl<'t> Run<'t> {
     fn fail(&self, step: &str, detail: String) -> LabelError {
-        LabelError::Eval { episode: self.sig.episode_index, task: self.task.name.clone(), step: step.to_string(), detail }
+        LabelError::Eval {
+            episode: self.sig.episode_index,
+            task: self.task.name.clone(),
+            step: step.to_string(),
+            detail,
+        }
     }
 
     fn frame_out(&self, step: &str, v: Option<f64>) -> Result<Option<usize>, LabelError> {
         match v {
             None => Ok(None),
-            Some(x) if x.fract() != 0.0 || x < 0.0 || x >= self.n as f64 => {
-                Err(self.fail(step, format!("frame {x} is outside the episode (frames 0..={})", self.n as i64 - 1)))
-            }
+            Some(x) if x.fract() != 0.0 || x < 0.0 || x >= self.n as f64 => Err(self.fail(
+                step,
+                format!(
+                    "frame {x} is outside the episode (frames 0..={})",
+                    self.n as i64 - 1
+                ),
+            )),
             Some(x) => Ok(Some(x as usize)),
         }
     }
@@ -253,9 +282,20 @@ impl<'t> Run<'t> {
     ) -> Result<(), LabelError> {
         for name in order {
             let step = &steps[name];
-            let full = if prefix.is_empty() { name.clone() } else { format!("{prefix}{name}") };
+            let full = if prefix.is_empty() {
+                name.clone()
+            } else {
+                format!("{prefix}{name}")
+            };
             let v = {
-                let env = Env { task: self.task, sig: self.sig, n: self.n, outer, local: vals, bind };
+                let env = Env {
+                    task: self.task,
+                    sig: self.sig,
+                    n: self.n,
+                    outer,
+                    local: vals,
+                    bind,
+                };
                 if let StepDef::Repeat { .. } = step {
                     None
                 } else {
@@ -281,7 +321,8 @@ impl<'t> Run<'t> {
                         d.lists.insert(full.clone(), l.clone());
                     }
                     Val::Groups(g) => {
-                        d.groups.insert(full.clone(), g.iter().map(|&(a, b)| [a, b]).collect());
+                        d.groups
+                            .insert(full.clone(), g.iter().map(|&(a, b)| [a, b]).collect());
                     }
                     Val::Repeat(..) | Val::Absent => {}
                 }
@@ -291,10 +332,34 @@ impl<'t> Run<'t> {
         Ok(())
     }
 
-    fn eval_repeat(&mut self, name: &str, step: &StepDef, scope: &super::rules::Scope, outer_vals: &BTreeMap<String, Val>, outer_bind: &BTreeMap<String, f64>) -> Result<Val, LabelError> {
-        let StepDef::Repeat { count, over, max, expect, carry, steps } = step else { unreachable!() };
+    fn eval_repeat(
+        &mut self,
+        name: &str,
+        step: &StepDef,
+        scope: &super::rules::Scope,
+        outer_vals: &BTreeMap<String, Val>,
+        outer_bind: &BTreeMap<String, f64>,
+    ) -> Result<Val, LabelError> {
+        let StepDef::Repeat {
+            count,
+            over,
+            max,
+            expect,
+            carry,
+            steps,
+        } = step
+        else {
+            unreachable!()
+        };
         let (iters, groups) = {
-            let env = Env { task: self.task, sig: self.sig, n: self.n, outer: None, local: outer_vals, bind: outer_bind };
+            let env = Env {
+                task: self.task,
+                sig: self.sig,
+                n: self.n,
+                outer: None,
+                local: outer_vals,
+                bind: outer_bind,
+            };
             match (count, over) {
                 (Some(c), _) => (env.num(c).map(|v| v.max(0.0) as usize).unwrap_or(0), None),
                 (_, Some(o)) => match outer_vals.get(o) {
@@ -309,15 +374,28 @@ impl<'t> Run<'t> {
         // a carry whose value is not found is simply unbound: expressions using it are not found
         let mut carried: BTreeMap<String, f64> = BTreeMap::new();
         {
-            let env = Env { task: self.task, sig: self.sig, n: self.n, outer: None, local: outer_vals, bind: outer_bind };
+            let env = Env {
+                task: self.task,
+                sig: self.sig,
+                n: self.n,
+                outer: None,
+                local: outer_vals,
+                bind: outer_bind,
+            };
             for (cn, cd) in carry {
                 if let Some(v) = env.num(&cd.init) {
                     carried.insert(cn.clone(), v);
                 }
             }
         }
-        let outputs: Vec<String> = scope.order.iter().filter(|s| matches!(scope.kinds[*s], Kind::Frame | Kind::Scalar)).cloned().collect();
-        let mut lists: BTreeMap<String, Vec<Option<f64>>> = outputs.iter().map(|o| (o.clone(), Vec::new())).collect();
+        let outputs: Vec<String> = scope
+            .order
+            .iter()
+            .filter(|s| matches!(scope.kinds[*s], Kind::Frame | Kind::Scalar))
+            .cloned()
+            .collect();
+        let mut lists: BTreeMap<String, Vec<Option<f64>>> =
+            outputs.iter().map(|o| (o.clone(), Vec::new())).collect();
         for k in 0..iters {
             let mut bind = outer_bind.clone();
             bind.insert("k".into(), k as f64);
@@ -329,8 +407,23 @@ impl<'t> Run<'t> {
                 bind.insert(c.clone(), *v);
             }
             let mut local = BTreeMap::new();
-            self.eval_scope(&scope.order, steps, &BTreeMap::new(), Some(outer_vals), &bind, &format!("{name}[{k}]."), &mut local)?;
-            let env = Env { task: self.task, sig: self.sig, n: self.n, outer: Some(outer_vals), local: &local, bind: &bind };
+            self.eval_scope(
+                &scope.order,
+                steps,
+                &BTreeMap::new(),
+                Some(outer_vals),
+                &bind,
+                &format!("{name}[{k}]."),
+                &mut local,
+            )?;
+            let env = Env {
+                task: self.task,
+                sig: self.sig,
+                n: self.n,
+                outer: Some(outer_vals),
+                local: &local,
+                bind: &bind,
+            };
             for o in &outputs {
                 lists.get_mut(o).unwrap().push(expr::Scope::value(&env, o));
             }
@@ -352,21 +445,32 @@ impl<'t> Run<'t> {
         }
         if let Some(d) = self.diag.as_mut() {
             for (o, l) in &lists {
-                d.lists.insert(format!("{name}.{o}"), l.iter().flatten().map(|&x| x as usize).collect());
+                d.lists.insert(
+                    format!("{name}.{o}"),
+                    l.iter().flatten().map(|&x| x as usize).collect(),
+                );
             }
         }
         Ok(Val::Repeat(lists, need))
     }
 
     fn absent(&mut self, step: &str, signal: &str) -> Val {
-        let w = format!("episode {}: step `{step}` reads signal `{signal}`, which this episode does not have", self.sig.episode_index);
+        let w = format!(
+            "episode {}: step `{step}` reads signal `{signal}`, which this episode does not have",
+            self.sig.episode_index
+        );
         if !self.warnings.contains(&w) {
             self.warnings.push(w);
         }
         Val::Absent
     }
 
-    fn eval_step<'e>(&mut self, env: &Env<'e>, name: &str, step: &StepDef) -> Result<Val, LabelError> {
+    fn eval_step<'e>(
+        &mut self,
+        env: &Env<'e>,
+        name: &str,
+        step: &StepDef,
+    ) -> Result<Val, LabelError> {
         use StepDef::*;
         let n = self.n;
         macro_rules! sig {
@@ -419,16 +523,34 @@ impl<'t> Run<'t> {
         }
         let at = |v: f64| -> usize { v.floor().clamp(0.0, n as f64) as usize };
         Ok(match step {
-            ThresholdCrossings { signal, threshold, closed_is_high, edge } => {
+            ThresholdCrossings {
+                signal,
+                threshold,
+                closed_is_high,
+                edge,
+            } => {
                 let s = sig!(signal);
                 let t = num_or_none!(threshold);
-                Val::Frames(crossings::threshold_crossings(s, t, *closed_is_high, edge.edge()))
+                Val::Frames(crossings::threshold_crossings(
+                    s,
+                    t,
+                    *closed_is_high,
+                    edge.edge(),
+                ))
             }
-            SignFlips { signal, edge } => Val::Frames(crossings::sign_flips(sig!(signal), edge.flip())),
+            SignFlips { signal, edge } => {
+                Val::Frames(crossings::sign_flips(sig!(signal), edge.flip()))
+            }
             Flag { signal, value } => {
                 let (first, count) = crossings::flag_first(sig!(signal), *value);
                 if count > 1 {
-                    let frames: Vec<String> = sig!(signal).iter().enumerate().filter(|(_, &v)| v == *value).map(|(i, _)| i.to_string()).take(10).collect();
+                    let frames: Vec<String> = sig!(signal)
+                        .iter()
+                        .enumerate()
+                        .filter(|(_, &v)| v == *value)
+                        .map(|(i, _)| i.to_string())
+                        .take(10)
+                        .collect();
                     self.warnings.push(format!(
                         "episode {}: {count} `{signal}` markers (frames {}); {} expects 1, using the first (frame {})",
                         self.sig.episode_index,
@@ -439,14 +561,23 @@ impl<'t> Run<'t> {
                 }
                 Val::Frame(first)
             }
-            Plateau { signal, at: c, length, tol } => {
+            Plateau {
+                signal,
+                at: c,
+                length,
+                tol,
+            } => {
                 let s = sig!(signal);
                 let c = num_or_none!(c);
                 Val::Frame(plateaus::plateau(s, at(c), *length, *tol))
             }
             Smooth { signal, width } => Val::Series(filters::smooth(sig!(signal), *width)),
             Velocity { signal } => Val::Series(filters::velocity(sig!(signal))),
-            LiftApex { signal, after, before } => {
+            LiftApex {
+                signal,
+                after,
+                before,
+            } => {
                 let s = sig!(signal);
                 let a = num_or_none!(after);
                 let b = bound_or_none!(before, n);
@@ -460,30 +591,62 @@ impl<'t> Run<'t> {
                 let s = sig!(signal);
                 Val::Frame(plateaus::return_to_start(s, at(num_or_none!(after)), *tol))
             }
-            RisePeak { signal, start, end, min_rise, drop_tol } => {
+            RisePeak {
+                signal,
+                start,
+                end,
+                min_rise,
+                drop_tol,
+            } => {
                 let s = sig!(signal);
                 let a = at(num_or_none!(start));
                 let b = bound_or_none!(end, n);
                 Val::Frame(rises::first_rise_peak(s, a, b, *min_rise, *drop_tol))
             }
-            RiseOnset { signal, start, end, min_rise, base_band, drop_tol } => {
+            RiseOnset {
+                signal,
+                start,
+                end,
+                min_rise,
+                base_band,
+                drop_tol,
+            } => {
                 let s = sig!(signal);
                 let a = at(num_or_none!(start));
                 let b = bound_or_none!(end, n);
-                Val::Frame(rises::large_rise_onset(s, a, b, *min_rise, *base_band, *drop_tol))
+                Val::Frame(rises::large_rise_onset(
+                    s, a, b, *min_rise, *base_band, *drop_tol,
+                ))
             }
-            RunStart { from, to, conds, run, net } => {
+            RunStart {
+                from,
+                to,
+                conds,
+                run,
+                net,
+            } => {
                 let a = at(num_or_none!(from));
                 let b = bound_or_none!(to, n);
                 let cs = conds_or_none!(conds);
                 let rs = sig!(&run.signal);
                 let mut rb = Vec::new();
-                for (k, e) in [("lt", &run.lt), ("le", &run.le), ("gt", &run.gt), ("ge", &run.ge)] {
+                for (k, e) in [
+                    ("lt", &run.lt),
+                    ("le", &run.le),
+                    ("gt", &run.gt),
+                    ("ge", &run.ge),
+                ] {
                     if let Some(e) = e {
                         rb.push((k, num_or_none!(e)));
                     }
                 }
-                let rc = RCond { sig: rs, rel: 0.0, abs: false, bounds: rb, ok: true };
+                let rc = RCond {
+                    sig: rs,
+                    rel: 0.0,
+                    abs: false,
+                    bounds: rb,
+                    ok: true,
+                };
                 let netv = match net {
                     None => None,
                     Some(nd) => {
@@ -497,21 +660,45 @@ impl<'t> Run<'t> {
                     }
                 };
                 let point = mask_of(&cs);
-                Val::Frame(runs::run_start(n, a, b, run.length, &point, &|j| rc.test(j), netv))
+                Val::Frame(runs::run_start(
+                    n,
+                    a,
+                    b,
+                    run.length,
+                    &point,
+                    &|j| rc.test(j),
+                    netv,
+                ))
             }
-            ExtremumBand { signal, from, to, extremum, band } => {
+            ExtremumBand {
+                signal,
+                from,
+                to,
+                extremum,
+                band,
+            } => {
                 let s = sig!(signal);
                 let a = bound_or_none!(from, 0);
                 let b = bound_or_none!(to, n);
                 Val::Scalar(runs::extremum_band(s, a, b, extremum.ext(), *band))
             }
-            FirstWhere { from, to, conds, default } => {
+            FirstWhere {
+                from,
+                to,
+                conds,
+                default,
+            } => {
                 let a = bound_or_none!(from, 0);
                 let b = bound_or_none!(to, n);
                 let cs = conds_or_none!(conds);
                 let m = mask_of(&cs);
                 if let Some(d) = self.diag.as_mut() {
-                    d.series.insert(format!("{name}.mask"), (0..n).map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 }).collect());
+                    d.series.insert(
+                        format!("{name}.mask"),
+                        (0..n)
+                            .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
+                            .collect(),
+                    );
                 }
                 match (a..b).find(|&i| m(i)) {
                     Some(i) => Val::Frame(Some(i)),
@@ -521,29 +708,66 @@ impl<'t> Run<'t> {
                     },
                 }
             }
-            Argmin { signal, from, to, conds } | Argmax { signal, from, to, conds } => {
+            Argmin {
+                signal,
+                from,
+                to,
+                conds,
+            }
+            | Argmax {
+                signal,
+                from,
+                to,
+                conds,
+            } => {
                 let s = sig!(signal);
                 let a = bound_or_none!(from, 0);
                 let b = bound_or_none!(to, n);
                 let cs = conds_or_none!(conds);
-                let ext = if matches!(step, Argmin { .. }) { runs::Extremum::Min } else { runs::Extremum::Max };
+                let ext = if matches!(step, Argmin { .. }) {
+                    runs::Extremum::Min
+                } else {
+                    runs::Extremum::Max
+                };
                 let m = mask_of(&cs);
-                let mask: Option<&dyn Fn(usize) -> bool> = if cs.is_empty() { None } else { Some(&m) };
+                let mask: Option<&dyn Fn(usize) -> bool> =
+                    if cs.is_empty() { None } else { Some(&m) };
                 Val::Frame(extrema::arg_extremum(s, a, b, ext, mask))
             }
-            MaskGroups { from, to, conds, gap, max_groups } => {
+            MaskGroups {
+                from,
+                to,
+                conds,
+                gap,
+                max_groups,
+            } => {
                 let a = bound_or_none!(from, 0);
                 let b = bound_or_none!(to, n);
                 let cs = conds_or_none!(conds);
                 let m = mask_of(&cs);
                 if let Some(d) = self.diag.as_mut() {
-                    d.series.insert(format!("{name}.mask"), (0..n).map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 }).collect());
+                    d.series.insert(
+                        format!("{name}.mask"),
+                        (0..n)
+                            .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
+                            .collect(),
+                    );
                 }
                 Val::Groups(runs::mask_groups(n, a, b, &m, *gap, *max_groups))
             }
-            SlidingWindow { from, to, width, tests } => {
+            SlidingWindow {
+                from,
+                to,
+                width,
+                tests,
+            } => {
                 if n < *width {
-                    return Err(LabelError::TooShort { episode: self.sig.episode_index, len: n, needed: *width, what: format!("the {width}-frame window of step `{name}`") });
+                    return Err(LabelError::TooShort {
+                        episode: self.sig.episode_index,
+                        len: n,
+                        needed: *width,
+                        what: format!("the {width}-frame window of step `{name}`"),
+                    });
                 }
                 let a = bound_or_none!(from, 0);
                 let b = bound_or_none!(to, n);
@@ -570,12 +794,31 @@ impl<'t> Run<'t> {
                     }));
                     sigs.push((s, t.stat.stat()));
                 }
-                let tests_v: Vec<windows::WindowTest> = sigs.iter().zip(&preds).map(|(&(s, st), p)| windows::WindowTest { sig: s, stat: st, pred: p.as_ref() }).collect();
+                let tests_v: Vec<windows::WindowTest> = sigs
+                    .iter()
+                    .zip(&preds)
+                    .map(|(&(s, st), p)| windows::WindowTest {
+                        sig: s,
+                        stat: st,
+                        pred: p.as_ref(),
+                    })
+                    .collect();
                 let found = windows::sliding_first(n, a, b, *width, &tests_v);
                 if let Some(d) = self.diag.as_mut() {
                     for (i, (t, (s, st))) in tests.iter().zip(&sigs).enumerate() {
-                        let ser: Vec<f64> = (0..n).map(|f| if f >= a && f < b { windows::window_stat(s, f, *width, *st) } else { f64::NAN }).collect();
-                        d.series.insert(format!("{name}.tests.{i}.{}({})", t.stat.as_str(), t.signal), ser);
+                        let ser: Vec<f64> = (0..n)
+                            .map(|f| {
+                                if f >= a && f < b {
+                                    windows::window_stat(s, f, *width, *st)
+                                } else {
+                                    f64::NAN
+                                }
+                            })
+                            .collect();
+                        d.series.insert(
+                            format!("{name}.tests.{i}.{}({})", t.stat.as_str(), t.signal),
+                            ser,
+                        );
                     }
                 }
                 Val::Frame(found)
@@ -588,27 +831,52 @@ impl<'t> Run<'t> {
             Nth { list, k } => {
                 let l = env.frames(list);
                 let k = num_or_none!(k);
-                Val::Frame(if k < 0.0 { None } else { selection::nth(&l, k as usize) })
+                Val::Frame(if k < 0.0 {
+                    None
+                } else {
+                    selection::nth(&l, k as usize)
+                })
             }
-            FromEnd { frames } => Val::Frame(selection::from_end(n, num_or_none!(frames).max(0.0) as usize)),
-            Offset { at: a, add, min, max } => {
+            FromEnd { frames } => Val::Frame(selection::from_end(
+                n,
+                num_or_none!(frames).max(0.0) as usize,
+            )),
+            Offset {
+                at: a,
+                add,
+                min,
+                max,
+            } => {
                 let raw = num_or_none!(a) as i64;
                 let add = num_or_none!(add) as i64;
                 let lo = env.opt_num(min, 0.0);
                 let hi = env.opt_num(max, n as f64 - 1.0);
                 match (lo, hi) {
-                    (Some(lo), Some(hi)) => Val::Frame(selection::offset_clamped(raw, add, lo as i64, hi as i64).map(|v| v as usize).and_then(|v| (v < n).then_some(v))),
+                    (Some(lo), Some(hi)) => Val::Frame(
+                        selection::offset_clamped(raw, add, lo as i64, hi as i64)
+                            .map(|v| v as usize)
+                            .and_then(|v| (v < n).then_some(v)),
+                    ),
                     _ => Val::Frame(None),
                 }
             }
-            ActivityStop { signals, anchor, after, width, threshold } => {
+            ActivityStop {
+                signals,
+                anchor,
+                after,
+                width,
+                threshold,
+            } => {
                 let mut ss = Vec::new();
                 for s in signals {
                     ss.push(sig!(s));
                 }
                 let a = at(num_or_none!(anchor));
                 let r = at(num_or_none!(after));
-                Val::Frame(Some(selection::activity_stop(&ss, a, r, *width, *threshold)).filter(|&v| v < n))
+                Val::Frame(
+                    Some(selection::activity_stop(&ss, a, r, *width, *threshold))
+                        .filter(|&v| v < n),
+                )
             }
             Frame(e) => Val::Frame(self.frame_out(name, env.num(e))?),
             Value(e) => Val::Scalar(env.num(e)),
@@ -640,7 +908,8 @@ fn flatten(vals: &BTreeMap<String, Val>, e: &EmitDef) -> Vec<Occ> {
         let lists: Vec<Vec<Occ>> = items.iter().map(|it| flatten(vals, it)).collect();
         let longest = lists.iter().map(|l| l.len()).max().unwrap_or(0);
         let mut out = Vec::new();
-        let mut iters: Vec<std::vec::IntoIter<Occ>> = lists.into_iter().map(|l| l.into_iter()).collect();
+        let mut iters: Vec<std::vec::IntoIter<Occ>> =
+            lists.into_iter().map(|l| l.into_iter()).collect();
         for _ in 0..longest {
             for it in iters.iter_mut() {
                 if let Some(o) = it.next() {
@@ -652,13 +921,22 @@ fn flatten(vals: &BTreeMap<String, Val>, e: &EmitDef) -> Vec<Occ> {
     }
     let at = e.at.as_deref().unwrap_or("");
     let ev_name = e.event.clone().unwrap_or_else(|| at.to_string());
-    let one = |t: Option<usize>, req: bool, label: String| Occ { event: ev_name.clone(), trigger: t, required: req, label };
+    let one = |t: Option<usize>, req: bool, label: String| Occ {
+        event: ev_name.clone(),
+        trigger: t,
+        required: req,
+        label,
+    };
     let event = ev_name.clone();
     if let Some(v) = vals.get(at) {
         return match v {
             Val::Frame(f) => vec![one(*f, !e.optional, event.clone())],
             Val::Frames(l) if l.is_empty() => vec![one(None, !e.optional, event.clone())],
-            Val::Frames(l) => l.iter().enumerate().map(|(i, &f)| one(Some(f), !e.optional, format!("{event}#{i}"))).collect(),
+            Val::Frames(l) => l
+                .iter()
+                .enumerate()
+                .map(|(i, &f)| one(Some(f), !e.optional, format!("{event}#{i}")))
+                .collect(),
             _ => vec![one(None, !e.optional, event.clone())],
         };
     }
@@ -668,7 +946,13 @@ fn flatten(vals: &BTreeMap<String, Val>, e: &EmitDef) -> Vec<Occ> {
             return l
                 .iter()
                 .enumerate()
-                .map(|(i, f)| one(f.map(|x| x as usize), !e.optional && i < *need, format!("{event}#{i}")))
+                .map(|(i, f)| {
+                    one(
+                        f.map(|x| x as usize),
+                        !e.optional && i < *need,
+                        format!("{event}#{i}"),
+                    )
+                })
                 .collect();
         }
     }
@@ -676,30 +960,75 @@ fn flatten(vals: &BTreeMap<String, Val>, e: &EmitDef) -> Vec<Occ> {
 }
 
 /// Label one episode. Errors name the episode (and the frame or step where it applies).
-pub fn label_signals(task: &Task, sig: &Signals, opts: &LabelOptions) -> Result<EpisodeLabels, LabelError> {
+pub fn label_signals(
+    task: &Task,
+    sig: &Signals,
+    opts: &LabelOptions,
+) -> Result<EpisodeLabels, LabelError> {
     let n = sig.len;
     let ep = sig.episode_index;
     let empty_bind = BTreeMap::new();
     let empty_vals = BTreeMap::new();
-    let st = Env { task, sig, n, outer: None, local: &empty_vals, bind: &empty_bind };
+    let st = Env {
+        task,
+        sig,
+        n,
+        outer: None,
+        local: &empty_vals,
+        bind: &empty_bind,
+    };
     // windows and delays (static expressions)
     let win_of = |ev: &str| -> (i64, i64) {
-        let w = task.file.windows.get(ev).or_else(|| task.file.windows.get("default"));
+        let w = task
+            .file
+            .windows
+            .get(ev)
+            .or_else(|| task.file.windows.get("default"));
         match w {
             None => (0, 0),
-            Some(w) => (st.num(&w.back).unwrap_or(0.0) as i64, st.num(&w.forward).unwrap_or(0.0) as i64),
+            Some(w) => (
+                st.num(&w.back).unwrap_or(0.0) as i64,
+                st.num(&w.forward).unwrap_or(0.0) as i64,
+            ),
         }
     };
     let min_frames = match &task.file.min_frames {
         Some(e) => st.num(e).unwrap_or(0.0).max(0.0) as usize,
-        None => task.emit_events().iter().map(|e| { let (b, f) = win_of(e); (b + f + 1).max(0) as usize }).max().unwrap_or(0),
+        None => task
+            .emit_events()
+            .iter()
+            .map(|e| {
+                let (b, f) = win_of(e);
+                (b + f + 1).max(0) as usize
+            })
+            .max()
+            .unwrap_or(0),
     };
     if n < min_frames.max(1) {
-        return Err(LabelError::TooShort { episode: ep, len: n, needed: min_frames.max(1), what: format!("the longest event window of task {}", task.name) });
+        return Err(LabelError::TooShort {
+            episode: ep,
+            len: n,
+            needed: min_frames.max(1),
+            what: format!("the longest event window of task {}", task.name),
+        });
     }
-    let mut run = Run { task, sig, n, diag: opts.diagnostics.then(Diagnostics::default), warnings: Vec::new() };
+    let mut run = Run {
+        task,
+        sig,
+        n,
+        diag: opts.diagnostics.then(Diagnostics::default),
+        warnings: Vec::new(),
+    };
     let mut vals = BTreeMap::new();
-    run.eval_scope(&task.scope.order, &task.file.steps, &task.scope.inner, None, &empty_bind, "", &mut vals)?;
+    run.eval_scope(
+        &task.scope.order,
+        &task.file.steps,
+        &task.scope.inner,
+        None,
+        &empty_bind,
+        "",
+        &mut vals,
+    )?;
     // occurrences
     let mut occs = Vec::new();
     for e in &task.emit {
@@ -716,7 +1045,13 @@ pub fn label_signals(task: &Task, sig: &Signals, opts: &LabelOptions) -> Result<
         if let Some(t) = o.trigger {
             if let Some((pn, pt)) = last {
                 if t < pt && order_error.is_none() {
-                    order_error = Some(LabelError::OutOfOrder { episode: ep, earlier: pn.to_string(), earlier_frame: pt, later: o.label.clone(), later_frame: t });
+                    order_error = Some(LabelError::OutOfOrder {
+                        episode: ep,
+                        earlier: pn.to_string(),
+                        earlier_frame: pt,
+                        later: o.label.clone(),
+                        later_frame: t,
+                    });
                 }
             }
             last = Some((&o.label, t));
@@ -734,20 +1069,36 @@ pub fn label_signals(task: &Task, sig: &Signals, opts: &LabelOptions) -> Result<
             MissingPolicy::Warn => warnings.push(e.to_string()),
         }
     }
-    let missing: Vec<String> = occs.iter().filter(|o| o.required && o.trigger.is_none()).map(|o| o.label.clone()).collect();
+    let missing: Vec<String> = occs
+        .iter()
+        .filter(|o| o.required && o.trigger.is_none())
+        .map(|o| o.label.clone())
+        .collect();
     let outcome = if order_skip {
         Outcome::Skipped
     } else if missing.is_empty() {
         Outcome::Complete
     } else {
         match task.file.missing {
-            MissingPolicy::Fail => return Err(LabelError::MissingEvents { episode: ep, task: task.name.clone(), missing }),
+            MissingPolicy::Fail => {
+                return Err(LabelError::MissingEvents {
+                    episode: ep,
+                    task: task.name.clone(),
+                    missing,
+                })
+            }
             MissingPolicy::Skip => {
-                warnings.push(format!("episode {ep}: skipped, MISSING {}", missing.join(", ")));
+                warnings.push(format!(
+                    "episode {ep}: skipped, MISSING {}",
+                    missing.join(", ")
+                ));
                 Outcome::Skipped
             }
             MissingPolicy::Warn => {
-                warnings.push(format!("episode {ep}: MISSING {} (labeled with the events found)", missing.join(", ")));
+                warnings.push(format!(
+                    "episode {ep}: MISSING {} (labeled with the events found)",
+                    missing.join(", ")
+                ));
                 Outcome::Warned
             }
         }
@@ -766,21 +1117,54 @@ pub fn label_signals(task: &Task, sig: &Signals, opts: &LabelOptions) -> Result<
         if w.is_none() {
             warnings.push(format!("episode {ep}: event `{}` at frame {t}: its window [t-({back}), t+{fwd}] lies outside the episode ({n} frames)", o.event));
         }
-        let delay = match task.file.history.delays.get(&o.event).or(task.file.history.delay.as_ref()) {
+        let delay = match task.file.history.delays.get(&o.event).or(task
+            .file
+            .history
+            .delay
+            .as_ref())
+        {
             None => fwd + 1,
             Some(ExprSrc::Text(s)) if s == "after_window" => fwd + 1,
             Some(e) => st.num(e).unwrap_or(0.0) as i64,
         };
         let c = counts.entry(o.event.clone()).or_insert(0);
-        events.push(Event { event: o.event.clone(), id: def.id, phrase: def.phrase.clone(), occurrence: *c, trigger: t, window: w, history_from: t as i64 + delay });
+        events.push(Event {
+            event: o.event.clone(),
+            id: def.id,
+            phrase: def.phrase.clone(),
+            occurrence: *c,
+            trigger: t,
+            window: w,
+            history_from: t as i64 + delay,
+        });
         *c += 1;
     }
-    let labels = history::labels(n, &events.iter().map(|e| (e.id, e.window)).collect::<Vec<_>>());
-    let acts: Vec<(i64, &str)> = events.iter().map(|e| (e.history_from, e.phrase.as_str())).collect();
+    let labels = history::labels(
+        n,
+        &events.iter().map(|e| (e.id, e.window)).collect::<Vec<_>>(),
+    );
+    let acts: Vec<(i64, &str)> = events
+        .iter()
+        .map(|e| (e.history_from, e.phrase.as_str()))
+        .collect();
     let h = &task.file.history;
-    let fmt = HistoryFormat { prefix: h.prefix.clone(), separator: h.separator.clone(), none: h.none.clone() };
+    let fmt = HistoryFormat {
+        prefix: h.prefix.clone(),
+        separator: h.separator.clone(),
+        none: h.none.clone(),
+    };
     let history = history::history(n, &acts, &fmt);
-    Ok(EpisodeLabels { episode_index: ep, len: n, events, missing, outcome, labels, history, warnings, diagnostics: run.diag })
+    Ok(EpisodeLabels {
+        episode_index: ep,
+        len: n,
+        events,
+        missing,
+        outcome,
+        labels,
+        history,
+        warnings,
+        diagnostics: run.diag,
+    })
 }
 
 impl Task {

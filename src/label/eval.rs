@@ -47,15 +47,24 @@ impl Truth {
     /// Reads either `{"episodes": [{"episode_index", "events"}]}` or the data generator's
     /// `{"episodes": {"0": [{"event", "frame"}]}}`.
     pub fn load(path: &Path) -> anyhow::Result<Truth> {
-        let t = std::fs::read_to_string(path).with_context(|| format!("reading truth file {}", path.display()))?;
+        let t = std::fs::read_to_string(path)
+            .with_context(|| format!("reading truth file {}", path.display()))?;
         if let Ok(by_key) = serde_json::from_str::<TruthByKey>(&t) {
             let mut episodes = Vec::with_capacity(by_key.episodes.len());
             for (k, events) in by_key.episodes {
-                let episode_index = k.parse().with_context(|| format!("{}: episode key {k:?} is not an integer", path.display()))?;
-                episodes.push(TruthEpisode { episode_index, events });
+                let episode_index = k.parse().with_context(|| {
+                    format!("{}: episode key {k:?} is not an integer", path.display())
+                })?;
+                episodes.push(TruthEpisode {
+                    episode_index,
+                    events,
+                });
             }
             episodes.sort_by_key(|e| e.episode_index);
-            return Ok(Truth { task: by_key.task, episodes });
+            return Ok(Truth {
+                task: by_key.task,
+                episodes,
+            });
         }
         serde_json::from_str(&t).with_context(|| format!("parsing truth file {} (expected {{\"episodes\": [{{\"episode_index\", \"events\": [{{\"event\", \"frame\"}}]}}]}})", path.display()))
     }
@@ -126,7 +135,8 @@ pub struct EvalReport {
 /// Compare results with truth at ±k. Occurrences of one event name are paired in order
 /// (first detection with first truth, …); a pair counts as found when `|error| <= k`.
 pub fn evaluate(task: &str, results: &[EpisodeLabels], truth: &Truth, k: usize) -> EvalReport {
-    let by_ep: BTreeMap<i64, &EpisodeLabels> = results.iter().map(|r| (r.episode_index, r)).collect();
+    let by_ep: BTreeMap<i64, &EpisodeLabels> =
+        results.iter().map(|r| (r.episode_index, r)).collect();
     let mut acc: BTreeMap<String, (usize, usize, usize, Vec<usize>)> = BTreeMap::new();
     let (mut fps, mut fns, mut unl) = (Vec::new(), Vec::new(), Vec::new());
     let mut episodes = 0;
@@ -141,8 +151,18 @@ pub fn evaluate(task: &str, results: &[EpisodeLabels], truth: &Truth, k: usize) 
         names.sort();
         names.dedup();
         for name in names {
-            let mut tf: Vec<usize> = te.events.iter().filter(|e| e.event == name).map(|e| e.frame).collect();
-            let mut df: Vec<usize> = r.events.iter().filter(|e| e.event == name).map(|e| e.trigger).collect();
+            let mut tf: Vec<usize> = te
+                .events
+                .iter()
+                .filter(|e| e.event == name)
+                .map(|e| e.frame)
+                .collect();
+            let mut df: Vec<usize> = r
+                .events
+                .iter()
+                .filter(|e| e.event == name)
+                .map(|e| e.trigger)
+                .collect();
             tf.sort();
             df.sort();
             let a = acc.entry(name.clone()).or_default();
@@ -156,12 +176,32 @@ pub fn evaluate(task: &str, results: &[EpisodeLabels], truth: &Truth, k: usize) 
                         if err <= k {
                             a.2 += 1;
                         } else {
-                            fps.push(Miss { episode_index: te.episode_index, event: name.clone(), frame: d, paired_with: Some(t) });
-                            fns.push(Miss { episode_index: te.episode_index, event: name.clone(), frame: t, paired_with: Some(d) });
+                            fps.push(Miss {
+                                episode_index: te.episode_index,
+                                event: name.clone(),
+                                frame: d,
+                                paired_with: Some(t),
+                            });
+                            fns.push(Miss {
+                                episode_index: te.episode_index,
+                                event: name.clone(),
+                                frame: t,
+                                paired_with: Some(d),
+                            });
                         }
                     }
-                    (Some(&d), None) => fps.push(Miss { episode_index: te.episode_index, event: name.clone(), frame: d, paired_with: None }),
-                    (None, Some(&t)) => fns.push(Miss { episode_index: te.episode_index, event: name.clone(), frame: t, paired_with: None }),
+                    (Some(&d), None) => fps.push(Miss {
+                        episode_index: te.episode_index,
+                        event: name.clone(),
+                        frame: d,
+                        paired_with: None,
+                    }),
+                    (None, Some(&t)) => fns.push(Miss {
+                        episode_index: te.episode_index,
+                        event: name.clone(),
+                        frame: t,
+                        paired_with: None,
+                    }),
                     (None, None) => {}
                 }
             }
@@ -176,20 +216,52 @@ pub fn evaluate(task: &str, results: &[EpisodeLabels], truth: &Truth, k: usize) 
             true_positives: tp,
             false_positives: detections - tp,
             false_negatives: truths - tp,
-            precision: if detections == 0 { 0.0 } else { tp as f64 / detections as f64 },
-            recall: if truths == 0 { 0.0 } else { tp as f64 / truths as f64 },
-            mean_abs_error: (!errs.is_empty()).then(|| errs.iter().sum::<usize>() as f64 / errs.len() as f64),
+            precision: if detections == 0 {
+                0.0
+            } else {
+                tp as f64 / detections as f64
+            },
+            recall: if truths == 0 {
+                0.0
+            } else {
+                tp as f64 / truths as f64
+            },
+            mean_abs_error: (!errs.is_empty())
+                .then(|| errs.iter().sum::<usize>() as f64 / errs.len() as f64),
             max_abs_error: errs.iter().copied().max(),
         })
         .collect();
-    EvalReport { task: task.to_string(), k, episodes, unlabeled_episodes: unl, events, false_positives: fps, false_negatives: fns }
+    EvalReport {
+        task: task.to_string(),
+        k,
+        episodes,
+        unlabeled_episodes: unl,
+        events,
+        false_positives: fps,
+        false_negatives: fns,
+    }
 }
 
 impl EvalReport {
     /// A plain-text table, one row per event.
     pub fn table(&self) -> String {
-        let mut s = format!("task {} — {} episode(s), match window ±{} frames\n", self.task, self.episodes, self.k);
-        s.push_str(&format!("{:<16} {:>6} {:>6} {:>5} {:>5} {:>5} {:>9} {:>7} {:>8} {:>7}\n", "event", "truth", "found", "tp", "fp", "fn", "precision", "recall", "mean err", "max err"));
+        let mut s = format!(
+            "task {} — {} episode(s), match window ±{} frames\n",
+            self.task, self.episodes, self.k
+        );
+        s.push_str(&format!(
+            "{:<16} {:>6} {:>6} {:>5} {:>5} {:>5} {:>9} {:>7} {:>8} {:>7}\n",
+            "event",
+            "truth",
+            "found",
+            "tp",
+            "fp",
+            "fn",
+            "precision",
+            "recall",
+            "mean err",
+            "max err"
+        ));
         for e in &self.events {
             s.push_str(&format!(
                 "{:<16} {:>6} {:>6} {:>5} {:>5} {:>5} {:>9.3} {:>7.3} {:>8} {:>7}\n",
@@ -206,13 +278,26 @@ impl EvalReport {
             ));
         }
         for m in self.false_positives.iter().take(20) {
-            s.push_str(&format!("false positive: episode {} `{}` at frame {}{}\n", m.episode_index, m.event, m.frame, m.paired_with.map_or(String::new(), |t| format!(" (true frame {t})"))));
+            s.push_str(&format!(
+                "false positive: episode {} `{}` at frame {}{}\n",
+                m.episode_index,
+                m.event,
+                m.frame,
+                m.paired_with
+                    .map_or(String::new(), |t| format!(" (true frame {t})"))
+            ));
         }
         if self.false_positives.len() > 20 {
-            s.push_str(&format!("… {} more false positives (see --json)\n", self.false_positives.len() - 20));
+            s.push_str(&format!(
+                "… {} more false positives (see --json)\n",
+                self.false_positives.len() - 20
+            ));
         }
         if !self.unlabeled_episodes.is_empty() {
-            s.push_str(&format!("episodes in the truth without results: {:?}\n", self.unlabeled_episodes));
+            s.push_str(&format!(
+                "episodes in the truth without results: {:?}\n",
+                self.unlabeled_episodes
+            ));
         }
         s
     }

@@ -59,13 +59,22 @@ fn lex(s: &str) -> Result<Vec<Tok>, String> {
         let c = cs[i];
         if c.is_whitespace() {
             i += 1;
-        } else if c.is_ascii_digit() || (c == '.' && cs.get(i + 1).is_some_and(|d| d.is_ascii_digit())) {
+        } else if c.is_ascii_digit()
+            || (c == '.' && cs.get(i + 1).is_some_and(|d| d.is_ascii_digit()))
+        {
             let st = i;
-            while i < cs.len() && (cs[i].is_ascii_digit() || cs[i] == '.' || cs[i] == 'e' || ((cs[i] == '-' || cs[i] == '+') && cs[i - 1] == 'e')) {
+            while i < cs.len()
+                && (cs[i].is_ascii_digit()
+                    || cs[i] == '.'
+                    || cs[i] == 'e'
+                    || ((cs[i] == '-' || cs[i] == '+') && cs[i - 1] == 'e'))
+            {
                 i += 1;
             }
             let t: String = cs[st..i].iter().collect();
-            out.push(Tok::Num(t.parse().map_err(|_| format!("bad number `{t}`"))?));
+            out.push(Tok::Num(
+                t.parse().map_err(|_| format!("bad number `{t}`"))?,
+            ));
         } else if c.is_ascii_alphabetic() || c == '_' {
             let st = i;
             while i < cs.len() && (cs[i].is_ascii_alphanumeric() || cs[i] == '_' || cs[i] == '.') {
@@ -159,11 +168,21 @@ impl Parser {
                     }
                     let Some((_, arity)) = FUNCTIONS.iter().find(|(f, _)| *f == name) else {
                         let known: Vec<_> = FUNCTIONS.iter().map(|(f, _)| *f).collect();
-                        return Err(format!("unknown function `{name}` (known: {})", known.join(", ")));
+                        return Err(format!(
+                            "unknown function `{name}` (known: {})",
+                            known.join(", ")
+                        ));
                     };
                     match arity {
-                        Some(a) if args.len() != *a => return Err(format!("`{name}` takes {a} argument(s), got {}", args.len())),
-                        None if args.is_empty() => return Err(format!("`{name}` needs at least one argument")),
+                        Some(a) if args.len() != *a => {
+                            return Err(format!(
+                                "`{name}` takes {a} argument(s), got {}",
+                                args.len()
+                            ))
+                        }
+                        None if args.is_empty() => {
+                            return Err(format!("`{name}` needs at least one argument"))
+                        }
                         _ => {}
                     }
                     Ok(Ast::Call(name, args))

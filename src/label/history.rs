@@ -26,7 +26,10 @@ impl History {
     }
     /// One owned string per frame.
     pub fn to_strings(&self) -> Vec<String> {
-        self.per_frame.iter().map(|&i| self.values[i as usize].clone()).collect()
+        self.per_frame
+            .iter()
+            .map(|&i| self.values[i as usize].clone())
+            .collect()
     }
 }
 
@@ -80,7 +83,11 @@ pub fn history(n: usize, activations: &[(i64, &str)], fmt: &HistoryFormat) -> Hi
         if shown != before {
             values.push(cur.clone());
         }
-        per_frame.push(if shown == 0 { 0 } else { (values.len() - 1) as u32 });
+        per_frame.push(if shown == 0 {
+            0
+        } else {
+            (values.len() - 1) as u32
+        });
     }
     History { values, per_frame }
 }
@@ -90,7 +97,11 @@ mod tests {
     use super::*;
 
     fn fmt() -> HistoryFormat {
-        HistoryFormat { prefix: "History: ".into(), separator: ", ".into(), none: "History: none".into() }
+        HistoryFormat {
+            prefix: "History: ".into(),
+            separator: ", ".into(),
+            none: "History: none".into(),
+        }
     }
 
     #[test]

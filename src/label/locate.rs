@@ -17,7 +17,14 @@ pub struct RuleError {
 impl fmt::Display for RuleError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         if self.line > 0 {
-            write!(f, "{}:{}:{}: {}", self.path.display(), self.line, self.column, self.message)
+            write!(
+                f,
+                "{}:{}:{}: {}",
+                self.path.display(),
+                self.line,
+                self.column,
+                self.message
+            )
         } else {
             write!(f, "{}: {}", self.path.display(), self.message)
         }
@@ -26,26 +33,44 @@ impl fmt::Display for RuleError {
 
 impl RuleError {
     pub fn io(path: &Path, e: &std::io::Error) -> RuleError {
-        RuleError { path: path.to_path_buf(), line: 0, column: 0, message: format!("cannot read: {e}") }
+        RuleError {
+            path: path.to_path_buf(),
+            line: 0,
+            column: 0,
+            message: format!("cannot read: {e}"),
+        }
     }
 
     /// An error at the key path `keys` (e.g. `["steps", "scoop", "width"]`); the deepest key
     /// that can be found gives the position.
     pub fn at(path: &Path, text: &str, keys: &[&str], message: String) -> RuleError {
         let (line, column) = locate(text, keys).unwrap_or((0, 0));
-        RuleError { path: path.to_path_buf(), line, column, message }
+        RuleError {
+            path: path.to_path_buf(),
+            line,
+            column,
+            message,
+        }
     }
 }
 
 /// Convert a serde_yaml error, keeping its location.
 pub fn yaml_error(path: &Path, _text: &str, e: &serde_yaml::Error) -> RuleError {
-    let (line, column) = e.location().map(|l| (l.line(), l.column())).unwrap_or((0, 0));
+    let (line, column) = e
+        .location()
+        .map(|l| (l.line(), l.column()))
+        .unwrap_or((0, 0));
     // serde_yaml appends "at line X column Y"; the position is already in front
     let mut msg = e.to_string();
     if let Some(i) = msg.find(" at line ") {
         msg.truncate(i);
     }
-    RuleError { path: path.to_path_buf(), line, column, message: msg }
+    RuleError {
+        path: path.to_path_buf(),
+        line,
+        column,
+        message: msg,
+    }
 }
 
 fn indent(l: &str) -> usize {
@@ -113,7 +138,9 @@ pub fn locate(text: &str, keys: &[&str]) -> Option<(usize, usize)> {
             }
             if let Some((li, ind)) = found {
                 // item spans until the next line at indentation <= ind
-                let end = (li + 1..hi).find(|&k| !is_blank(lines[k]) && indent(lines[k]) <= ind).unwrap_or(hi);
+                let end = (li + 1..hi)
+                    .find(|&k| !is_blank(lines[k]) && indent(lines[k]) <= ind)
+                    .unwrap_or(hi);
                 best = Some((li + 1, ind + 1));
                 lo = li;
                 hi = end;
@@ -145,7 +172,15 @@ pub fn locate(text: &str, keys: &[&str]) -> Option<(usize, usize)> {
         best = Some((li + 1, c + 1));
         let ind = indent(lines[li]);
         // a flow mapping on the same line, or a block below it
-        let end = (li + 1..hi).find(|&k| !is_blank(lines[k]) && indent(lines[k]) <= ind && !(lines[k].trim_start().starts_with('-') && indent(lines[k]) == ind && c > ind)).unwrap_or(hi);
+        let end = (li + 1..hi)
+            .find(|&k| {
+                !is_blank(lines[k])
+                    && indent(lines[k]) <= ind
+                    && !(lines[k].trim_start().starts_with('-')
+                        && indent(lines[k]) == ind
+                        && c > ind)
+            })
+            .unwrap_or(hi);
         lo = li;
         hi = end.max(li + 1);
         col0 = c + key.len() + 1;
@@ -163,8 +198,14 @@ mod tests {
     #[test]
     fn finds_nested_keys() {
         assert_eq!(locate(Y, &["steps"]), Some((2, 1)));
-        assert_eq!(locate(Y, &["steps", "scoop", "sliding_window", "width"]), Some((7, 7)));
-        assert_eq!(locate(Y, &["steps", "grab", "plateau", "length"]), Some((4, 36)));
+        assert_eq!(
+            locate(Y, &["steps", "scoop", "sliding_window", "width"]),
+            Some((7, 7))
+        );
+        assert_eq!(
+            locate(Y, &["steps", "grab", "plateau", "length"]),
+            Some((4, 36))
+        );
         assert_eq!(locate(Y, &["events", "1", "name"]), Some((11, 5)));
         assert_eq!(locate(Y, &["events", "0", "name"]), Some((9, 13)));
         // unknown deeper key: deepest found

@@ -27,19 +27,54 @@ pub use signals::{Labeler, RawColumn, RawEpisode, Signals};
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LabelError {
     #[error("episode {episode}: signal `{signal}` of labeler `{labeler}` needs column {tried:?}, which the dataset lacks (columns: {available:?})")]
-    MissingSignal { episode: i64, signal: String, labeler: String, tried: Vec<String>, available: Vec<String> },
+    MissingSignal {
+        episode: i64,
+        signal: String,
+        labeler: String,
+        tried: Vec<String>,
+        available: Vec<String>,
+    },
     #[error("episode {episode}: column `{column}`: {detail}")]
-    BadColumn { episode: i64, column: String, detail: String },
+    BadColumn {
+        episode: i64,
+        column: String,
+        detail: String,
+    },
     #[error("episode {episode}: NaN in signal `{signal}` (column `{column}`) at frame {frame}")]
-    NanInSignal { episode: i64, signal: String, column: String, frame: usize },
+    NanInSignal {
+        episode: i64,
+        signal: String,
+        column: String,
+        frame: usize,
+    },
     #[error("episode {episode}: {len} frames is shorter than {what} ({needed} frames)")]
-    TooShort { episode: i64, len: usize, needed: usize, what: String },
+    TooShort {
+        episode: i64,
+        len: usize,
+        needed: usize,
+        what: String,
+    },
     #[error("episode {episode}: events out of order: `{later}` at frame {later_frame} comes before `{earlier}` at frame {earlier_frame}")]
-    OutOfOrder { episode: i64, earlier: String, earlier_frame: usize, later: String, later_frame: usize },
+    OutOfOrder {
+        episode: i64,
+        earlier: String,
+        earlier_frame: usize,
+        later: String,
+        later_frame: usize,
+    },
     #[error("episode {episode}: task {task} found no {missing:?} (missing: fail)")]
-    MissingEvents { episode: i64, task: String, missing: Vec<String> },
+    MissingEvents {
+        episode: i64,
+        task: String,
+        missing: Vec<String>,
+    },
     #[error("episode {episode}: task {task}, step `{step}`: {detail}")]
-    Eval { episode: i64, task: String, step: String, detail: String },
+    Eval {
+        episode: i64,
+        task: String,
+        step: String,
+        detail: String,
+    },
 }
 
 impl LabelError {
@@ -57,7 +92,12 @@ impl LabelError {
 }
 
 /// Label one raw episode: extract the task's signals with the labeler, then run the rules.
-pub fn label_episode(task: &Task, labeler: &Labeler, ep: &RawEpisode, opts: &LabelOptions) -> Result<EpisodeLabels, LabelError> {
+pub fn label_episode(
+    task: &Task,
+    labeler: &Labeler,
+    ep: &RawEpisode,
+    opts: &LabelOptions,
+) -> Result<EpisodeLabels, LabelError> {
     let need = task.signal_names();
     let sig = labeler.extract(ep, Some(&need))?;
     label_signals(task, &sig, opts)
@@ -91,9 +131,20 @@ pub fn list_labelers(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
 /// Load `dir/<name>.yaml`; an unknown name lists the available tasks.
 pub fn load_task(dir: &Path, name: &str) -> anyhow::Result<Task> {
     let all = list_tasks(dir)?;
-    let Some((_, p)) = all.iter().find(|(n, _)| n == name || n.eq_ignore_ascii_case(name)) else {
+    let Some((_, p)) = all
+        .iter()
+        .find(|(n, _)| n == name || n.eq_ignore_ascii_case(name))
+    else {
         let names: Vec<_> = all.iter().map(|(n, _)| n.as_str()).collect();
-        anyhow::bail!("no task `{name}` in {} (available: {})", dir.display(), if names.is_empty() { "none".into() } else { names.join(", ") });
+        anyhow::bail!(
+            "no task `{name}` in {} (available: {})",
+            dir.display(),
+            if names.is_empty() {
+                "none".into()
+            } else {
+                names.join(", ")
+            }
+        );
     };
     Ok(Task::load(p)?)
 }
@@ -103,28 +154,54 @@ pub fn load_labeler(dir: &Path, name: &str) -> anyhow::Result<Labeler> {
     let all = list_labelers(dir)?;
     let Some((_, p)) = all.iter().find(|(n, _)| n == name) else {
         let names: Vec<_> = all.iter().map(|(n, _)| n.as_str()).collect();
-        anyhow::bail!("no labeler `{name}` in {} (available: {})", dir.display(), if names.is_empty() { "none".into() } else { names.join(", ") });
+        anyhow::bail!(
+            "no labeler `{name}` in {} (available: {})",
+            dir.display(),
+            if names.is_empty() {
+                "none".into()
+            } else {
+                names.join(", ")
+            }
+        );
     };
     Ok(Labeler::load(p)?)
 }
 
 /// Every labeler in `dir`.
 pub fn load_labelers(dir: &Path) -> anyhow::Result<Vec<Labeler>> {
-    list_labelers(dir)?.iter().map(|(_, p)| Ok(Labeler::load(p)?)).collect()
+    list_labelers(dir)?
+        .iter()
+        .map(|(_, p)| Ok(Labeler::load(p)?))
+        .collect()
 }
 
 /// Pick the one labeler whose `match` rule fits the dataset's columns (and, if given, that
 /// provides the task's signals). None or several is an error naming the candidates.
-pub fn detect_labeler<'a>(labelers: &'a [Labeler], columns: &BTreeSet<String>, task: Option<&Task>) -> anyhow::Result<&'a Labeler> {
-    let fits: Vec<&Labeler> = labelers.iter().filter(|l| l.matches(columns) && task.is_none_or(|t| t.check_labeler(l).is_ok())).collect();
+pub fn detect_labeler<'a>(
+    labelers: &'a [Labeler],
+    columns: &BTreeSet<String>,
+    task: Option<&Task>,
+) -> anyhow::Result<&'a Labeler> {
+    let fits: Vec<&Labeler> = labelers
+        .iter()
+        .filter(|l| l.matches(columns) && task.is_none_or(|t| t.check_labeler(l).is_ok()))
+        .collect();
     match fits.as_slice() {
         [one] => Ok(one),
-        [] => anyhow::bail!(
+        [] => {
+            anyhow::bail!(
             "no labeler matches the dataset columns {:?} (labelers: {}); name one with --labeler",
             columns,
             labelers.iter().map(|l| l.name.as_str()).collect::<Vec<_>>().join(", ")
+        )
+        }
+        many => anyhow::bail!(
+            "several labelers match the dataset columns: {}; name one with --labeler",
+            many.iter()
+                .map(|l| l.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
-        many => anyhow::bail!("several labelers match the dataset columns: {}; name one with --labeler", many.iter().map(|l| l.name.as_str()).collect::<Vec<_>>().join(", ")),
     }
 }
 

@@ -81,7 +81,13 @@ fn d_none() -> String {
 
 impl Default for HistoryDef {
     fn default() -> Self {
-        HistoryDef { delay: None, delays: BTreeMap::new(), prefix: d_prefix(), separator: d_sep(), none: d_none() }
+        HistoryDef {
+            delay: None,
+            delays: BTreeMap::new(),
+            prefix: d_prefix(),
+            separator: d_sep(),
+            none: d_none(),
+        }
     }
 }
 
@@ -158,7 +164,13 @@ pub struct Cond {
 impl Cond {
     pub fn bounds(&self) -> Vec<(&'static str, &ExprSrc)> {
         let mut v = Vec::new();
-        for (k, o) in [("lt", &self.lt), ("le", &self.le), ("gt", &self.gt), ("ge", &self.ge), ("eq", &self.eq)] {
+        for (k, o) in [
+            ("lt", &self.lt),
+            ("le", &self.le),
+            ("gt", &self.gt),
+            ("ge", &self.ge),
+            ("eq", &self.eq),
+        ] {
             if let Some(e) = o {
                 v.push((k, e));
             }
@@ -494,7 +506,11 @@ pub enum StepDef {
 }
 
 /// (key, expression), (key, signal name), (key, list name) read by a step.
-pub type StepRefs<'a> = (Vec<(String, &'a ExprSrc)>, Vec<(String, &'a str)>, Vec<(String, &'a str)>);
+pub type StepRefs<'a> = (
+    Vec<(String, &'a ExprSrc)>,
+    Vec<(String, &'a str)>,
+    Vec<(String, &'a str)>,
+);
 
 /// What a step produces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -565,7 +581,11 @@ impl StepDef {
                 e.push((k.into(), x));
             }
         }
-        fn conds<'a>(e: &mut Vec<(String, &'a ExprSrc)>, s: &mut Vec<(String, &'a str)>, cs: &'a [Cond]) {
+        fn conds<'a>(
+            e: &mut Vec<(String, &'a ExprSrc)>,
+            s: &mut Vec<(String, &'a str)>,
+            cs: &'a [Cond],
+        ) {
             for (i, c) in cs.iter().enumerate() {
                 s.push((format!("where.{i}.signal"), &c.signal));
                 opt(e, &format!("where.{i}.relative_to"), &c.relative_to);
@@ -575,16 +595,25 @@ impl StepDef {
             }
         }
         match self {
-            ThresholdCrossings { signal, threshold, .. } => {
+            ThresholdCrossings {
+                signal, threshold, ..
+            } => {
                 s.push(("signal".into(), signal));
                 e.push(("threshold".into(), threshold));
             }
-            SignFlips { signal, .. } | Flag { signal, .. } | Smooth { signal, .. } | Velocity { signal } => s.push(("signal".into(), signal)),
+            SignFlips { signal, .. }
+            | Flag { signal, .. }
+            | Smooth { signal, .. }
+            | Velocity { signal } => s.push(("signal".into(), signal)),
             Plateau { signal, at, .. } => {
                 s.push(("signal".into(), signal));
                 e.push(("at".into(), at));
             }
-            LiftApex { signal, after, before } => {
+            LiftApex {
+                signal,
+                after,
+                before,
+            } => {
                 s.push(("signal".into(), signal));
                 e.push(("after".into(), after));
                 opt(&mut e, "before", before);
@@ -593,17 +622,33 @@ impl StepDef {
                 s.push(("signal".into(), signal));
                 e.push(("after".into(), after));
             }
-            RisePeak { signal, start, end, .. } | RiseOnset { signal, start, end, .. } => {
+            RisePeak {
+                signal, start, end, ..
+            }
+            | RiseOnset {
+                signal, start, end, ..
+            } => {
                 s.push(("signal".into(), signal));
                 e.push(("start".into(), start));
                 opt(&mut e, "end", end);
             }
-            RunStart { from, to, conds: cs, run, net } => {
+            RunStart {
+                from,
+                to,
+                conds: cs,
+                run,
+                net,
+            } => {
                 e.push(("from".into(), from));
                 opt(&mut e, "to", to);
                 conds(&mut e, &mut s, cs);
                 s.push(("run.signal".into(), &run.signal));
-                for (k, v) in [("lt", &run.lt), ("le", &run.le), ("gt", &run.gt), ("ge", &run.ge)] {
+                for (k, v) in [
+                    ("lt", &run.lt),
+                    ("le", &run.le),
+                    ("gt", &run.gt),
+                    ("ge", &run.ge),
+                ] {
                     opt(&mut e, &format!("run.{k}"), v);
                 }
                 if let Some(nd) = net {
@@ -612,29 +657,54 @@ impl StepDef {
                     opt(&mut e, "net.rise", &nd.rise);
                 }
             }
-            ExtremumBand { signal, from, to, .. } => {
+            ExtremumBand {
+                signal, from, to, ..
+            } => {
                 s.push(("signal".into(), signal));
                 opt(&mut e, "from", from);
                 opt(&mut e, "to", to);
             }
-            FirstWhere { from, to, conds: cs, default } => {
+            FirstWhere {
+                from,
+                to,
+                conds: cs,
+                default,
+            } => {
                 opt(&mut e, "from", from);
                 opt(&mut e, "to", to);
                 opt(&mut e, "default", default);
                 conds(&mut e, &mut s, cs);
             }
-            Argmin { signal, from, to, conds: cs } | Argmax { signal, from, to, conds: cs } => {
+            Argmin {
+                signal,
+                from,
+                to,
+                conds: cs,
+            }
+            | Argmax {
+                signal,
+                from,
+                to,
+                conds: cs,
+            } => {
                 s.push(("signal".into(), signal));
                 opt(&mut e, "from", from);
                 opt(&mut e, "to", to);
                 conds(&mut e, &mut s, cs);
             }
-            MaskGroups { from, to, conds: cs, .. } => {
+            MaskGroups {
+                from,
+                to,
+                conds: cs,
+                ..
+            } => {
                 opt(&mut e, "from", from);
                 opt(&mut e, "to", to);
                 conds(&mut e, &mut s, cs);
             }
-            SlidingWindow { from, to, tests, .. } => {
+            SlidingWindow {
+                from, to, tests, ..
+            } => {
                 opt(&mut e, "from", from);
                 opt(&mut e, "to", to);
                 for (i, t) in tests.iter().enumerate() {
@@ -659,7 +729,12 @@ impl StepDef {
                 opt(&mut e, "min", min);
                 opt(&mut e, "max", max);
             }
-            ActivityStop { signals, anchor, after, .. } => {
+            ActivityStop {
+                signals,
+                anchor,
+                after,
+                ..
+            } => {
                 for (i, x) in signals.iter().enumerate() {
                     s.push((format!("signals.{i}"), x));
                 }
@@ -751,7 +826,13 @@ impl Task {
         let t = Task::parse(&text, path)?;
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
         if t.name != stem {
-            return Err(t.err(&["task"], format!("task `{}` must live in {}.yaml (the file is {stem}.yaml)", t.name, t.name)));
+            return Err(t.err(
+                &["task"],
+                format!(
+                    "task `{}` must live in {}.yaml (the file is {stem}.yaml)",
+                    t.name, t.name
+                ),
+            ));
         }
         Ok(t)
     }
@@ -761,17 +842,36 @@ impl Task {
     }
 
     /// Parse with a profile and `name=value` parameter overrides applied.
-    pub fn parse_with(text: &str, path: &Path, profile: Option<&str>, sets: &[(String, String)]) -> Result<Task, RuleError> {
-        let mut file: TaskFile = serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
+    pub fn parse_with(
+        text: &str,
+        path: &Path,
+        profile: Option<&str>,
+        sets: &[(String, String)],
+    ) -> Result<Task, RuleError> {
+        let mut file: TaskFile =
+            serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
         if let Some(p) = profile {
             let Some(pd) = file.profiles.get(p).cloned() else {
                 let known: Vec<_> = file.profiles.keys().cloned().collect();
-                return Err(err(&["profiles"], format!("unknown profile `{p}` (available: {})", if known.is_empty() { "none".into() } else { known.join(", ") })));
+                return Err(err(
+                    &["profiles"],
+                    format!(
+                        "unknown profile `{p}` (available: {})",
+                        if known.is_empty() {
+                            "none".into()
+                        } else {
+                            known.join(", ")
+                        }
+                    ),
+                ));
             };
             for (k, v) in pd.params {
                 if !file.params.contains_key(&k) {
-                    return Err(err(&["profiles", p, "params", &k], format!("profile sets unknown parameter `{k}`")));
+                    return Err(err(
+                        &["profiles", p, "params", &k],
+                        format!("profile sets unknown parameter `{k}`"),
+                    ));
                 }
                 file.params.insert(k, v);
             }
@@ -785,10 +885,18 @@ impl Task {
         for (k, v) in sets {
             let Some(old) = file.params.get(k) else {
                 let known: Vec<_> = file.params.keys().cloned().collect();
-                return Err(err(&["params"], format!("unknown parameter `{k}` (parameters: {})", known.join(", "))));
+                return Err(err(
+                    &["params"],
+                    format!("unknown parameter `{k}` (parameters: {})", known.join(", ")),
+                ));
             };
             let new = match old {
-                Param::Num(_) => Param::Num(v.parse().map_err(|_| err(&["params", k], format!("parameter `{k}` is a number, got `{v}`")))?),
+                Param::Num(_) => Param::Num(v.parse().map_err(|_| {
+                    err(
+                        &["params", k],
+                        format!("parameter `{k}` is a number, got `{v}`"),
+                    )
+                })?),
                 Param::Text(_) => Param::Text(v.clone()),
             };
             file.params.insert(k.clone(), new);
@@ -799,7 +907,11 @@ impl Task {
             path: path.to_path_buf(),
             numbers: BTreeMap::new(),
             events: BTreeMap::new(),
-            scope: Scope { order: vec![], kinds: BTreeMap::new(), inner: BTreeMap::new() },
+            scope: Scope {
+                order: vec![],
+                kinds: BTreeMap::new(),
+                inner: BTreeMap::new(),
+            },
             exprs: HashMap::new(),
             emit: vec![],
             profile: profile.map(String::from),
@@ -811,7 +923,11 @@ impl Task {
     }
 
     /// The same rule file with another profile / overrides.
-    pub fn configure(&self, profile: Option<&str>, sets: &[(String, String)]) -> Result<Task, RuleError> {
+    pub fn configure(
+        &self,
+        profile: Option<&str>,
+        sets: &[(String, String)],
+    ) -> Result<Task, RuleError> {
         Task::parse_with(&self.text, &self.path, profile, sets)
     }
 
@@ -822,7 +938,10 @@ impl Task {
     fn validate(&mut self, f: &TaskFile) -> Result<(), RuleError> {
         for (name, unit) in &f.signals {
             if !UNITS.contains(&unit.as_str()) && unit != "any" {
-                return Err(self.err(&["signals", name], format!("unknown unit `{unit}` (known: any, {})", UNITS.join(", "))));
+                return Err(self.err(
+                    &["signals", name],
+                    format!("unknown unit `{unit}` (known: any, {})", UNITS.join(", ")),
+                ));
             }
         }
         // events
@@ -830,18 +949,33 @@ impl Task {
         for (i, e) in f.events.iter().enumerate() {
             let is = i.to_string();
             if e.id < 0 {
-                return Err(self.err(&["events", &is, "id"], format!("event id {} is negative (-1 is the null label)", e.id)));
+                return Err(self.err(
+                    &["events", &is, "id"],
+                    format!("event id {} is negative (-1 is the null label)", e.id),
+                ));
             }
             if !ids.insert(e.id) {
-                return Err(self.err(&["events", &is, "id"], format!("duplicate event id {}", e.id)));
+                return Err(self.err(
+                    &["events", &is, "id"],
+                    format!("duplicate event id {}", e.id),
+                ));
             }
             if self.events.insert(e.name.clone(), e.clone()).is_some() {
-                return Err(self.err(&["events", &is, "name"], format!("duplicate event name `{}`", e.name)));
+                return Err(self.err(
+                    &["events", &is, "name"],
+                    format!("duplicate event name `{}`", e.name),
+                ));
             }
         }
         for (k, v) in &f.params {
-            if RESERVED.contains(&k.as_str()) || f.signals.contains_key(k) || f.steps.contains_key(k) {
-                return Err(self.err(&["params", k], format!("parameter name `{k}` clashes with a reserved word, signal or step")));
+            if RESERVED.contains(&k.as_str())
+                || f.signals.contains_key(k)
+                || f.steps.contains_key(k)
+            {
+                return Err(self.err(
+                    &["params", k],
+                    format!("parameter name `{k}` clashes with a reserved word, signal or step"),
+                ));
             }
             if let Param::Num(x) = v {
                 self.numbers.insert(k.clone(), *x);
@@ -849,17 +983,27 @@ impl Task {
         }
         for k in f.steps.keys() {
             if RESERVED.contains(&k.as_str()) || f.signals.contains_key(k) {
-                return Err(self.err(&["steps", k], format!("step name `{k}` clashes with a reserved word or a signal")));
+                return Err(self.err(
+                    &["steps", k],
+                    format!("step name `{k}` clashes with a reserved word or a signal"),
+                ));
             }
         }
         // steps: kinds, references, order
-        let outer_kinds: BTreeMap<String, Kind> = f.steps.iter().map(|(k, s)| (k.clone(), s.kind())).collect();
+        let outer_kinds: BTreeMap<String, Kind> =
+            f.steps.iter().map(|(k, s)| (k.clone(), s.kind())).collect();
         let scope = self.compile_scope(&f.steps, &["steps"], &outer_kinds, None)?;
         self.scope = scope;
         // windows and history
         for (k, w) in &f.windows {
             if k != "default" && !self.events.contains_key(k) {
-                return Err(self.err(&["windows", k], format!("window for unknown event `{k}` (events: {})", self.event_names())));
+                return Err(self.err(
+                    &["windows", k],
+                    format!(
+                        "window for unknown event `{k}` (events: {})",
+                        self.event_names()
+                    ),
+                ));
             }
             self.check_static(&w.back, &["windows", k, "back"])?;
             self.check_static(&w.forward, &["windows", k, "forward"])?;
@@ -871,7 +1015,10 @@ impl Task {
         }
         for (k, d) in &f.history.delays {
             if !self.events.contains_key(k) {
-                return Err(self.err(&["history", "delays", k], format!("delay for unknown event `{k}`")));
+                return Err(self.err(
+                    &["history", "delays", k],
+                    format!("delay for unknown event `{k}`"),
+                ));
             }
             if d != &ExprSrc::Text("after_window".into()) {
                 self.check_static(d, &["history", "delays", k])?;
@@ -891,7 +1038,12 @@ impl Task {
         self.emit = emit;
         let mut eo = f.expected_order.clone();
         for (i, e) in eo.iter_mut().enumerate() {
-            self.check_emit(e, &["expected_order".to_string(), i.to_string()], false, &f.params)?;
+            self.check_emit(
+                e,
+                &["expected_order".to_string(), i.to_string()],
+                false,
+                &f.params,
+            )?;
         }
         Ok(())
     }
@@ -910,7 +1062,12 @@ impl Task {
                 return Err(self.err(keys, format!("parameter `{n}` is text, not a number")));
             }
             if !(n == "n" || n == "fps" || self.numbers.contains_key(&n)) {
-                return Err(self.err(keys, format!("`{n}` is not a parameter (here only parameters, n and fps may be used)")));
+                return Err(self.err(
+                    keys,
+                    format!(
+                        "`{n}` is not a parameter (here only parameters, n and fps may be used)"
+                    ),
+                ));
             }
         }
         Ok(())
@@ -921,16 +1078,26 @@ impl Task {
         if let Some(a) = self.exprs.get(&t) {
             return Ok(a.clone());
         }
-        let a = expr::parse(&t).map_err(|m| self.err(keys, format!("bad expression `{t}`: {m}")))?;
+        let a =
+            expr::parse(&t).map_err(|m| self.err(keys, format!("bad expression `{t}`: {m}")))?;
         self.exprs.insert(t, a.clone());
         Ok(a)
     }
 
-    fn check_emit(&self, e: &mut EmitDef, keys: &[String], need_event: bool, params: &BTreeMap<String, Param>) -> Result<(), RuleError> {
+    fn check_emit(
+        &self,
+        e: &mut EmitDef,
+        keys: &[String],
+        need_event: bool,
+        params: &BTreeMap<String, Param>,
+    ) -> Result<(), RuleError> {
         let k: Vec<&str> = keys.iter().map(|s| s.as_str()).collect();
         if let Some(items) = &mut e.interleave {
             if e.event.is_some() || e.at.is_some() {
-                return Err(self.err(&k, "an entry has either `interleave` or `event`/`at`, not both".into()));
+                return Err(self.err(
+                    &k,
+                    "an entry has either `interleave` or `event`/`at`, not both".into(),
+                ));
             }
             for (i, it) in items.iter_mut().enumerate() {
                 let mut kk = keys.to_vec();
@@ -940,21 +1107,41 @@ impl Task {
             }
             return Ok(());
         }
-        let Some(at) = &e.at else { return Err(self.err(&k, "entry needs `at` (a step)".into())) };
+        let Some(at) = &e.at else {
+            return Err(self.err(&k, "entry needs `at` (a step)".into()));
+        };
         let mut ka = k.clone();
         ka.push("at");
         match self.kind_of_ref(at) {
             Some(Kind::Frame | Kind::Frames | Kind::OptFrames) => {}
-            Some(kd) => return Err(self.err(&ka, format!("`{at}` is a {kd:?} step, not a frame or list of frames"))),
-            None => return Err(self.err(&ka, format!("unknown step `{at}` (steps: {})", self.all_steps().join(", ")))),
+            Some(kd) => {
+                return Err(self.err(
+                    &ka,
+                    format!("`{at}` is a {kd:?} step, not a frame or list of frames"),
+                ))
+            }
+            None => {
+                return Err(self.err(
+                    &ka,
+                    format!(
+                        "unknown step `{at}` (steps: {})",
+                        self.all_steps().join(", ")
+                    ),
+                ))
+            }
         }
         if need_event {
-            let Some(ev) = &e.event else { return Err(self.err(&k, "entry needs `event`".into())) };
+            let Some(ev) = &e.event else {
+                return Err(self.err(&k, "entry needs `event`".into()));
+            };
             let name = template(ev, params).map_err(|m| self.err(&k, m))?;
             if !self.events.contains_key(&name) {
                 let mut ke = k.clone();
                 ke.push("event");
-                return Err(self.err(&ke, format!("unknown event `{name}` (events: {})", self.event_names())));
+                return Err(self.err(
+                    &ke,
+                    format!("unknown event `{name}` (events: {})", self.event_names()),
+                ));
             }
             e.event = Some(name);
         }
@@ -985,13 +1172,23 @@ impl Task {
         }
     }
 
-    fn compile_scope(&mut self, steps: &BTreeMap<String, StepDef>, at: &[&str], outer: &BTreeMap<String, Kind>, repeat: Option<(&StepDef, &BTreeMap<String, Kind>)>) -> Result<Scope, RuleError> {
-        let kinds: BTreeMap<String, Kind> = steps.iter().map(|(k, s)| (k.clone(), s.kind())).collect();
+    fn compile_scope(
+        &mut self,
+        steps: &BTreeMap<String, StepDef>,
+        at: &[&str],
+        outer: &BTreeMap<String, Kind>,
+        repeat: Option<(&StepDef, &BTreeMap<String, Kind>)>,
+    ) -> Result<Scope, RuleError> {
+        let kinds: BTreeMap<String, Kind> =
+            steps.iter().map(|(k, s)| (k.clone(), s.kind())).collect();
         let signals: BTreeSet<String> = self.file.signals.keys().cloned().collect();
         let mut deps: BTreeMap<String, Vec<String>> = BTreeMap::new();
         let mut inner_scopes = BTreeMap::new();
         let (carry, has_item) = match repeat {
-            Some((StepDef::Repeat { carry, over, .. }, _)) => (carry.keys().cloned().collect::<BTreeSet<_>>(), over.is_some()),
+            Some((StepDef::Repeat { carry, over, .. }, _)) => (
+                carry.keys().cloned().collect::<BTreeSet<_>>(),
+                over.is_some(),
+            ),
             _ => (BTreeSet::new(), false),
         };
         for (name, step) in steps {
@@ -1018,25 +1215,58 @@ impl Task {
                             d.push(sname.to_string());
                         }
                     }
-                    Some(other) => return Err(self.err(&kr, format!("`{sname}` is a {other:?} step, not a signal or series"))),
+                    Some(other) => {
+                        return Err(self.err(
+                            &kr,
+                            format!("`{sname}` is a {other:?} step, not a signal or series"),
+                        ))
+                    }
                     None => {
                         let mut known: Vec<String> = signals.iter().cloned().collect();
-                        known.extend(kinds.iter().chain(outer.iter()).filter(|(_, k)| **k == Kind::Series).map(|(n, _)| n.clone()));
+                        known.extend(
+                            kinds
+                                .iter()
+                                .chain(outer.iter())
+                                .filter(|(_, k)| **k == Kind::Series)
+                                .map(|(n, _)| n.clone()),
+                        );
                         known.sort();
                         known.dedup();
-                        return Err(self.err(&kr, format!("unknown signal `{sname}` (signals and series: {})", known.join(", "))));
+                        return Err(self.err(
+                            &kr,
+                            format!(
+                                "unknown signal `{sname}` (signals and series: {})",
+                                known.join(", ")
+                            ),
+                        ));
                     }
                 }
             }
             for (k, lname) in &lists {
                 let kp = keypath(k);
                 let kr: Vec<&str> = kp.iter().map(|s| s.as_str()).collect();
-                let kd = kinds.get(*lname).copied().or_else(|| outer.get(*lname).copied()).or_else(|| self.kind_of_ref(lname));
+                let kd = kinds
+                    .get(*lname)
+                    .copied()
+                    .or_else(|| outer.get(*lname).copied())
+                    .or_else(|| self.kind_of_ref(lname));
                 let want_groups = *k == "over";
                 match kd {
                     Some(Kind::Groups) if want_groups => {}
                     Some(Kind::Frames | Kind::OptFrames) if !want_groups => {}
-                    Some(other) => return Err(self.err(&kr, format!("`{lname}` is a {other:?} step; expected {}", if want_groups { "groups (mask_groups)" } else { "a list of frames" }))),
+                    Some(other) => {
+                        return Err(self.err(
+                            &kr,
+                            format!(
+                                "`{lname}` is a {other:?} step; expected {}",
+                                if want_groups {
+                                    "groups (mask_groups)"
+                                } else {
+                                    "a list of frames"
+                                }
+                            ),
+                        ))
+                    }
                     None => return Err(self.err(&kr, format!("unknown step `{lname}`"))),
                 }
                 if kinds.contains_key(*lname) {
@@ -1047,14 +1277,36 @@ impl Task {
                 let kp = keypath(k);
                 let kr: Vec<&str> = kp.iter().map(|s| s.as_str()).collect();
                 let ast = self.parse_expr(e, &kr)?;
-                self.check_names(&ast, &kr, &kinds, outer, &carry, has_item, repeat.is_some(), &mut d)?;
+                self.check_names(
+                    &ast,
+                    &kr,
+                    &kinds,
+                    outer,
+                    &carry,
+                    has_item,
+                    repeat.is_some(),
+                    &mut d,
+                )?;
             }
-            if let StepDef::Repeat { count, over, steps: inner, carry: cdefs, max, expect } = step {
+            if let StepDef::Repeat {
+                count,
+                over,
+                steps: inner,
+                carry: cdefs,
+                max,
+                expect,
+            } = step
+            {
                 if repeat.is_some() {
-                    return Err(self.err(&base, "a repeat cannot be nested in another repeat".into()));
+                    return Err(
+                        self.err(&base, "a repeat cannot be nested in another repeat".into())
+                    );
                 }
                 if count.is_some() == over.is_some() {
-                    return Err(self.err(&base, "a repeat needs exactly one of `count` or `over`".into()));
+                    return Err(self.err(
+                        &base,
+                        "a repeat needs exactly one of `count` or `over`".into(),
+                    ));
                 }
                 if let (Some(m), Some(e)) = (max, expect) {
                     if e > m {
@@ -1063,7 +1315,10 @@ impl Task {
                 }
                 for (cn, _) in cdefs.iter() {
                     if inner.contains_key(cn) || RESERVED.contains(&cn.as_str()) {
-                        return Err(self.err(&base, format!("carry `{cn}` clashes with a step or reserved word")));
+                        return Err(self.err(
+                            &base,
+                            format!("carry `{cn}` clashes with a step or reserved word"),
+                        ));
                     }
                 }
                 let mut merged = outer.clone();
@@ -1077,13 +1332,32 @@ impl Task {
                     let mut kp = base.clone();
                     kp.extend(["carry", cn.as_str(), "init"]);
                     let ast = self.parse_expr(&cd.init, &kp)?;
-                    self.check_names(&ast, &kp, &kinds, outer, &BTreeSet::new(), false, false, &mut d)?;
+                    self.check_names(
+                        &ast,
+                        &kp,
+                        &kinds,
+                        outer,
+                        &BTreeSet::new(),
+                        false,
+                        false,
+                        &mut d,
+                    )?;
                     kp.pop();
                     kp.push("next");
                     let ast = self.parse_expr(&cd.next, &kp)?;
                     let mut dd = Vec::new();
-                    let ik: BTreeMap<String, Kind> = inner.iter().map(|(a, b)| (a.clone(), b.kind())).collect();
-                    self.check_names(&ast, &kp, &ik, &merged, &carry_names, over.is_some(), true, &mut dd)?;
+                    let ik: BTreeMap<String, Kind> =
+                        inner.iter().map(|(a, b)| (a.clone(), b.kind())).collect();
+                    self.check_names(
+                        &ast,
+                        &kp,
+                        &ik,
+                        &merged,
+                        &carry_names,
+                        over.is_some(),
+                        true,
+                        &mut dd,
+                    )?;
                 }
                 // inner steps may read outer steps: the repeat depends on them
                 for s in inner.values() {
@@ -1122,7 +1396,13 @@ impl Task {
         // topological order, deterministic (by name among ready steps)
         let mut order = Vec::new();
         let mut state: BTreeMap<String, u8> = BTreeMap::new();
-        fn visit(n: &str, deps: &BTreeMap<String, Vec<String>>, state: &mut BTreeMap<String, u8>, order: &mut Vec<String>, stack: &mut Vec<String>) -> Result<(), Vec<String>> {
+        fn visit(
+            n: &str,
+            deps: &BTreeMap<String, Vec<String>>,
+            state: &mut BTreeMap<String, u8>,
+            order: &mut Vec<String>,
+            stack: &mut Vec<String>,
+        ) -> Result<(), Vec<String>> {
             match state.get(n) {
                 Some(2) => return Ok(()),
                 Some(1) => {
@@ -1148,18 +1428,40 @@ impl Task {
             if let Err(cyc) = visit(n, &deps, &mut state, &mut order, &mut stack) {
                 let mut kp = at.to_vec();
                 kp.push(&cyc[0]);
-                return Err(self.err(&kp, format!("cycle in step references: {}", cyc.join(" -> "))));
+                return Err(self.err(
+                    &kp,
+                    format!("cycle in step references: {}", cyc.join(" -> ")),
+                ));
             }
         }
-        Ok(Scope { order, kinds, inner: inner_scopes })
+        Ok(Scope {
+            order,
+            kinds,
+            inner: inner_scopes,
+        })
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn check_names(&self, ast: &Ast, kr: &[&str], kinds: &BTreeMap<String, Kind>, outer: &BTreeMap<String, Kind>, carry: &BTreeSet<String>, has_item: bool, in_repeat: bool, d: &mut Vec<String>) -> Result<(), RuleError> {
+    fn check_names(
+        &self,
+        ast: &Ast,
+        kr: &[&str],
+        kinds: &BTreeMap<String, Kind>,
+        outer: &BTreeMap<String, Kind>,
+        carry: &BTreeSet<String>,
+        has_item: bool,
+        in_repeat: bool,
+        d: &mut Vec<String>,
+    ) -> Result<(), RuleError> {
         let mut uses: Vec<(String, bool)> = Vec::new();
         collect_uses(ast, false, &mut uses);
         for (nm, as_list) in uses {
-            let scalar_ok = nm == "n" || nm == "fps" || self.numbers.contains_key(&nm) || carry.contains(&nm) || (in_repeat && nm == "k") || (has_item && (nm == "item.start" || nm == "item.end"));
+            let scalar_ok = nm == "n"
+                || nm == "fps"
+                || self.numbers.contains_key(&nm)
+                || carry.contains(&nm)
+                || (in_repeat && nm == "k")
+                || (has_item && (nm == "item.start" || nm == "item.end"));
             if scalar_ok {
                 if as_list {
                     return Err(self.err(kr, format!("`{nm}` is a number, not a list")));
@@ -1167,26 +1469,39 @@ impl Task {
                 continue;
             }
             if self.file.params.contains_key(&nm) {
-                return Err(self.err(kr, format!("parameter `{nm}` is text and cannot be used in an expression")));
+                return Err(self.err(
+                    kr,
+                    format!("parameter `{nm}` is text and cannot be used in an expression"),
+                ));
             }
-            let kd = kinds.get(&nm).copied().or_else(|| outer.get(&nm).copied()).or_else(|| self.kind_of_ref(&nm)).or_else(|| {
-                // a sibling repeat's outputs while compiling the outer scope
-                let (a, b) = nm.split_once('.')?;
-                match kinds.get(a) {
-                    Some(Kind::Repeat) => {
-                        if let StepDef::Repeat { steps, .. } = self.file.steps.get(a)? {
-                            matches!(steps.get(b)?.kind(), Kind::Frame | Kind::Scalar).then_some(Kind::OptFrames)
-                        } else {
-                            None
+            let kd = kinds
+                .get(&nm)
+                .copied()
+                .or_else(|| outer.get(&nm).copied())
+                .or_else(|| self.kind_of_ref(&nm))
+                .or_else(|| {
+                    // a sibling repeat's outputs while compiling the outer scope
+                    let (a, b) = nm.split_once('.')?;
+                    match kinds.get(a) {
+                        Some(Kind::Repeat) => {
+                            if let StepDef::Repeat { steps, .. } = self.file.steps.get(a)? {
+                                matches!(steps.get(b)?.kind(), Kind::Frame | Kind::Scalar)
+                                    .then_some(Kind::OptFrames)
+                            } else {
+                                None
+                            }
                         }
+                        _ => None,
                     }
-                    _ => None,
-                }
-            });
+                });
             match (kd, as_list) {
                 (Some(Kind::Frame | Kind::Scalar), false) => {}
                 (Some(Kind::Frames | Kind::OptFrames), true) => {}
-                (Some(k), true) => return Err(self.err(kr, format!("`{nm}` is a {k:?} step, not a list of frames"))),
+                (Some(k), true) => {
+                    return Err(
+                        self.err(kr, format!("`{nm}` is a {k:?} step, not a list of frames"))
+                    )
+                }
                 (Some(k), false) => {
                     let m = if matches!(k, Kind::Frames | Kind::OptFrames) {
                         format!("`{nm}` is a list of frames; use it with [index], first(), last() or len()")
@@ -1196,7 +1511,13 @@ impl Task {
                     return Err(self.err(kr, m));
                 }
                 (None, _) => {
-                    let hint = if nm.starts_with("item.") { " (`item` exists only inside a repeat with `over`)" } else if nm == "k" { " (`k` exists only inside a repeat)" } else { "" };
+                    let hint = if nm.starts_with("item.") {
+                        " (`item` exists only inside a repeat with `over`)"
+                    } else if nm == "k" {
+                        " (`k` exists only inside a repeat)"
+                    } else {
+                        ""
+                    };
                     return Err(self.err(kr, format!("unknown name `{nm}`{hint}")));
                 }
             }
@@ -1217,7 +1538,9 @@ impl Task {
             Err(self.err(&kp, m))
         };
         match step {
-            StepDef::Smooth { width, .. } if *width == 0 => bad("width", "width must be at least 1".into()),
+            StepDef::Smooth { width, .. } if *width == 0 => {
+                bad("width", "width must be at least 1".into())
+            }
             StepDef::SlidingWindow { width, tests, .. } => {
                 if *width == 0 {
                     return bad("width", "width must be at least 1".into());
@@ -1226,13 +1549,23 @@ impl Task {
                     return bad("tests", "a sliding window needs at least one test".into());
                 }
                 for (i, t) in tests.iter().enumerate() {
-                    let n = [&t.lt, &t.le, &t.gt, &t.ge].iter().filter(|x| x.is_some()).count() + t.within.is_some() as usize;
+                    let n = [&t.lt, &t.le, &t.gt, &t.ge]
+                        .iter()
+                        .filter(|x| x.is_some())
+                        .count()
+                        + t.within.is_some() as usize;
                     if n == 0 {
-                        return bad("tests", format!("test {i} has no bound (lt, le, gt, ge or within)"));
+                        return bad(
+                            "tests",
+                            format!("test {i} has no bound (lt, le, gt, ge or within)"),
+                        );
                     }
                     if let Some([lo, hi]) = t.within {
                         if lo > hi {
-                            return bad("tests", format!("test {i}: `within` [{lo}, {hi}] is empty"));
+                            return bad(
+                                "tests",
+                                format!("test {i}: `within` [{lo}, {hi}] is empty"),
+                            );
                         }
                     }
                     if t.either_sign && t.within.is_none() {
@@ -1254,7 +1587,10 @@ impl Task {
                 if run.length == 0 {
                     return bad("run", "run length must be at least 1".into());
                 }
-                if [&run.lt, &run.le, &run.gt, &run.ge].iter().all(|x| x.is_none()) {
+                if [&run.lt, &run.le, &run.gt, &run.ge]
+                    .iter()
+                    .all(|x| x.is_none())
+                {
                     return bad("run", "run needs a bound (lt, le, gt or ge)".into());
                 }
                 if let Some(nd) = net {
@@ -1264,7 +1600,9 @@ impl Task {
                 }
                 Ok(())
             }
-            StepDef::MaskGroups { max_groups, conds, .. } => {
+            StepDef::MaskGroups {
+                max_groups, conds, ..
+            } => {
                 if *max_groups == 0 {
                     return bad("max_groups", "max_groups must be at least 1".into());
                 }
@@ -1279,8 +1617,12 @@ impl Task {
                 }
                 self.check_conds(conds, base)
             }
-            StepDef::Argmin { conds, .. } | StepDef::Argmax { conds, .. } => self.check_conds(conds, base),
-            StepDef::ActivityStop { signals, .. } if signals.is_empty() => bad("signals", "needs at least one signal".into()),
+            StepDef::Argmin { conds, .. } | StepDef::Argmax { conds, .. } => {
+                self.check_conds(conds, base)
+            }
+            StepDef::ActivityStop { signals, .. } if signals.is_empty() => {
+                bad("signals", "needs at least one signal".into())
+            }
             _ => Ok(()),
         }
     }
@@ -1291,7 +1633,13 @@ impl Task {
                 let is = i.to_string();
                 let mut kp = base.to_vec();
                 kp.extend(["where", is.as_str()]);
-                return Err(self.err(&kp, format!("condition on `{}` has no bound (lt, le, gt, ge or eq)", c.signal)));
+                return Err(self.err(
+                    &kp,
+                    format!(
+                        "condition on `{}` has no bound (lt, le, gt, ge or eq)",
+                        c.signal
+                    ),
+                ));
             }
         }
         Ok(())
@@ -1299,19 +1647,44 @@ impl Task {
 
     /// A short human-readable description (for `--check`).
     pub fn describe(&self) -> String {
-        let mut s = format!("task {} ({}): {} event(s), {} step(s)\n", self.name, self.path.display(), self.events.len(), self.scope.order.len());
+        let mut s = format!(
+            "task {} ({}): {} event(s), {} step(s)\n",
+            self.name,
+            self.path.display(),
+            self.events.len(),
+            self.scope.order.len()
+        );
         let mut evs: Vec<&super::rules::EventDef> = self.events.values().collect();
         evs.sort_by_key(|e| e.id);
         for e in evs {
             s.push_str(&format!("  {:>3} {:<14} \"{}\"\n", e.id, e.name, e.phrase));
         }
-        s.push_str(&format!("  signals: {}\n", self.file.signals.iter().map(|(k, v)| format!("{k} [{v}]")).collect::<Vec<_>>().join(", ")));
-        s.push_str(&format!("  steps in evaluation order: {}\n", self.scope.order.join(", ")));
+        s.push_str(&format!(
+            "  signals: {}\n",
+            self.file
+                .signals
+                .iter()
+                .map(|(k, v)| format!("{k} [{v}]"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+        s.push_str(&format!(
+            "  steps in evaluation order: {}\n",
+            self.scope.order.join(", ")
+        ));
         if let Some(p) = &self.profile {
             s.push_str(&format!("  profile: {p}\n"));
         }
         if !self.file.profiles.is_empty() {
-            s.push_str(&format!("  profiles: {}\n", self.file.profiles.keys().cloned().collect::<Vec<_>>().join(", ")));
+            s.push_str(&format!(
+                "  profiles: {}\n",
+                self.file
+                    .profiles
+                    .keys()
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
         }
         s
     }
@@ -1328,11 +1701,22 @@ impl Task {
                 None => {
                     return Err(self.err(
                         &["signals", name],
-                        format!("labeler `{}` ({}) has no signal `{name}` (it has: {})", lab.name, lab.path.display(), lab.signals.keys().cloned().collect::<Vec<_>>().join(", ")),
+                        format!(
+                            "labeler `{}` ({}) has no signal `{name}` (it has: {})",
+                            lab.name,
+                            lab.path.display(),
+                            lab.signals.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
                     ))
                 }
                 Some(s) if unit != "any" && &s.unit != unit => {
-                    return Err(self.err(&["signals", name], format!("task expects `{name}` in {unit}, labeler `{}` gives {}", lab.name, s.unit)));
+                    return Err(self.err(
+                        &["signals", name],
+                        format!(
+                            "task expects `{name}` in {unit}, labeler `{}` gives {}",
+                            lab.name, s.unit
+                        ),
+                    ));
                 }
                 _ => {}
             }
@@ -1370,7 +1754,10 @@ pub fn template(s: &str, params: &BTreeMap<String, Param>) -> Result<String, Str
     let mut rest = s;
     while let Some(i) = rest.find('{') {
         out.push_str(&rest[..i]);
-        let j = rest[i..].find('}').ok_or_else(|| format!("unclosed `{{` in `{s}`"))? + i;
+        let j = rest[i..]
+            .find('}')
+            .ok_or_else(|| format!("unclosed `{{` in `{s}`"))?
+            + i;
         let key = &rest[i + 1..j];
         match params.get(key) {
             Some(Param::Text(v)) => out.push_str(v),

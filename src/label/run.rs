@@ -7,8 +7,13 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
-use super::{label_episode, summary, EpisodeLabels, LabelError, LabelOptions, Labeler, Outcome, RawColumn, RawEpisode, Task};
-use crate::dataset::{write_dataset, ColumnData, Dataset, Episode, NewColumn, WriteOptions, WriteSummary};
+use super::{
+    label_episode, summary, EpisodeLabels, LabelError, LabelOptions, Labeler, Outcome, RawColumn,
+    RawEpisode, Task,
+};
+use crate::dataset::{
+    write_dataset, ColumnData, Dataset, Episode, NewColumn, WriteOptions, WriteSummary,
+};
 
 #[derive(Clone, Debug)]
 pub struct LabelRunOptions {
@@ -45,7 +50,12 @@ pub struct LabelRun {
 
 /// The dataset's feature names, which labeler detection matches against.
 pub fn feature_names(ds: &Dataset) -> BTreeSet<String> {
-    ds.meta.info.features.iter().map(|f| f.name.clone()).collect()
+    ds.meta
+        .info
+        .features
+        .iter()
+        .map(|f| f.name.clone())
+        .collect()
 }
 
 /// Builds the engine's input from the columns of an episode that the labeler needs.
@@ -58,7 +68,12 @@ pub fn raw_episode(ep: &Episode, fps: f64, columns: &[String]) -> Result<RawEpis
         let (dim, values) = ep.numeric(c)?;
         out.insert(c.clone(), RawColumn { dim, values });
     }
-    Ok(RawEpisode { episode_index: ep.meta.index, fps, len: ep.len(), columns: out })
+    Ok(RawEpisode {
+        episode_index: ep.meta.index,
+        fps,
+        len: ep.len(),
+        columns: out,
+    })
 }
 
 /// Labels `ds` with `task` through `labeler`; writes the labeled copy when `opts.out` is set.
@@ -77,12 +92,20 @@ pub fn label_dataset(
         crate::dataset::atomic::check_output(out, opts.overwrite)?;
     }
     let present = feature_names(ds);
-    let wanted: Vec<String> =
-        labeler.columns(Some(&task.signal_names())).into_iter().filter(|c| present.contains(c)).collect();
+    let wanted: Vec<String> = labeler
+        .columns(Some(&task.signal_names()))
+        .into_iter()
+        .filter(|c| present.contains(c))
+        .collect();
     let cols: Vec<&str> = wanted.iter().map(String::as_str).collect();
     let fps = ds.meta.info.fps;
-    let which: Vec<usize> = opts.episodes.clone().unwrap_or_else(|| (0..ds.num_episodes()).collect());
-    let lopts = LabelOptions { diagnostics: opts.diagnostics };
+    let which: Vec<usize> = opts
+        .episodes
+        .clone()
+        .unwrap_or_else(|| (0..ds.num_episodes()).collect());
+    let lopts = LabelOptions {
+        diagnostics: opts.diagnostics,
+    };
     let outcomes: Vec<Result<EpisodeLabels, anyhow::Error>> = which
         .par_iter()
         .map(|&i| {
@@ -113,7 +136,12 @@ pub fn label_dataset(
         }
     }
     if !errors.is_empty() {
-        let shown = errors.iter().take(10).cloned().collect::<Vec<_>>().join("\n  ");
+        let shown = errors
+            .iter()
+            .take(10)
+            .cloned()
+            .collect::<Vec<_>>()
+            .join("\n  ");
         bail!(
             "{} of {} episode(s) failed to label; nothing was written:\n  {shown}{}",
             errors.len(),
@@ -125,7 +153,11 @@ pub fn label_dataset(
         None => None,
         Some(out) => Some(write_labeled(ds, out, opts, &results, progress)?),
     };
-    Ok(LabelRun { results, summary, written })
+    Ok(LabelRun {
+        results,
+        summary,
+        written,
+    })
 }
 
 fn write_labeled(
@@ -145,7 +177,10 @@ fn write_labeled(
             events.push('\n');
         }
     }
-    let wopts = WriteOptions { overwrite: opts.overwrite, extra_files: vec![(PathBuf::from("meta/events.jsonl"), events.into_bytes())] };
+    let wopts = WriteOptions {
+        overwrite: opts.overwrite,
+        extra_files: vec![(PathBuf::from("meta/events.jsonl"), events.into_bytes())],
+    };
     write_dataset(
         ds,
         out,
@@ -153,7 +188,10 @@ fn write_labeled(
         |ep| {
             let r = &results[ep.meta.index as usize];
             let (labels, history) = if r.outcome == Outcome::Skipped {
-                (vec![-1; ep.len()], vec!["History: none".to_string(); ep.len()])
+                (
+                    vec![-1; ep.len()],
+                    vec!["History: none".to_string(); ep.len()],
+                )
             } else {
                 (r.labels.clone(), r.history.to_strings())
             };
@@ -175,7 +213,9 @@ pub fn parse_episode_list(s: &str, n: usize) -> Result<Vec<usize>> {
         } else if let Some((a, b)) = part.split_once("..") {
             (a.parse::<usize>()?, b.parse::<usize>()?)
         } else {
-            let v = part.parse::<usize>().map_err(|_| anyhow::anyhow!("bad episode {part:?} in --episodes {s:?}"))?;
+            let v = part
+                .parse::<usize>()
+                .map_err(|_| anyhow::anyhow!("bad episode {part:?} in --episodes {s:?}"))?;
             (v, v + 1)
         };
         for e in lo..hi {
@@ -190,7 +230,9 @@ pub fn parse_episode_list(s: &str, n: usize) -> Result<Vec<usize>> {
 
 /// Episodes of shard `i/n` (0-based i): every n-th episode starting at i.
 pub fn parse_shard(s: &str, total: usize) -> Result<Vec<usize>> {
-    let (i, n) = s.split_once('/').ok_or_else(|| anyhow::anyhow!("--shard {s:?}: expected i/n, e.g. 0/4"))?;
+    let (i, n) = s
+        .split_once('/')
+        .ok_or_else(|| anyhow::anyhow!("--shard {s:?}: expected i/n, e.g. 0/4"))?;
     let (i, n): (usize, usize) = (i.parse()?, n.parse()?);
     if n == 0 || i >= n {
         bail!("--shard {s:?}: need 0 <= i < n");

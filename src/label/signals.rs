@@ -177,7 +177,15 @@ impl Labeler {
         let l = Self::parse(&text, path)?;
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
         if l.name != stem {
-            return Err(RuleError::at(path, &text, &["labeler"], format!("labeler `{}` must live in {}.yaml (the file is {stem}.yaml)", l.name, l.name)));
+            return Err(RuleError::at(
+                path,
+                &text,
+                &["labeler"],
+                format!(
+                    "labeler `{}` must live in {}.yaml (the file is {stem}.yaml)",
+                    l.name, l.name
+                ),
+            ));
         }
         Ok(l)
     }
@@ -187,31 +195,55 @@ impl Labeler {
         let f: LabelerFile = serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
         if f.signals.is_empty() {
-            return Err(err(&["signals"], "a labeler needs at least one signal".into()));
+            return Err(err(
+                &["signals"],
+                "a labeler needs at least one signal".into(),
+            ));
         }
         for (name, s) in &f.signals {
             if !UNITS.contains(&s.unit.as_str()) {
-                return Err(err(&["signals", name, "unit"], format!("unknown unit `{}` (known: {})", s.unit, UNITS.join(", "))));
+                return Err(err(
+                    &["signals", name, "unit"],
+                    format!("unknown unit `{}` (known: {})", s.unit, UNITS.join(", ")),
+                ));
             }
             if s.unwrap && !(s.unit == "deg" || s.unit == "rad") {
-                return Err(err(&["signals", name, "unwrap"], format!("`unwrap` needs unit deg or rad, not `{}`", s.unit)));
+                return Err(err(
+                    &["signals", name, "unwrap"],
+                    format!("`unwrap` needs unit deg or rad, not `{}`", s.unit),
+                ));
             }
             if let Some([lo, hi]) = s.wrap {
                 if hi <= lo {
-                    return Err(err(&["signals", name, "wrap"], format!("`wrap` [{lo}, {hi}] is empty")));
+                    return Err(err(
+                        &["signals", name, "wrap"],
+                        format!("`wrap` [{lo}, {hi}] is empty"),
+                    ));
                 }
                 if s.unwrap {
-                    return Err(err(&["signals", name, "wrap"], "use either `wrap` or `unwrap`, not both".into()));
+                    return Err(err(
+                        &["signals", name, "wrap"],
+                        "use either `wrap` or `unwrap`, not both".into(),
+                    ));
                 }
             }
             if s.rotation.is_some() && !(s.unit == "deg" || s.unit == "rad") {
-                return Err(err(&["signals", name, "rotation"], "a rotation signal needs unit deg or rad".into()));
+                return Err(err(
+                    &["signals", name, "rotation"],
+                    "a rotation signal needs unit deg or rad".into(),
+                ));
             }
             if s.rotation.is_some() && s.convert != Convert::None {
-                return Err(err(&["signals", name, "convert"], "`convert` does not apply to a rotation (its unit picks deg or rad)".into()));
+                return Err(err(
+                    &["signals", name, "convert"],
+                    "`convert` does not apply to a rotation (its unit picks deg or rad)".into(),
+                ));
             }
             if s.column.names().is_empty() {
-                return Err(err(&["signals", name, "column"], "empty column list".into()));
+                return Err(err(
+                    &["signals", name, "column"],
+                    "empty column list".into(),
+                ));
             }
         }
         Ok(Labeler {
@@ -228,11 +260,16 @@ impl Labeler {
     pub fn matches(&self, columns: &BTreeSet<String>) -> bool {
         let all: Vec<String> = if self.matching.all.is_empty() {
             // default: every non-optional signal's first column
-            self.signals.values().filter(|s| !s.optional).map(|s| s.column.names()[0].clone()).collect()
+            self.signals
+                .values()
+                .filter(|s| !s.optional)
+                .map(|s| s.column.names()[0].clone())
+                .collect()
         } else {
             self.matching.all.clone()
         };
-        all.iter().all(|c| columns.contains(c)) && !self.matching.none.iter().any(|c| columns.contains(c))
+        all.iter().all(|c| columns.contains(c))
+            && !self.matching.none.iter().any(|c| columns.contains(c))
     }
 
     /// The dataset columns this labeler may read (for the reader's projection).
@@ -245,14 +282,28 @@ impl Labeler {
     }
 
     /// Build the named signals of one episode. `only` restricts to the signals a task needs.
-    pub fn extract(&self, ep: &RawEpisode, only: Option<&BTreeSet<String>>) -> Result<Signals, LabelError> {
-        let mut out = Signals { episode_index: ep.episode_index, fps: ep.fps, len: ep.len, map: BTreeMap::new(), units: BTreeMap::new(), absent: BTreeSet::new() };
+    pub fn extract(
+        &self,
+        ep: &RawEpisode,
+        only: Option<&BTreeSet<String>>,
+    ) -> Result<Signals, LabelError> {
+        let mut out = Signals {
+            episode_index: ep.episode_index,
+            fps: ep.fps,
+            len: ep.len,
+            map: BTreeMap::new(),
+            units: BTreeMap::new(),
+            absent: BTreeSet::new(),
+        };
         for (name, spec) in &self.signals {
             if only.is_some_and(|o| !o.contains(name)) {
                 continue;
             }
             let tried = spec.column.names();
-            let Some((col_name, col)) = tried.iter().find_map(|c| ep.columns.get(c).map(|col| (c.clone(), col))) else {
+            let Some((col_name, col)) = tried
+                .iter()
+                .find_map(|c| ep.columns.get(c).map(|col| (c.clone(), col)))
+            else {
                 if spec.optional {
                     out.absent.insert(name.clone());
                     continue;
@@ -273,32 +324,75 @@ impl Labeler {
     }
 }
 
-fn extract_one(name: &str, spec: &SignalSpec, col_name: &str, col: &RawColumn, ep: &RawEpisode) -> Result<Vec<f64>, LabelError> {
-    let bad = |detail: String| LabelError::BadColumn { episode: ep.episode_index, column: col_name.to_string(), detail };
+fn extract_one(
+    name: &str,
+    spec: &SignalSpec,
+    col_name: &str,
+    col: &RawColumn,
+    ep: &RawEpisode,
+) -> Result<Vec<f64>, LabelError> {
+    let bad = |detail: String| LabelError::BadColumn {
+        episode: ep.episode_index,
+        column: col_name.to_string(),
+        detail,
+    };
     if col.dim == 0 || col.values.len() != ep.len * col.dim {
-        return Err(bad(format!("holds {} values, expected len {} × dim {}", col.values.len(), ep.len, col.dim)));
+        return Err(bad(format!(
+            "holds {} values, expected len {} × dim {}",
+            col.values.len(),
+            ep.len,
+            col.dim
+        )));
     }
     let need = match &spec.rotation {
-        Some(r) => r.start + if r.kind == RotationKind::AxisAngle { 3 } else { 4 },
+        Some(r) => {
+            r.start
+                + if r.kind == RotationKind::AxisAngle {
+                    3
+                } else {
+                    4
+                }
+        }
         None => spec.index + 1,
     };
     if need > col.dim {
-        return Err(bad(format!("signal `{name}` needs {need} dimension(s), the column has {}", col.dim)));
+        return Err(bad(format!(
+            "signal `{name}` needs {need} dimension(s), the column has {}",
+            col.dim
+        )));
     }
     let d = col.dim;
     let mut v = Vec::with_capacity(ep.len);
     if spec.rotation.is_none() {
         // plain column: one multiply-add per frame
         let k = spec.convert.factor() * spec.scale;
-        v.extend(col.values.iter().skip(spec.index).step_by(d).map(|x| x * k + spec.offset));
+        v.extend(
+            col.values
+                .iter()
+                .skip(spec.index)
+                .step_by(d)
+                .map(|x| x * k + spec.offset),
+        );
         if let Some(f) = v.iter().position(|x| x.is_nan()) {
-            return Err(LabelError::NanInSignal { episode: ep.episode_index, signal: name.to_string(), column: col_name.to_string(), frame: f });
+            return Err(LabelError::NanInSignal {
+                episode: ep.episode_index,
+                signal: name.to_string(),
+                column: col_name.to_string(),
+                frame: f,
+            });
         }
         if let Some([lo, hi]) = spec.wrap {
             v.iter_mut().for_each(|x| *x = wrap(*x, lo, hi));
         }
         if spec.unwrap {
-            unwrap(&mut v, if spec.unit == "deg" { 360.0 } else { std::f64::consts::TAU });
+            unwrap(
+                &mut v,
+                if spec.unit == "deg" {
+                    360.0
+                } else {
+                    std::f64::consts::TAU
+                },
+            );
         }
         return Ok(v);
     }
@@ -308,9 +402,21 @@ fn extract_one(name: &str, spec: &SignalSpec, col_name: &str, col: &RawColumn, e
             None => row[spec.index] * spec.convert.factor(),
             Some(r) => {
                 let q = match r.kind {
-                    RotationKind::QuatXyzw => [row[r.start], row[r.start + 1], row[r.start + 2], row[r.start + 3]],
-                    RotationKind::QuatWxyz => [row[r.start + 1], row[r.start + 2], row[r.start + 3], row[r.start]],
-                    RotationKind::AxisAngle => axis_angle_to_quat([row[r.start], row[r.start + 1], row[r.start + 2]]),
+                    RotationKind::QuatXyzw => [
+                        row[r.start],
+                        row[r.start + 1],
+                        row[r.start + 2],
+                        row[r.start + 3],
+                    ],
+                    RotationKind::QuatWxyz => [
+                        row[r.start + 1],
+                        row[r.start + 2],
+                        row[r.start + 3],
+                        row[r.start],
+                    ],
+                    RotationKind::AxisAngle => {
+                        axis_angle_to_quat([row[r.start], row[r.start + 1], row[r.start + 2]])
+                    }
                 };
                 let rpy = quat_to_rpy(q);
                 let a = match r.component {
@@ -327,7 +433,12 @@ fn extract_one(name: &str, spec: &SignalSpec, col_name: &str, col: &RawColumn, e
         };
         let x = x * spec.scale + spec.offset;
         if x.is_nan() {
-            return Err(LabelError::NanInSignal { episode: ep.episode_index, signal: name.to_string(), column: col_name.to_string(), frame: f });
+            return Err(LabelError::NanInSignal {
+                episode: ep.episode_index,
+                signal: name.to_string(),
+                column: col_name.to_string(),
+                frame: f,
+            });
         }
         v.push(x);
     }
@@ -335,7 +446,14 @@ fn extract_one(name: &str, spec: &SignalSpec, col_name: &str, col: &RawColumn, e
         v.iter_mut().for_each(|x| *x = wrap(*x, lo, hi));
     }
     if spec.unwrap {
-        unwrap(&mut v, if spec.unit == "deg" { 360.0 } else { std::f64::consts::TAU });
+        unwrap(
+            &mut v,
+            if spec.unit == "deg" {
+                360.0
+            } else {
+                std::f64::consts::TAU
+            },
+        );
     }
     Ok(v)
 }
@@ -370,7 +488,11 @@ pub fn unwrap(v: &mut [f64], period: f64) {
 pub fn quat_to_rpy(q: [f64; 4]) -> [f64; 3] {
     let [x, y, z, w] = q;
     let n = (x * x + y * y + z * z + w * w).sqrt();
-    let (x, y, z, w) = if n > 0.0 { (x / n, y / n, z / n, w / n) } else { (x, y, z, w) };
+    let (x, y, z, w) = if n > 0.0 {
+        (x / n, y / n, z / n, w / n)
+    } else {
+        (x, y, z, w)
+    };
     let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
     let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
     let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
@@ -408,7 +530,11 @@ mod tests {
         // 90° about x
         let h = std::f64::consts::FRAC_1_SQRT_2;
         let r = quat_to_rpy([h, 0.0, 0.0, h]);
-        assert!((r[0] - std::f64::consts::FRAC_PI_2).abs() < 1e-12 && r[1].abs() < 1e-12 && r[2].abs() < 1e-12);
+        assert!(
+            (r[0] - std::f64::consts::FRAC_PI_2).abs() < 1e-12
+                && r[1].abs() < 1e-12
+                && r[2].abs() < 1e-12
+        );
         let r = quat_to_rpy([0.0, 0.0, h, h]);
         assert!((r[2] - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
         let q = axis_angle_to_quat([0.0, std::f64::consts::FRAC_PI_4, 0.0]);

@@ -29,11 +29,15 @@ pub struct EventRow {
 /// Reads an event table; each bad line is an error naming the file and line.
 pub fn read_event_rows(path: &std::path::Path) -> anyhow::Result<Vec<EventRow>> {
     use anyhow::Context;
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| serde_json::from_str(l).with_context(|| format!("{}:{}: not an event row", path.display(), i + 1)))
+        .map(|(i, l)| {
+            serde_json::from_str(l)
+                .with_context(|| format!("{}:{}: not an event row", path.display(), i + 1))
+        })
         .collect()
 }
 
@@ -96,7 +100,10 @@ impl RunSummary {
         for (k, v) in &self.found {
             s.push_str(&format!("  {k:<16} {v}\n"));
         }
-        s.push_str(&format!("episodes with missing events: {}\n", self.missing.len()));
+        s.push_str(&format!(
+            "episodes with missing events: {}\n",
+            self.missing.len()
+        ));
         for (ep, m) in self.missing.iter().take(20) {
             s.push_str(&format!("  episode {ep}: {}\n", m.join(", ")));
         }

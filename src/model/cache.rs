@@ -19,7 +19,10 @@ use burn::tensor::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::siglip::Siglip;
-use super::video::{block_kv, embed_patches, mlp, spatial, temporal_full, temporal_query, PastKv, TemporalPe, VideoConfig};
+use super::video::{
+    block_kv, embed_patches, mlp, spatial, temporal_full, temporal_query, PastKv, TemporalPe,
+    VideoConfig,
+};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -61,12 +64,24 @@ pub struct KeyframeCache {
 
 impl KeyframeCache {
     /// `capacity` = most keyframes kept (the paper keeps 3 past milestones: `|K| ≤ 4` frames).
-    pub fn new(cfg: VideoConfig, capacity: usize, slide: SlideMode, siglip_depth: usize) -> Result<Self> {
+    pub fn new(
+        cfg: VideoConfig,
+        capacity: usize,
+        slide: SlideMode,
+        siglip_depth: usize,
+    ) -> Result<Self> {
         cfg.validate(siglip_depth)?;
         if cfg.pe != TemporalPe::RelativeKv {
             bail!("KeyframeCache needs pe = relative_kv: with residual_absolute (the reference) a keyframe's states depend on its slot, so no cache can equal the re-encode; use video::encode_video");
         }
-        Ok(Self { cfg, capacity, slide, frames: Vec::new(), past: Vec::new(), generation: 0 })
+        Ok(Self {
+            cfg,
+            capacity,
+            slide,
+            frames: Vec::new(),
+            past: Vec::new(),
+            generation: 0,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -88,9 +103,18 @@ impl KeyframeCache {
     pub fn encode(&self, siglip: &Siglip, frame: Tensor<4>) -> Result<Encoded> {
         let mut x = embed_patches(siglip, frame);
         let nb = self.cfg.temporal_layers.len();
-        let (mut raw, mut ks, mut vs) = (Vec::with_capacity(nb), Vec::with_capacity(nb), Vec::with_capacity(nb));
+        let (mut raw, mut ks, mut vs) = (
+            Vec::with_capacity(nb),
+            Vec::with_capacity(nb),
+            Vec::with_capacity(nb),
+        );
         if let Some(r) = self.frames.first().and_then(|f| f.raw.first()) {
-            ensure!(r.dims() == x.dims(), "frame gives states {:?}, the cache holds {:?} (batch or camera count changed?)", x.dims(), r.dims());
+            ensure!(
+                r.dims() == x.dims(),
+                "frame gives states {:?}, the cache holds {:?} (batch or camera count changed?)",
+                x.dims(),
+                r.dims()
+            );
         }
         let mut b = 0;
         for (i, l) in siglip.layers.iter().enumerate() {
@@ -104,14 +128,25 @@ impl KeyframeCache {
             }
             x = mlp(l, spatial(l, x));
         }
-        Ok(Encoded { tower: siglip.post_ln.forward(x), states: FrameStates { raw, k: ks, v: vs }, generation: self.generation })
+        Ok(Encoded {
+            tower: siglip.post_ln.forward(x),
+            states: FrameStates { raw, k: ks, v: vs },
+            generation: self.generation,
+        })
     }
 
     /// Appends an encoded frame as the newest keyframe. It must have been encoded against the
     /// cache as it is now, and the cache must have room (call [`Self::drop_oldest`] first).
     pub fn add_keyframe(&mut self, enc: &Encoded) -> Result<()> {
-        ensure!(enc.generation == self.generation, "frame was encoded before the cache last changed; encode it again");
-        ensure!(self.frames.len() < self.capacity, "keyframe cache is full ({} frames); drop_oldest first", self.capacity);
+        ensure!(
+            enc.generation == self.generation,
+            "frame was encoded before the cache last changed; encode it again"
+        );
+        ensure!(
+            self.frames.len() < self.capacity,
+            "keyframe cache is full ({} frames); drop_oldest first",
+            self.capacity
+        );
         self.frames.push(enc.states.clone());
         self.rebuild();
         Ok(())
@@ -121,7 +156,10 @@ impl KeyframeCache {
     pub fn drop_oldest(&mut self, siglip: &Siglip) -> Result<()> {
         ensure!(!self.frames.is_empty(), "keyframe cache is empty");
         self.frames.remove(0);
-        if self.slide == SlideMode::Recompute && !self.frames.is_empty() && !self.cfg.temporal_layers.is_empty() {
+        if self.slide == SlideMode::Recompute
+            && !self.frames.is_empty()
+            && !self.cfg.temporal_layers.is_empty()
+        {
             self.recompute(siglip);
         }
         self.rebuild();
@@ -135,9 +173,19 @@ impl KeyframeCache {
         let [n, s, d] = self.frames[0].raw[0].dims();
         let first = self.cfg.temporal_layers[0];
         let last = *self.cfg.temporal_layers.last().unwrap_or(&first);
-        let stack: Vec<Tensor<4>> = self.frames.iter().map(|f| f.raw[0].clone().unsqueeze_dim::<4>(1)).collect();
+        let stack: Vec<Tensor<4>> = self
+            .frames
+            .iter()
+            .map(|f| f.raw[0].clone().unsqueeze_dim::<4>(1))
+            .collect();
         let mut x = Tensor::cat(stack, 1); // [N, K, S, D]
-        let mut fresh: Vec<FrameStates> = (0..kn).map(|_| FrameStates { raw: Vec::new(), k: Vec::new(), v: Vec::new() }).collect();
+        let mut fresh: Vec<FrameStates> = (0..kn)
+            .map(|_| FrameStates {
+                raw: Vec::new(),
+                k: Vec::new(),
+                v: Vec::new(),
+            })
+            .collect();
         for (i, l) in siglip.layers.iter().enumerate().take(last + 1).skip(first) {
             if self.cfg.is_temporal(i) {
                 for (j, f) in fresh.iter_mut().enumerate() {
@@ -164,9 +212,20 @@ impl KeyframeCache {
             return;
         }
         for b in 0..self.cfg.temporal_layers.len() {
-            let k: Vec<Tensor<4>> = self.frames.iter().map(|f| f.k[b].clone().unsqueeze_dim::<4>(1)).collect();
-            let v: Vec<Tensor<4>> = self.frames.iter().map(|f| f.v[b].clone().unsqueeze_dim::<4>(1)).collect();
-            self.past.push(PastKv { k: Tensor::cat(k, 1), v: Tensor::cat(v, 1) });
+            let k: Vec<Tensor<4>> = self
+                .frames
+                .iter()
+                .map(|f| f.k[b].clone().unsqueeze_dim::<4>(1))
+                .collect();
+            let v: Vec<Tensor<4>> = self
+                .frames
+                .iter()
+                .map(|f| f.v[b].clone().unsqueeze_dim::<4>(1))
+                .collect();
+            self.past.push(PastKv {
+                k: Tensor::cat(k, 1),
+                v: Tensor::cat(v, 1),
+            });
         }
     }
 }

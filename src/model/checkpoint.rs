@@ -63,7 +63,10 @@ impl KeyLayout {
     }
 
     pub fn detect<'a>(keys: impl IntoIterator<Item = &'a str>) -> Self {
-        if keys.into_iter().any(|k| k.starts_with("model.paligemma_with_expert.")) {
+        if keys
+            .into_iter()
+            .any(|k| k.starts_with("model.paligemma_with_expert."))
+        {
             KeyLayout::Lerobot
         } else {
             KeyLayout::Openpi
@@ -106,7 +109,10 @@ pub struct KeyMapError {
 
 impl KeyMapError {
     fn is_empty(&self) -> bool {
-        self.missing.is_empty() && self.unexpected.is_empty() && self.mismatched.is_empty() && self.bad_dtype.is_empty()
+        self.missing.is_empty()
+            && self.unexpected.is_empty()
+            && self.mismatched.is_empty()
+            && self.bad_dtype.is_empty()
     }
 
     fn describe(&self) -> String {
@@ -115,7 +121,9 @@ impl KeyMapError {
             s.push_str(&format!("\n  missing key: {k}"));
         }
         for (k, got, want) in &self.mismatched {
-            s.push_str(&format!("\n  shape mismatch: {k}: file {got:?}, model {want:?}"));
+            s.push_str(&format!(
+                "\n  shape mismatch: {k}: file {got:?}, model {want:?}"
+            ));
         }
         for (k, d) in &self.bad_dtype {
             s.push_str(&format!("\n  unsupported dtype {d}: {k}"));
@@ -166,9 +174,18 @@ pub fn glob_match(pat: &str, s: &str) -> bool {
 
 fn to_f32(dtype: Dtype, bytes: &[u8]) -> Option<Vec<f32>> {
     Some(match dtype {
-        Dtype::F32 => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        Dtype::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-        Dtype::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        Dtype::F32 => bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::BF16 => bytes
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::F16 => bytes
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
         Dtype::F64 => bytes
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
@@ -178,13 +195,27 @@ fn to_f32(dtype: Dtype, bytes: &[u8]) -> Option<Vec<f32>> {
 }
 
 /// Reads the tensors named by `specs` from safetensors bytes; all key problems in one error.
-pub fn read_weights_from_bytes(bytes: &[u8], name: &str, specs: &[ParamSpec], opts: &LoadOptions) -> Result<(Weights, LoadReport)> {
-    let st = SafeTensors::deserialize(bytes).with_context(|| format!("parsing safetensors header of {name}"))?;
+pub fn read_weights_from_bytes(
+    bytes: &[u8],
+    name: &str,
+    specs: &[ParamSpec],
+    opts: &LoadOptions,
+) -> Result<(Weights, LoadReport)> {
+    let st = SafeTensors::deserialize(bytes)
+        .with_context(|| format!("parsing safetensors header of {name}"))?;
     let stored: BTreeSet<String> = st.names().into_iter().map(str::to_string).collect();
-    let layout = opts.layout.unwrap_or_else(|| KeyLayout::detect(stored.iter().map(String::as_str)));
+    let layout = opts
+        .layout
+        .unwrap_or_else(|| KeyLayout::detect(stored.iter().map(String::as_str)));
     let aliases: HashMap<&str, &str> = ALIASES.iter().copied().collect();
-    let mut err = KeyMapError { file: name.to_string(), ..Default::default() };
-    let mut report = LoadReport { layout: Some(layout), ..Default::default() };
+    let mut err = KeyMapError {
+        file: name.to_string(),
+        ..Default::default()
+    };
+    let mut report = LoadReport {
+        layout: Some(layout),
+        ..Default::default()
+    };
     let mut used = BTreeSet::new();
     let mut w = Weights::default();
     let mut fill = Vec::new();
@@ -197,7 +228,11 @@ pub fn read_weights_from_bytes(bytes: &[u8], name: &str, specs: &[ParamSpec], op
             // lerobot also accepts un-prefixed openpi keys.
             candidates.push(spec.key.clone());
         }
-        let Some((idx, key)) = candidates.iter().enumerate().find(|(_, k)| stored.contains(k.as_str())) else {
+        let Some((idx, key)) = candidates
+            .iter()
+            .enumerate()
+            .find(|(_, k)| stored.contains(k.as_str()))
+        else {
             if opts.allow_missing.iter().any(|p| glob_match(p, &spec.key)) {
                 report.allowed_missing.push(spec.key.clone());
                 fill.push(spec.clone());
@@ -210,14 +245,19 @@ pub fn read_weights_from_bytes(bytes: &[u8], name: &str, specs: &[ParamSpec], op
         if idx == 1 && aliases.contains_key(spec.key.as_str()) {
             report.aliased.push(format!("{} <- {key}", spec.key));
         }
-        let view = st.tensor(key).with_context(|| format!("reading tensor {key} of {name}"))?;
+        let view = st
+            .tensor(key)
+            .with_context(|| format!("reading tensor {key} of {name}"))?;
         if view.shape() != spec.shape.as_slice() {
-            err.mismatched.push((key.clone(), view.shape().to_vec(), spec.shape.clone()));
+            err.mismatched
+                .push((key.clone(), view.shape().to_vec(), spec.shape.clone()));
             continue;
         }
         match to_f32(view.dtype(), view.data()) {
             Some(data) => w.insert(spec.key.clone(), spec.shape.clone(), data),
-            None => err.bad_dtype.push((key.clone(), format!("{:?}", view.dtype()))),
+            None => err
+                .bad_dtype
+                .push((key.clone(), format!("{:?}", view.dtype()))),
         }
         report.loaded += 1;
     }
@@ -241,26 +281,45 @@ pub fn read_weights_from_bytes(bytes: &[u8], name: &str, specs: &[ParamSpec], op
     Ok((w, report))
 }
 
-pub fn read_weights(path: &Path, specs: &[ParamSpec], opts: &LoadOptions) -> Result<(Weights, LoadReport)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
+pub fn read_weights(
+    path: &Path,
+    specs: &[ParamSpec],
+    opts: &LoadOptions,
+) -> Result<(Weights, LoadReport)> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
     read_weights_from_bytes(&bytes, &path.display().to_string(), specs, opts)
 }
 
 /// Loads a pi0.5 model; key problems are one [`KeyMapError`] listing every key.
-pub fn load_pi05(path: &Path, cfg: &Pi05Config, device: &Device, opts: &LoadOptions) -> Result<(Pi05, LoadReport)> {
+pub fn load_pi05(
+    path: &Path,
+    cfg: &Pi05Config,
+    device: &Device,
+    opts: &LoadOptions,
+) -> Result<(Pi05, LoadReport)> {
     let (mut w, report) = read_weights(path, &cfg.specs(), opts)?;
     w.compute = opts.compute;
-    let model = Pi05::from_weights(cfg, &mut w, device).with_context(|| format!("building pi0.5 from {}", path.display()))?;
+    let model = Pi05::from_weights(cfg, &mut w, device)
+        .with_context(|| format!("building pi0.5 from {}", path.display()))?;
     Ok((model, report))
 }
 
 /// Serialises weights (openpi keys) in `layout` and `dtype`.
-pub fn weights_to_bytes(w: &Weights, layout: KeyLayout, dtype: StoreDtype, metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
+pub fn weights_to_bytes(
+    w: &Weights,
+    layout: KeyLayout,
+    dtype: StoreDtype,
+    metadata: Option<HashMap<String, String>>,
+) -> Result<Vec<u8>> {
     let mut bufs: BTreeMap<String, (Vec<usize>, Vec<u8>)> = BTreeMap::new();
     for (k, (shape, data)) in &w.map {
         let bytes: Vec<u8> = match dtype {
             StoreDtype::F32 => data.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            StoreDtype::BF16 => data.iter().flat_map(|v| half::bf16::from_f32(*v).to_le_bytes()).collect(),
+            StoreDtype::BF16 => data
+                .iter()
+                .flat_map(|v| half::bf16::from_f32(*v).to_le_bytes())
+                .collect(),
         };
         bufs.insert(layout.stored_key(k), (shape.clone(), bytes));
     }
@@ -270,7 +329,8 @@ pub fn weights_to_bytes(w: &Weights, layout: KeyLayout, dtype: StoreDtype, metad
     };
     let mut views = Vec::with_capacity(bufs.len());
     for (k, (shape, bytes)) in &bufs {
-        let v = safetensors::tensor::TensorView::new(st_dtype, shape.clone(), bytes).with_context(|| format!("tensor {k}"))?;
+        let v = safetensors::tensor::TensorView::new(st_dtype, shape.clone(), bytes)
+            .with_context(|| format!("tensor {k}"))?;
         views.push((k.clone(), v));
     }
     safetensors::serialize(views, metadata).context("serialising safetensors")
@@ -285,7 +345,10 @@ pub fn save_pi05(model: &Pi05, path: &Path, layout: KeyLayout, dtype: StoreDtype
     let w = model.export();
     let expected = model.cfg.specs().len();
     if w.map.len() != expected {
-        bail!("export produced {} tensors, the key table has {expected}", w.map.len());
+        bail!(
+            "export produced {} tensors, the key table has {expected}",
+            w.map.len()
+        );
     }
     save_weights(path, &w, layout, dtype)
 }
@@ -298,10 +361,19 @@ mod tests {
     fn glob_and_layouts() {
         assert!(glob_match("a.*.c", "a.b.c") && glob_match("a.*", "a.") && glob_match("x", "x"));
         assert!(!glob_match("a.*.c", "a.b.d") && !glob_match("x", "xy"));
-        assert!(glob_match(IGNORED[2], "paligemma_with_expert.gemma_expert.model.layers.17.input_layernorm.weight"));
+        assert!(glob_match(
+            IGNORED[2],
+            "paligemma_with_expert.gemma_expert.model.layers.17.input_layernorm.weight"
+        ));
         assert_eq!(KeyLayout::Lerobot.stored_key("k"), "model.k");
         assert_eq!(KeyLayout::Lerobot.openpi_key("model.k"), "k");
-        assert_eq!(KeyLayout::detect(["model.paligemma_with_expert.x"]), KeyLayout::Lerobot);
-        assert_eq!(KeyLayout::detect(["paligemma_with_expert.x"]), KeyLayout::Openpi);
+        assert_eq!(
+            KeyLayout::detect(["model.paligemma_with_expert.x"]),
+            KeyLayout::Lerobot
+        );
+        assert_eq!(
+            KeyLayout::detect(["paligemma_with_expert.x"]),
+            KeyLayout::Openpi
+        );
     }
 }

@@ -30,7 +30,13 @@ pub struct EventHeadConfig {
 impl EventHeadConfig {
     /// Reference shape: 2048 -> 512 -> 512 -> 12 (11 events + null), dropout 0.1, LN eps 1e-6.
     pub fn reference(d_in: usize, num_events: usize) -> Self {
-        Self { d_in, hidden: 512, num_events, dropout: 0.1, ln_eps: 1e-6 }
+        Self {
+            d_in,
+            hidden: 512,
+            num_events,
+            dropout: 0.1,
+            ln_eps: 1e-6,
+        }
     }
 
     pub fn num_classes(&self) -> usize {
@@ -56,8 +62,15 @@ impl EventHeadConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.d_in > 0 && self.hidden > 0, "event head: d_in and hidden must be > 0");
-        ensure!((0.0..1.0).contains(&self.dropout), "event head: dropout must be in [0, 1), got {}", self.dropout);
+        ensure!(
+            self.d_in > 0 && self.hidden > 0,
+            "event head: d_in and hidden must be > 0"
+        );
+        ensure!(
+            (0.0..1.0).contains(&self.dropout),
+            "event head: dropout must be in [0, 1), got {}",
+            self.dropout
+        );
         Ok(())
     }
 }
@@ -83,7 +96,12 @@ pub struct EventLossConfig {
 
 impl Default for EventLossConfig {
     fn default() -> Self {
-        Self { lambda: 0.1, event_weight: 1.0, null_weight: 0.02, reduction: EventReduction::BatchMean }
+        Self {
+            lambda: 0.1,
+            event_weight: 1.0,
+            null_weight: 0.02,
+            reduction: EventReduction::BatchMean,
+        }
     }
 }
 
@@ -105,7 +123,13 @@ impl EventHead {
             fc1: w.linear(&format!("{HEAD_PREFIX}.fc1"), cfg.d_in, h, true, device)?,
             norm: w.layer_norm(&format!("{HEAD_PREFIX}.norm"), h, cfg.ln_eps, device)?,
             fc2: w.linear(&format!("{HEAD_PREFIX}.fc2"), h, h, true, device)?,
-            out: w.linear(&format!("{HEAD_PREFIX}.out"), h, cfg.num_classes(), true, device)?,
+            out: w.linear(
+                &format!("{HEAD_PREFIX}.out"),
+                h,
+                cfg.num_classes(),
+                true,
+                device,
+            )?,
             cfg: cfg.clone(),
         })
     }
@@ -154,7 +178,15 @@ impl EventHead {
             if p > 0.0 {
                 let [b, d] = h.dims();
                 let keep = 1.0 / (1.0 - p);
-                let mask: Vec<f32> = (0..b * d).map(|_| if rng.random::<f64>() < p { 0.0 } else { keep as f32 }).collect();
+                let mask: Vec<f32> = (0..b * d)
+                    .map(|_| {
+                        if rng.random::<f64>() < p {
+                            0.0
+                        } else {
+                            keep as f32
+                        }
+                    })
+                    .collect();
                 let m = Tensor::<2>::from_data(TensorData::new(mask, [b, d]), &h.device());
                 h = f32(h) * m;
             }
@@ -183,8 +215,15 @@ pub fn last_valid_index(valid: &[Vec<bool>]) -> Result<Vec<usize>> {
 /// z_t: rows of `prefix_out: [B, P, W]` at `last_valid_index(valid)`, `[B, W]` (differentiable).
 pub fn gather_z(prefix_out: Tensor<3>, valid: &[Vec<bool>]) -> Result<Tensor<2>> {
     let [b, p, w] = prefix_out.dims();
-    ensure!(valid.len() == b && valid.iter().all(|v| v.len() == p), "prefix validity must be [B={b}][P={p}]");
-    let idx: Vec<i64> = last_valid_index(valid)?.iter().enumerate().map(|(i, &j)| (i * p + j) as i64).collect();
+    ensure!(
+        valid.len() == b && valid.iter().all(|v| v.len() == p),
+        "prefix validity must be [B={b}][P={p}]"
+    );
+    let idx: Vec<i64> = last_valid_index(valid)?
+        .iter()
+        .enumerate()
+        .map(|(i, &j)| (i * p + j) as i64)
+        .collect();
     let device = prefix_out.device();
     let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [b]), &device);
     Ok(prefix_out.reshape([b * p, w]).select(0, idx))
@@ -205,10 +244,23 @@ pub fn label_classes(labels: &[i64], num_events: usize) -> Result<Vec<usize>> {
 
 /// Class-weighted cross-entropy (already × λ), a scalar `[1]`.
 /// `logits: [B, C]`, `labels` as in [`label_classes`].
-pub fn event_loss(logits: Tensor<2>, labels: &[i64], num_events: usize, cfg: &EventLossConfig) -> Result<Tensor<1>> {
+pub fn event_loss(
+    logits: Tensor<2>,
+    labels: &[i64],
+    num_events: usize,
+    cfg: &EventLossConfig,
+) -> Result<Tensor<1>> {
     let [b, c] = logits.dims();
-    ensure!(c == num_events + 1, "logits have {c} classes, expected {} (|E| + null)", num_events + 1);
-    ensure!(labels.len() == b, "{} labels for a batch of {b}", labels.len());
+    ensure!(
+        c == num_events + 1,
+        "logits have {c} classes, expected {} (|E| + null)",
+        num_events + 1
+    );
+    ensure!(
+        labels.len() == b,
+        "{} labels for a batch of {b}",
+        labels.len()
+    );
     ensure!(b > 0, "empty batch");
     let classes = label_classes(labels, num_events)?;
     let device = logits.device();
@@ -216,7 +268,11 @@ pub fn event_loss(logits: Tensor<2>, labels: &[i64], num_events: usize, cfg: &Ev
     let mut sel = vec![0f32; b * c];
     let mut wsum = 0.0f64;
     for (i, &k) in classes.iter().enumerate() {
-        let w = if k == num_events { cfg.null_weight } else { cfg.event_weight };
+        let w = if k == num_events {
+            cfg.null_weight
+        } else {
+            cfg.event_weight
+        };
         sel[i * c + k] = w as f32;
         wsum += w;
     }
@@ -225,7 +281,10 @@ pub fn event_loss(logits: Tensor<2>, labels: &[i64], num_events: usize, cfg: &Ev
     let denom = match cfg.reduction {
         EventReduction::BatchMean => b as f64,
         EventReduction::WeightNormalized => {
-            ensure!(wsum > 0.0, "all class weights in the batch are zero; the normalised loss is undefined");
+            ensure!(
+                wsum > 0.0,
+                "all class weights in the batch are zero; the normalised loss is undefined"
+            );
             wsum
         }
     };
@@ -238,7 +297,10 @@ mod tests {
 
     #[test]
     fn last_valid_and_labels() {
-        assert_eq!(last_valid_index(&[vec![true, true, false], vec![true, false, true]]).unwrap(), vec![1, 2]);
+        assert_eq!(
+            last_valid_index(&[vec![true, true, false], vec![true, false, true]]).unwrap(),
+            vec![1, 2]
+        );
         assert!(last_valid_index(&[vec![false, false]]).is_err());
         assert_eq!(label_classes(&[-1, 0, 2], 3).unwrap(), vec![3, 0, 2]);
         assert!(label_classes(&[3], 3).is_err());

@@ -29,11 +29,33 @@ pub struct ExpertConfig {
 
 impl ExpertConfig {
     pub fn gemma_300m() -> Self {
-        Self { width: 1024, depth: 18, heads: 8, kv_heads: 1, head_dim: 256, mlp_dim: 4096, eps: 1e-6, action_dim: 32, min_period: 4e-3, max_period: 4.0 }
+        Self {
+            width: 1024,
+            depth: 18,
+            heads: 8,
+            kv_heads: 1,
+            head_dim: 256,
+            mlp_dim: 4096,
+            eps: 1e-6,
+            action_dim: 32,
+            min_period: 4e-3,
+            max_period: 4.0,
+        }
     }
 
     pub fn tiny() -> Self {
-        Self { width: 32, depth: 2, heads: 8, kv_heads: 1, head_dim: 8, mlp_dim: 48, eps: 1e-6, action_dim: 8, min_period: 4e-3, max_period: 4.0 }
+        Self {
+            width: 32,
+            depth: 2,
+            heads: 8,
+            kv_heads: 1,
+            head_dim: 8,
+            mlp_dim: 48,
+            eps: 1e-6,
+            action_dim: 8,
+            min_period: 4e-3,
+            max_period: 4.0,
+        }
     }
 
     /// The same block shapes as a Gemma config (no vocabulary).
@@ -52,8 +74,14 @@ impl ExpertConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.width.is_multiple_of(2), "expert: width must be even for the sin-cos time embedding");
-        ensure!(self.kv_heads > 0 && self.heads.is_multiple_of(self.kv_heads), "expert: heads must be a multiple of kv_heads");
+        ensure!(
+            self.width.is_multiple_of(2),
+            "expert: width must be even for the sin-cos time embedding"
+        );
+        ensure!(
+            self.kv_heads > 0 && self.heads.is_multiple_of(self.kv_heads),
+            "expert: heads must be a multiple of kv_heads"
+        );
         Ok(())
     }
 
@@ -65,7 +93,12 @@ impl ExpertConfig {
             let l = format!("{prefix}.layers.{i}");
             s.linear(&format!("{l}.input_layernorm.dense"), w, 3 * w, true);
             g.layer_specs(&l, s);
-            s.linear(&format!("{l}.post_attention_layernorm.dense"), w, 3 * w, true);
+            s.linear(
+                &format!("{l}.post_attention_layernorm.dense"),
+                w,
+                3 * w,
+                true,
+            );
         }
         s.linear(&format!("{prefix}.norm.dense"), w, 3 * w, true);
         s.linear(&format!("{top}action_in_proj"), self.action_dim, w, true);
@@ -91,7 +124,13 @@ impl AdaRms {
         let scale = f32(m.clone().narrow(2, 0, w));
         let shift = f32(m.clone().narrow(2, w, w));
         let gate = cast_to(m.narrow(2, 2 * w, w), dt);
-        (cast_to(rms_normalize(x, self.eps) * scale.add_scalar(1.0) + shift, dt), gate)
+        (
+            cast_to(
+                rms_normalize(x, self.eps) * scale.add_scalar(1.0) + shift,
+                dt,
+            ),
+            gate,
+        )
     }
 }
 
@@ -115,11 +154,22 @@ pub struct ActionExpert {
 }
 
 impl ActionExpert {
-    pub fn from_weights(cfg: &ExpertConfig, prefix: &str, top: &str, w: &mut Weights, device: &Device) -> Result<Self> {
+    pub fn from_weights(
+        cfg: &ExpertConfig,
+        prefix: &str,
+        top: &str,
+        w: &mut Weights,
+        device: &Device,
+    ) -> Result<Self> {
         cfg.validate()?;
         let d = cfg.width;
         let g = cfg.as_gemma(0.0);
-        let ada = |w: &mut Weights, k: &str| -> Result<AdaRms> { Ok(AdaRms { dense: w.linear(k, d, 3 * d, true, device)?, eps: cfg.eps }) };
+        let ada = |w: &mut Weights, k: &str| -> Result<AdaRms> {
+            Ok(AdaRms {
+                dense: w.linear(k, d, 3 * d, true, device)?,
+                eps: cfg.eps,
+            })
+        };
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}.layers.{i}");
@@ -132,8 +182,20 @@ impl ActionExpert {
         Ok(Self {
             layers,
             norm: ada(w, &format!("{prefix}.norm.dense"))?,
-            action_in: w.linear(&format!("{top}action_in_proj"), cfg.action_dim, d, true, device)?,
-            action_out: w.linear(&format!("{top}action_out_proj"), d, cfg.action_dim, true, device)?,
+            action_in: w.linear(
+                &format!("{top}action_in_proj"),
+                cfg.action_dim,
+                d,
+                true,
+                device,
+            )?,
+            action_out: w.linear(
+                &format!("{top}action_out_proj"),
+                d,
+                cfg.action_dim,
+                true,
+                device,
+            )?,
             time_in: w.linear(&format!("{top}time_mlp_in"), d, d, true, device)?,
             time_out: w.linear(&format!("{top}time_mlp_out"), d, d, true, device)?,
             cfg: cfg.clone(),
@@ -145,7 +207,10 @@ impl ActionExpert {
             let k = format!("{prefix}.layers.{i}");
             w.put_linear(&format!("{k}.input_layernorm.dense"), &l.pre_attn.dense);
             l.block.export(&k, w);
-            w.put_linear(&format!("{k}.post_attention_layernorm.dense"), &l.pre_ffw.dense);
+            w.put_linear(
+                &format!("{k}.post_attention_layernorm.dense"),
+                &l.pre_ffw.dense,
+            );
         }
         w.put_linear(&format!("{prefix}.norm.dense"), &self.norm.dense);
         w.put_linear(&format!("{top}action_in_proj"), &self.action_in);
@@ -156,21 +221,37 @@ impl ActionExpert {
 
     /// Time condition `swish(time_mlp_out(swish(time_mlp_in(sincos(t)))))`, `[B, W]`.
     pub fn time_cond(&self, t: &[f32], device: &Device) -> Tensor<2> {
-        let emb = posemb_sincos(t, self.cfg.width, self.cfg.min_period, self.cfg.max_period, device);
+        let emb = posemb_sincos(
+            t,
+            self.cfg.width,
+            self.cfg.min_period,
+            self.cfg.max_period,
+            device,
+        );
         silu(self.time_out.forward(silu(self.time_in.forward(emb))))
     }
 }
 
 /// `[sin(arg) | cos(arg)]` with `arg = t·2π/period`, periods geometric from `min` to `max`
 /// (`fraction = linspace(0, 1, dim/2)`); computed in f64, returned as f32 `[B, dim]`.
-pub fn posemb_sincos(t: &[f32], dim: usize, min_period: f64, max_period: f64, device: &Device) -> Tensor<2> {
+pub fn posemb_sincos(
+    t: &[f32],
+    dim: usize,
+    min_period: f64,
+    max_period: f64,
+    device: &Device,
+) -> Tensor<2> {
     let half = dim / 2;
     let mut out = Vec::with_capacity(t.len() * dim);
     for &tv in t {
         let mut sin = Vec::with_capacity(half);
         let mut cos = Vec::with_capacity(half);
         for i in 0..half {
-            let frac = if half > 1 { i as f64 / (half - 1) as f64 } else { 0.0 };
+            let frac = if half > 1 {
+                i as f64 / (half - 1) as f64
+            } else {
+                0.0
+            };
             let period = min_period * (max_period / min_period).powf(frac);
             let arg = tv as f64 * 2.0 * std::f64::consts::PI / period;
             sin.push(arg.sin() as f32);

@@ -22,7 +22,13 @@ pub struct FlowConfig {
 
 impl Default for FlowConfig {
     fn default() -> Self {
-        Self { num_steps: 10, beta_alpha: 1.5, beta_beta: 1.0, time_scale: 0.999, time_offset: 0.001 }
+        Self {
+            num_steps: 10,
+            beta_alpha: 1.5,
+            beta_beta: 1.0,
+            time_scale: 0.999,
+            time_offset: 0.001,
+        }
     }
 }
 
@@ -30,7 +36,10 @@ impl FlowConfig {
     /// One training time per sample.
     pub fn sample_time<R: Rng>(&self, rng: &mut R, batch: usize) -> Vec<f32> {
         (0..batch)
-            .map(|_| (sample_beta(rng, self.beta_alpha, self.beta_beta) * self.time_scale + self.time_offset) as f32)
+            .map(|_| {
+                (sample_beta(rng, self.beta_alpha, self.beta_beta) * self.time_scale
+                    + self.time_offset) as f32
+            })
             .collect()
     }
 }
@@ -85,8 +94,19 @@ pub struct FlowLoss {
 }
 
 /// Flow-matching loss for given actions, noise and times (all `[B, H, D]`, `t: [B]`).
-pub fn flow_loss(model: &Pi05, inp: &Pi05Inputs, actions: Tensor<3>, noise: Tensor<3>, t: &[f32]) -> Result<FlowLoss> {
-    ensure!(actions.dims() == noise.dims(), "actions {:?} and noise {:?} differ in shape", actions.dims(), noise.dims());
+pub fn flow_loss(
+    model: &Pi05,
+    inp: &Pi05Inputs,
+    actions: Tensor<3>,
+    noise: Tensor<3>,
+    t: &[f32],
+) -> Result<FlowLoss> {
+    ensure!(
+        actions.dims() == noise.dims(),
+        "actions {:?} and noise {:?} differ in shape",
+        actions.dims(),
+        noise.dims()
+    );
     let device = actions.device();
     let tt = time_tensor(t, &device);
     let x_t = noise.clone() * tt.clone() + actions.clone() * tt.neg().add_scalar(1.0);
@@ -98,7 +118,12 @@ pub fn flow_loss(model: &Pi05, inp: &Pi05Inputs, actions: Tensor<3>, noise: Tens
 }
 
 /// Loss with `noise` and `t` drawn from `rng` (training).
-pub fn flow_loss_sampled<R: Rng>(model: &Pi05, inp: &Pi05Inputs, actions: Tensor<3>, rng: &mut R) -> Result<FlowLoss> {
+pub fn flow_loss_sampled<R: Rng>(
+    model: &Pi05,
+    inp: &Pi05Inputs,
+    actions: Tensor<3>,
+    rng: &mut R,
+) -> Result<FlowLoss> {
     let device = actions.device();
     let dims = actions.dims();
     let noise = sample_noise(rng, dims, &device);
@@ -119,7 +144,12 @@ pub fn euler_times(num_steps: usize) -> Vec<f32> {
 }
 
 /// Actions from `noise` (`[B, H, D]`), prefix computed once into a KV cache.
-pub fn sample_actions(model: &Pi05, inp: &Pi05Inputs, noise: Tensor<3>, num_steps: usize) -> Result<Tensor<3>> {
+pub fn sample_actions(
+    model: &Pi05,
+    inp: &Pi05Inputs,
+    noise: Tensor<3>,
+    num_steps: usize,
+) -> Result<Tensor<3>> {
     ensure!(num_steps > 0, "num_steps must be > 0");
     let b = noise.dims()[0];
     let prefix = model.embed_prefix(inp)?;
@@ -134,7 +164,12 @@ pub fn sample_actions(model: &Pi05, inp: &Pi05Inputs, noise: Tensor<3>, num_step
 }
 
 /// Same as [`sample_actions`] but re-running the full `[prefix | suffix]` pass every step.
-pub fn sample_actions_uncached(model: &Pi05, inp: &Pi05Inputs, noise: Tensor<3>, num_steps: usize) -> Result<Tensor<3>> {
+pub fn sample_actions_uncached(
+    model: &Pi05,
+    inp: &Pi05Inputs,
+    noise: Tensor<3>,
+    num_steps: usize,
+) -> Result<Tensor<3>> {
     ensure!(num_steps > 0, "num_steps must be > 0");
     let b = noise.dims()[0];
     let prefix = model.embed_prefix(inp)?;

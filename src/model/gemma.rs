@@ -25,16 +25,42 @@ pub struct GemmaConfig {
 
 impl GemmaConfig {
     pub fn gemma_2b() -> Self {
-        Self { width: 2048, depth: 18, heads: 8, kv_heads: 1, head_dim: 256, mlp_dim: 16384, vocab: 257_152, eps: 1e-6, rope_theta: 10_000.0 }
+        Self {
+            width: 2048,
+            depth: 18,
+            heads: 8,
+            kv_heads: 1,
+            head_dim: 256,
+            mlp_dim: 16384,
+            vocab: 257_152,
+            eps: 1e-6,
+            rope_theta: 10_000.0,
+        }
     }
 
     pub fn tiny() -> Self {
-        Self { width: 64, depth: 2, heads: 8, kv_heads: 1, head_dim: 8, mlp_dim: 96, vocab: 512, eps: 1e-6, rope_theta: 10_000.0 }
+        Self {
+            width: 64,
+            depth: 2,
+            heads: 8,
+            kv_heads: 1,
+            head_dim: 8,
+            mlp_dim: 96,
+            vocab: 512,
+            eps: 1e-6,
+            rope_theta: 10_000.0,
+        }
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.kv_heads > 0 && self.heads.is_multiple_of(self.kv_heads), "gemma: heads must be a multiple of kv_heads");
-        ensure!(self.head_dim.is_multiple_of(2), "gemma: head_dim must be even for RoPE");
+        ensure!(
+            self.kv_heads > 0 && self.heads.is_multiple_of(self.kv_heads),
+            "gemma: heads must be a multiple of kv_heads"
+        );
+        ensure!(
+            self.head_dim.is_multiple_of(2),
+            "gemma: head_dim must be even for RoPE"
+        );
         Ok(())
     }
 
@@ -42,8 +68,18 @@ impl GemmaConfig {
     pub fn layer_specs(&self, l: &str, s: &mut Specs) {
         let (w, hd) = (self.width, self.head_dim);
         s.linear(&format!("{l}.self_attn.q_proj"), w, self.heads * hd, false);
-        s.linear(&format!("{l}.self_attn.k_proj"), w, self.kv_heads * hd, false);
-        s.linear(&format!("{l}.self_attn.v_proj"), w, self.kv_heads * hd, false);
+        s.linear(
+            &format!("{l}.self_attn.k_proj"),
+            w,
+            self.kv_heads * hd,
+            false,
+        );
+        s.linear(
+            &format!("{l}.self_attn.v_proj"),
+            w,
+            self.kv_heads * hd,
+            false,
+        );
         s.linear(&format!("{l}.self_attn.o_proj"), self.heads * hd, w, false);
         s.linear(&format!("{l}.mlp.gate_proj"), w, self.mlp_dim, false);
         s.linear(&format!("{l}.mlp.up_proj"), w, self.mlp_dim, false);
@@ -52,7 +88,11 @@ impl GemmaConfig {
 
     /// `prefix` = `…language_model`.
     pub fn specs(&self, prefix: &str, s: &mut Specs) {
-        s.push(format!("{prefix}.embed_tokens.weight"), vec![self.vocab, self.width], ParamKind::Embedding);
+        s.push(
+            format!("{prefix}.embed_tokens.weight"),
+            vec![self.vocab, self.width],
+            ParamKind::Embedding,
+        );
         for i in 0..self.depth {
             let l = format!("{prefix}.layers.{i}");
             s.rms(&format!("{l}.input_layernorm"), self.width);
@@ -78,13 +118,42 @@ pub struct GemmaBlock {
 }
 
 impl GemmaBlock {
-    pub fn from_weights(cfg: &GemmaConfig, l: &str, w: &mut Weights, device: &Device) -> Result<Self> {
+    pub fn from_weights(
+        cfg: &GemmaConfig,
+        l: &str,
+        w: &mut Weights,
+        device: &Device,
+    ) -> Result<Self> {
         let (d, hd) = (cfg.width, cfg.head_dim);
         Ok(Self {
-            q: w.linear(&format!("{l}.self_attn.q_proj"), d, cfg.heads * hd, false, device)?,
-            k: w.linear(&format!("{l}.self_attn.k_proj"), d, cfg.kv_heads * hd, false, device)?,
-            v: w.linear(&format!("{l}.self_attn.v_proj"), d, cfg.kv_heads * hd, false, device)?,
-            o: w.linear(&format!("{l}.self_attn.o_proj"), cfg.heads * hd, d, false, device)?,
+            q: w.linear(
+                &format!("{l}.self_attn.q_proj"),
+                d,
+                cfg.heads * hd,
+                false,
+                device,
+            )?,
+            k: w.linear(
+                &format!("{l}.self_attn.k_proj"),
+                d,
+                cfg.kv_heads * hd,
+                false,
+                device,
+            )?,
+            v: w.linear(
+                &format!("{l}.self_attn.v_proj"),
+                d,
+                cfg.kv_heads * hd,
+                false,
+                device,
+            )?,
+            o: w.linear(
+                &format!("{l}.self_attn.o_proj"),
+                cfg.heads * hd,
+                d,
+                false,
+                device,
+            )?,
             gate: w.linear(&format!("{l}.mlp.gate_proj"), d, cfg.mlp_dim, false, device)?,
             up: w.linear(&format!("{l}.mlp.up_proj"), d, cfg.mlp_dim, false, device)?,
             down: w.linear(&format!("{l}.mlp.down_proj"), cfg.mlp_dim, d, false, device)?,
@@ -114,7 +183,8 @@ impl GemmaBlock {
     }
 
     pub fn mlp(&self, h: Tensor<3>) -> Tensor<3> {
-        self.down.forward(gelu_tanh(self.gate.forward(h.clone())) * self.up.forward(h))
+        self.down
+            .forward(gelu_tanh(self.gate.forward(h.clone())) * self.up.forward(h))
     }
 }
 
@@ -135,20 +205,39 @@ pub struct Gemma {
 }
 
 impl Gemma {
-    pub fn from_weights(cfg: &GemmaConfig, prefix: &str, w: &mut Weights, device: &Device) -> Result<Self> {
+    pub fn from_weights(
+        cfg: &GemmaConfig,
+        prefix: &str,
+        w: &mut Weights,
+        device: &Device,
+    ) -> Result<Self> {
         cfg.validate()?;
-        let embed = Param::from_tensor(w.tensor_compute::<2>(&format!("{prefix}.embed_tokens.weight"), [cfg.vocab, cfg.width], device)?);
+        let embed = Param::from_tensor(w.tensor_compute::<2>(
+            &format!("{prefix}.embed_tokens.weight"),
+            [cfg.vocab, cfg.width],
+            device,
+        )?);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}.layers.{i}");
             layers.push(GemmaLayer {
                 pre_attn: w.rms(&format!("{l}.input_layernorm"), cfg.width, cfg.eps, device)?,
                 block: GemmaBlock::from_weights(cfg, &l, w, device)?,
-                pre_ffw: w.rms(&format!("{l}.post_attention_layernorm"), cfg.width, cfg.eps, device)?,
+                pre_ffw: w.rms(
+                    &format!("{l}.post_attention_layernorm"),
+                    cfg.width,
+                    cfg.eps,
+                    device,
+                )?,
             });
         }
         let norm = w.rms(&format!("{prefix}.norm"), cfg.width, cfg.eps, device)?;
-        Ok(Self { embed, layers, norm, cfg: cfg.clone() })
+        Ok(Self {
+            embed,
+            layers,
+            norm,
+            cfg: cfg.clone(),
+        })
     }
 
     pub fn export(&self, prefix: &str, w: &mut Weights) {

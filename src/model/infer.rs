@@ -14,45 +14,103 @@ use super::tensor_io::{get, read_tensors, write_tensors, HostTensor, TensorMap};
 
 fn host<const D: usize>(t: Tensor<D>) -> HostTensor {
     let shape = t.dims().to_vec();
-    HostTensor::f32(shape, t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default())
+    HostTensor::f32(
+        shape,
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap_or_default(),
+    )
 }
 
 fn tensor3(t: &HostTensor, name: &str, device: &Device) -> Result<Tensor<3>> {
-    ensure!(t.shape.len() == 3, "`{name}` must be rank 3, got {:?}", t.shape);
-    Ok(Tensor::from_data(TensorData::new(t.to_f32(), [t.shape[0], t.shape[1], t.shape[2]]), device))
+    ensure!(
+        t.shape.len() == 3,
+        "`{name}` must be rank 3, got {:?}",
+        t.shape
+    );
+    Ok(Tensor::from_data(
+        TensorData::new(t.to_f32(), [t.shape[0], t.shape[1], t.shape[2]]),
+        device,
+    ))
 }
 
 /// Builds model inputs from the tensors `images`, `image_masks`, `tokens`, `token_masks`.
 pub fn inputs_from_map(map: &TensorMap, file: &str, device: &Device) -> Result<Pi05Inputs> {
     let im = get(map, "images", file)?;
-    ensure!(im.shape.len() == 5, "{file}: `images` must be [B, cams, 3, H, W], got {:?}", im.shape);
-    let shape = [im.shape[0], im.shape[1], im.shape[2], im.shape[3], im.shape[4]];
+    ensure!(
+        im.shape.len() == 5,
+        "{file}: `images` must be [B, cams, 3, H, W], got {:?}",
+        im.shape
+    );
+    let shape = [
+        im.shape[0],
+        im.shape[1],
+        im.shape[2],
+        im.shape[3],
+        im.shape[4],
+    ];
     let (b, nc) = (shape[0], shape[1]);
     let masks = get(map, "image_masks", file)?;
-    ensure!(masks.shape == [b, nc], "{file}: `image_masks` must be [{b}, {nc}], got {:?}", masks.shape);
+    ensure!(
+        masks.shape == [b, nc],
+        "{file}: `image_masks` must be [{b}, {nc}], got {:?}",
+        masks.shape
+    );
     let mv = masks.to_i64();
-    let image_masks = (0..b).map(|i| (0..nc).map(|c| mv[i * nc + c] != 0).collect()).collect();
+    let image_masks = (0..b)
+        .map(|i| (0..nc).map(|c| mv[i * nc + c] != 0).collect())
+        .collect();
     let tok = get(map, "tokens", file)?;
-    ensure!(tok.shape.len() == 2 && tok.shape[0] == b, "{file}: `tokens` must be [{b}, L], got {:?}", tok.shape);
+    ensure!(
+        tok.shape.len() == 2 && tok.shape[0] == b,
+        "{file}: `tokens` must be [{b}, L], got {:?}",
+        tok.shape
+    );
     let l = tok.shape[1];
     let tv = tok.to_i64();
-    ensure!(tv.iter().all(|&x| x >= 0 && x <= u32::MAX as i64), "{file}: negative or huge token id");
-    let tokens: Vec<Vec<u32>> = (0..b).map(|i| tv[i * l..(i + 1) * l].iter().map(|&x| x as u32).collect()).collect();
+    ensure!(
+        tv.iter().all(|&x| x >= 0 && x <= u32::MAX as i64),
+        "{file}: negative or huge token id"
+    );
+    let tokens: Vec<Vec<u32>> = (0..b)
+        .map(|i| tv[i * l..(i + 1) * l].iter().map(|&x| x as u32).collect())
+        .collect();
     let tm = get(map, "token_masks", file)?;
-    ensure!(tm.shape == [b, l], "{file}: `token_masks` must be [{b}, {l}], got {:?}", tm.shape);
+    ensure!(
+        tm.shape == [b, l],
+        "{file}: `token_masks` must be [{b}, {l}], got {:?}",
+        tm.shape
+    );
     let tmv = tm.to_i64();
-    let token_masks = (0..b).map(|i| (0..l).map(|j| tmv[i * l + j] != 0).collect()).collect();
-    inputs_from_host(im.to_f32(), shape, image_masks, &tokens, token_masks, device)
+    let token_masks = (0..b)
+        .map(|i| (0..l).map(|j| tmv[i * l + j] != 0).collect())
+        .collect();
+    inputs_from_host(
+        im.to_f32(),
+        shape,
+        image_masks,
+        &tokens,
+        token_masks,
+        device,
+    )
 }
 
 /// Runs the model on an input map; returns the output map.
-pub fn infer_map(model: &Pi05, map: &TensorMap, file: &str, trace: bool, device: &Device) -> Result<TensorMap> {
+pub fn infer_map(
+    model: &Pi05,
+    map: &TensorMap,
+    file: &str,
+    trace: bool,
+    device: &Device,
+) -> Result<TensorMap> {
     let cfg = &model.cfg;
     let inp = inputs_from_map(map, file, device)?;
     let noise = tensor3(get(map, "noise", file)?, "noise", device)?;
     let b = noise.dims()[0];
     let mut out = TensorMap::new();
-    let actions = sample_actions(model, &inp, noise.clone(), cfg.flow.num_steps).with_context(|| format!("sampling actions for {file}"))?;
+    let actions = sample_actions(model, &inp, noise.clone(), cfg.flow.num_steps)
+        .with_context(|| format!("sampling actions for {file}"))?;
     out.insert("actions".into(), host(actions));
     let t: Vec<f32> = match map.get("t") {
         Some(t) => t.to_f32(),
@@ -75,7 +133,11 @@ pub fn infer_map(model: &Pi05, map: &TensorMap, file: &str, trace: bool, device:
         let po = model.prefix_pass(&prefix, true);
         // Padding rows attend to nothing valid and hold arbitrary values: zero them.
         let [b, p, _] = prefix.emb.dims();
-        let keep: Vec<f32> = prefix.valid.iter().flat_map(|r| r.iter().map(|&v| v as u8 as f32)).collect();
+        let keep: Vec<f32> = prefix
+            .valid
+            .iter()
+            .flat_map(|r| r.iter().map(|&v| v as u8 as f32))
+            .collect();
         let keep: Tensor<3> = Tensor::from_data(TensorData::new(keep, [b, p, 1]), device);
         out.insert("vision".into(), host(prefix.vision));
         for (l, h) in po.prefix_hidden.into_iter().enumerate() {
@@ -89,12 +151,35 @@ pub fn infer_map(model: &Pi05, map: &TensorMap, file: &str, trace: bool, device:
 }
 
 /// The whole command: load checkpoint + config, read inputs, write outputs.
-pub fn run_infer(checkpoint: &Path, config: &str, inputs: &Path, out: &Path, trace: bool, device: &Device) -> Result<()> {
-    run_infer_with(checkpoint, config, inputs, out, trace, device, &LoadOptions::default())
+pub fn run_infer(
+    checkpoint: &Path,
+    config: &str,
+    inputs: &Path,
+    out: &Path,
+    trace: bool,
+    device: &Device,
+) -> Result<()> {
+    run_infer_with(
+        checkpoint,
+        config,
+        inputs,
+        out,
+        trace,
+        device,
+        &LoadOptions::default(),
+    )
 }
 
 /// [`run_infer`] with explicit load options (layout, allow-lists, compute dtype).
-pub fn run_infer_with(checkpoint: &Path, config: &str, inputs: &Path, out: &Path, trace: bool, device: &Device, opts: &LoadOptions) -> Result<()> {
+pub fn run_infer_with(
+    checkpoint: &Path,
+    config: &str,
+    inputs: &Path,
+    out: &Path,
+    trace: bool,
+    device: &Device,
+    opts: &LoadOptions,
+) -> Result<()> {
     let cfg = Pi05Config::load(config)?;
     let (model, _) = load_pi05(checkpoint, &cfg, device, opts)?;
     let map = read_tensors(inputs)?;

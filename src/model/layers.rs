@@ -99,7 +99,10 @@ impl LayerNorm {
         let xc = x - mean;
         let var = xc.clone().powi_scalar(2).mean_dim(D - 1);
         let y = xc * (var + self.eps).sqrt().recip();
-        cast_to(y * unsqueeze_to::<D>(f32(self.weight.val())) + unsqueeze_to::<D>(f32(self.bias.val())), dt)
+        cast_to(
+            y * unsqueeze_to::<D>(f32(self.weight.val())) + unsqueeze_to::<D>(f32(self.bias.val())),
+            dt,
+        )
     }
 }
 
@@ -180,7 +183,12 @@ pub fn merge_heads(x: Tensor<4>) -> Tensor<3> {
 /// `q: [B, Hq, Sq, Dh]` (already scaled), `k, v: [B, Hkv, Sk, Dh]`, `allowed: [B, Sq, Sk]`
 /// (`true` = may attend). Query head `h` uses KV head `h / (Hq / Hkv)` (HF `repeat_kv`).
 /// Masked logits get [`MASK_VALUE`]; a fully masked row yields a uniform average, like openpi.
-pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, allowed: Option<Tensor<3, Bool>>) -> Tensor<4> {
+pub fn attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    allowed: Option<Tensor<3, Bool>>,
+) -> Tensor<4> {
     let [b, hq, sq, dh] = q.dims();
     let [_, hkv, sk, _] = k.dims();
     let g = hq / hkv;
@@ -209,7 +217,10 @@ pub fn bool_tensor3(m: &[Vec<Vec<bool>>], device: &Device) -> Tensor<3, Bool> {
     let b = m.len();
     let sq = m.first().map_or(0, |r| r.len());
     let sk = m.first().and_then(|r| r.first()).map_or(0, |r| r.len());
-    let flat: Vec<bool> = m.iter().flat_map(|r| r.iter().flat_map(|c| c.iter().copied())).collect();
+    let flat: Vec<bool> = m
+        .iter()
+        .flat_map(|r| r.iter().flat_map(|c| c.iter().copied()))
+        .collect();
     Tensor::from_data(TensorData::new(flat, [b, sq, sk]), device)
 }
 
@@ -218,14 +229,20 @@ mod tests {
     use super::*;
 
     fn v<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-        t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap()
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()
     }
 
     #[test]
     fn rope_pairs_first_half_with_second_half() {
         let d = Device::flex();
         // head_dim 4: pairs (x0, x2) and (x1, x3); frequencies 1 and theta^-0.5.
-        let x = Tensor::<4>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [1, 1, 1, 4]), &d);
+        let x = Tensor::<4>::from_data(
+            TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [1, 1, 1, 4]),
+            &d,
+        );
         let rope = Rope::new(&[vec![3]], 4, 100.0, &d);
         let got = v(rope.apply(x));
         let (a0, a1) = (3.0f32, 3.0f32 * 0.1);
@@ -247,7 +264,11 @@ mod tests {
         let q: Vec<f32> = (0..hq * s * dh).map(|i| (i as f32 * 0.37).sin()).collect();
         let k: Vec<f32> = (0..s * dh).map(|i| (i as f32 * 0.71).cos()).collect();
         let vv: Vec<f32> = (0..s * dh).map(|i| i as f32 - 2.0).collect();
-        let allowed = vec![vec![vec![true, false, true], vec![true, true, true], vec![false, false, false]]];
+        let allowed = vec![vec![
+            vec![true, false, true],
+            vec![true, true, true],
+            vec![false, false, false],
+        ]];
         let out = v(attention(
             Tensor::from_data(TensorData::new(q.clone(), [1, hq, s, dh]), &d),
             Tensor::from_data(TensorData::new(k.clone(), [1, 1, s, dh]), &d),
@@ -258,8 +279,14 @@ mod tests {
             for i in 0..s {
                 let logits: Vec<f32> = (0..s)
                     .map(|j| {
-                        let dot: f32 = (0..dh).map(|c| q[(h * s + i) * dh + c] * k[j * dh + c]).sum();
-                        if allowed[0][i][j] { dot } else { MASK_VALUE }
+                        let dot: f32 = (0..dh)
+                            .map(|c| q[(h * s + i) * dh + c] * k[j * dh + c])
+                            .sum();
+                        if allowed[0][i][j] {
+                            dot
+                        } else {
+                            MASK_VALUE
+                        }
                     })
                     .collect();
                 let m = logits.iter().cloned().fold(f32::MIN, f32::max);

@@ -67,8 +67,16 @@ impl Default for LoraConfig {
     fn default() -> Self {
         let t: Vec<String> = ALL_TARGETS.iter().map(|s| s.to_string()).collect();
         Self {
-            gemma: Some(LoraPart { rank: 16, alpha: 16.0, targets: t.clone() }),
-            expert: Some(LoraPart { rank: 32, alpha: 32.0, targets: t }),
+            gemma: Some(LoraPart {
+                rank: 16,
+                alpha: 16.0,
+                targets: t.clone(),
+            }),
+            expert: Some(LoraPart {
+                rank: 32,
+                alpha: 32.0,
+                targets: t,
+            }),
             init: LoraInit::Openpi,
             init_std: 0.01,
             seed: 0,
@@ -84,7 +92,10 @@ impl LoraConfig {
             if let Some(p) = p {
                 ensure!(p.rank > 0, "lora.{name}.rank must be > 0");
                 for t in &p.targets {
-                    ensure!(["q", "kv", "k", "v", "o", "gate", "up", "down"].contains(&t.as_str()), "lora.{name}: unknown target `{t}` (known: q, kv, k, v, o, gate, up, down)");
+                    ensure!(
+                        ["q", "kv", "k", "v", "o", "gate", "up", "down"].contains(&t.as_str()),
+                        "lora.{name}: unknown target `{t}` (known: q, kv, k, v, o, gate, up, down)"
+                    );
                 }
             }
         }
@@ -94,14 +105,21 @@ impl LoraConfig {
 }
 
 fn part_targets(p: &LoraPart, proj: &str) -> bool {
-    p.targets.iter().any(|t| t == proj || (t == "kv" && (proj == "k" || proj == "v")))
+    p.targets
+        .iter()
+        .any(|t| t == proj || (t == "kv" && (proj == "k" || proj == "v")))
 }
 
 /// Which parameter a module path names: `(part, layer, projection)` for Gemma block weights.
 fn block_weight(path: &str) -> Option<(&str, usize, &str)> {
     let parts: Vec<&str> = path.split('.').collect();
     // gemma.layers.{i}.block.{proj}.weight / expert.layers.{i}.block.{proj}.weight
-    if parts.len() == 6 && parts[1] == "layers" && parts[3] == "block" && parts[5] == "weight" && (parts[0] == "gemma" || parts[0] == "expert") {
+    if parts.len() == 6
+        && parts[1] == "layers"
+        && parts[3] == "block"
+        && parts[5] == "weight"
+        && (parts[0] == "gemma" || parts[0] == "expert")
+    {
         let i = parts[2].parse().ok()?;
         return Some((parts[0], i, parts[4]));
     }
@@ -109,7 +127,14 @@ fn block_weight(path: &str) -> Option<(&str, usize, &str)> {
 }
 
 fn is_action_projection(path: &str) -> bool {
-    ["expert.action_in.", "expert.action_out.", "expert.time_in.", "expert.time_out."].iter().any(|p| path.starts_with(p))
+    [
+        "expert.action_in.",
+        "expert.action_out.",
+        "expert.time_in.",
+        "expert.time_out.",
+    ]
+    .iter()
+    .any(|p| path.starts_with(p))
 }
 
 /// Adapter factors given from outside (loading saved adapters), by module path.
@@ -122,12 +147,21 @@ struct Attach<'a> {
 }
 
 impl Attach<'_> {
-    fn factors(&mut self, path: &str, d_in: usize, d_out: usize, rank: usize, like: &Tensor<2>) -> Option<(Tensor<2>, Tensor<2>)> {
+    fn factors(
+        &mut self,
+        path: &str,
+        d_in: usize,
+        d_out: usize,
+        rank: usize,
+        like: &Tensor<2>,
+    ) -> Option<(Tensor<2>, Tensor<2>)> {
         let device = like.device();
         let dt = like.dtype();
         if let Some(given) = self.given {
             return match given.get(path) {
-                Some((a, b)) if a.dims() == [d_in, rank] && b.dims() == [rank, d_out] => Some((a.clone().cast(dt), b.clone().cast(dt))),
+                Some((a, b)) if a.dims() == [d_in, rank] && b.dims() == [rank, d_out] => {
+                    Some((a.clone().cast(dt), b.clone().cast(dt)))
+                }
                 _ => {
                     self.missing.borrow_mut().push(path.to_string());
                     None
@@ -141,9 +175,13 @@ impl Attach<'_> {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(h);
         let std = self.cfg.init_std;
-        let a: Vec<f32> = (0..d_in * rank).map(|_| (std * normal(&mut rng)) as f32).collect();
+        let a: Vec<f32> = (0..d_in * rank)
+            .map(|_| (std * normal(&mut rng)) as f32)
+            .collect();
         let b: Vec<f32> = match self.cfg.init {
-            LoraInit::Openpi => (0..rank * d_out).map(|_| (std * normal(&mut rng)) as f32).collect(),
+            LoraInit::Openpi => (0..rank * d_out)
+                .map(|_| (std * normal(&mut rng)) as f32)
+                .collect(),
             LoraInit::ZeroB => vec![0.0; rank * d_out],
         };
         let a = Tensor::<2>::from_data(TensorData::new(a, [d_in, rank]), &device).cast(dt);
@@ -155,24 +193,52 @@ impl Attach<'_> {
 impl Reparameterizer for Attach<'_> {
     type Reparam = LoraAdapter;
 
-    fn reparameterize<const D: usize>(&mut self, path: &str, param: Param<Tensor<D>>) -> (Param<Tensor<D>>, Option<LoraAdapter>) {
-        let llm = (path.starts_with("gemma.") || path.starts_with("expert.")) && !is_action_projection(path);
+    fn reparameterize<const D: usize>(
+        &mut self,
+        path: &str,
+        param: Param<Tensor<D>>,
+    ) -> (Param<Tensor<D>>, Option<LoraAdapter>) {
+        let llm = (path.starts_with("gemma.") || path.starts_with("expert."))
+            && !is_action_projection(path);
         if !llm {
-            let train = if path.starts_with("siglip.") { self.cfg.train_vision } else if is_action_projection(path) { self.cfg.train_action_projections } else { true };
+            let train = if path.starts_with("siglip.") {
+                self.cfg.train_vision
+            } else if is_action_projection(path) {
+                self.cfg.train_action_projections
+            } else {
+                true
+            };
             return (param.set_require_grad(train), None);
         }
         let base = param.set_require_grad(false);
-        let Some((part, _, proj)) = block_weight(path) else { return (base, None) };
-        let cfgp = if part == "gemma" { &self.cfg.gemma } else { &self.cfg.expert };
-        let Some(p) = cfgp.as_ref().filter(|p| part_targets(p, proj)) else { return (base, None) };
+        let Some((part, _, proj)) = block_weight(path) else {
+            return (base, None);
+        };
+        let cfgp = if part == "gemma" {
+            &self.cfg.gemma
+        } else {
+            &self.cfg.expert
+        };
+        let Some(p) = cfgp.as_ref().filter(|p| part_targets(p, proj)) else {
+            return (base, None);
+        };
         if D != 2 {
             return (base, None);
         }
         let t = base.base();
         let dims = t.dims();
         let t2: Tensor<2> = t.reshape([dims[0], dims[D - 1]]);
-        let Some((a, b)) = self.factors(path, dims[0], dims[D - 1], p.rank, &t2) else { return (base, None) };
-        (base, Some(LoraAdapter { a: Param::from_tensor(a), b: Param::from_tensor(b), scale: p.alpha / p.rank as f64 }))
+        let Some((a, b)) = self.factors(path, dims[0], dims[D - 1], p.rank, &t2) else {
+            return (base, None);
+        };
+        (
+            base,
+            Some(LoraAdapter {
+                a: Param::from_tensor(a),
+                b: Param::from_tensor(b),
+                scale: p.alpha / p.rank as f64,
+            }),
+        )
     }
 }
 
@@ -180,20 +246,40 @@ impl Reparameterizer for Attach<'_> {
 pub fn apply_lora(model: Pi05, cfg: &LoraConfig) -> Result<Pi05> {
     cfg.validate()?;
     let missing = RefCell::new(Vec::new());
-    Ok(model.apply_reparameterization(Attach { cfg, given: None, missing: &missing }))
+    Ok(model.apply_reparameterization(Attach {
+        cfg,
+        given: None,
+        missing: &missing,
+    }))
 }
 
 /// Visits `(module path, openpi key prefix, linear)` for every Gemma/expert block projection.
 fn for_each_block_linear(model: &Pi05, mut f: impl FnMut(String, String, &Linear)) {
-    let names = [("q", "self_attn.q_proj"), ("k", "self_attn.k_proj"), ("v", "self_attn.v_proj"), ("o", "self_attn.o_proj"), ("gate", "mlp.gate_proj"), ("up", "mlp.up_proj"), ("down", "mlp.down_proj")];
+    let names = [
+        ("q", "self_attn.q_proj"),
+        ("k", "self_attn.k_proj"),
+        ("v", "self_attn.v_proj"),
+        ("o", "self_attn.o_proj"),
+        ("gate", "mlp.gate_proj"),
+        ("up", "mlp.up_proj"),
+        ("down", "mlp.down_proj"),
+    ];
     for (i, l) in model.gemma.layers.iter().enumerate() {
         for (p, key) in names {
-            f(format!("gemma.layers.{i}.block.{p}.weight"), format!("{LLM_PREFIX}.layers.{i}.{key}"), pick(&l.block, p));
+            f(
+                format!("gemma.layers.{i}.block.{p}.weight"),
+                format!("{LLM_PREFIX}.layers.{i}.{key}"),
+                pick(&l.block, p),
+            );
         }
     }
     for (i, l) in model.expert.layers.iter().enumerate() {
         for (p, key) in names {
-            f(format!("expert.layers.{i}.block.{p}.weight"), format!("{EXPERT_PREFIX}.layers.{i}.{key}"), pick(&l.block, p));
+            f(
+                format!("expert.layers.{i}.block.{p}.weight"),
+                format!("{EXPERT_PREFIX}.layers.{i}.{key}"),
+                pick(&l.block, p),
+            );
         }
     }
 }
@@ -223,13 +309,22 @@ pub fn save_adapters(model: &Pi05, path: &Path) -> Result<usize> {
     let mut map = TensorMap::new();
     let h = |t: Tensor<2>| {
         let s = t.dims().to_vec();
-        HostTensor::f32(s, t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default())
+        HostTensor::f32(
+            s,
+            t.into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap_or_default(),
+        )
     };
     for_each_block_linear(model, |_, key, l| {
         if let Some(a) = l.weight.adapter() {
             map.insert(format!("{key}.lora_a"), h(a.a.val()));
             map.insert(format!("{key}.lora_b"), h(a.b.val()));
-            map.insert(format!("{key}.lora_scale"), HostTensor::f32(vec![1], vec![a.scale as f32]));
+            map.insert(
+                format!("{key}.lora_scale"),
+                HostTensor::f32(vec![1], vec![a.scale as f32]),
+            );
         }
     });
     ensure!(!map.is_empty(), "the model has no LoRA adapters to save");
@@ -242,31 +337,64 @@ pub fn save_adapters(model: &Pi05, path: &Path) -> Result<usize> {
 /// and targets from `cfg` must match the file; a target without a saved adapter is an error).
 pub fn load_adapters(model: Pi05, cfg: &LoraConfig, path: &Path) -> Result<Pi05> {
     cfg.validate()?;
-    let file = read_tensors(path).with_context(|| format!("reading adapters {}", path.display()))?;
+    let file =
+        read_tensors(path).with_context(|| format!("reading adapters {}", path.display()))?;
     let device = model.expert.action_in.weight.val().device();
     let mut given = AdapterMap::new();
     let mut keys = Vec::new();
     for_each_block_linear(&model, |mp, key, _| keys.push((mp, key)));
     for (mp, key) in keys {
-        let (Some(a), Some(b)) = (file.get(&format!("{key}.lora_a")), file.get(&format!("{key}.lora_b"))) else { continue };
-        ensure!(a.shape.len() == 2 && b.shape.len() == 2, "{}: {key}: lora_a/lora_b must be rank 2", path.display());
-        let at = Tensor::<2>::from_data(TensorData::new(a.to_f32(), [a.shape[0], a.shape[1]]), &device);
-        let bt = Tensor::<2>::from_data(TensorData::new(b.to_f32(), [b.shape[0], b.shape[1]]), &device);
+        let (Some(a), Some(b)) = (
+            file.get(&format!("{key}.lora_a")),
+            file.get(&format!("{key}.lora_b")),
+        ) else {
+            continue;
+        };
+        ensure!(
+            a.shape.len() == 2 && b.shape.len() == 2,
+            "{}: {key}: lora_a/lora_b must be rank 2",
+            path.display()
+        );
+        let at = Tensor::<2>::from_data(
+            TensorData::new(a.to_f32(), [a.shape[0], a.shape[1]]),
+            &device,
+        );
+        let bt = Tensor::<2>::from_data(
+            TensorData::new(b.to_f32(), [b.shape[0], b.shape[1]]),
+            &device,
+        );
         if let Some(s) = file.get(&format!("{key}.lora_scale")) {
             let want = s.to_f32().first().copied().unwrap_or(f32::NAN);
-            let part = if mp.starts_with("gemma.") { &cfg.gemma } else { &cfg.expert };
+            let part = if mp.starts_with("gemma.") {
+                &cfg.gemma
+            } else {
+                &cfg.expert
+            };
             if let Some(p) = part {
                 let have = (p.alpha / p.rank as f64) as f32;
-                ensure!((want - have).abs() <= 1e-6 * have.abs().max(1.0), "{}: {key}: saved scale {want} but the config gives α/r = {have}", path.display());
+                ensure!(
+                    (want - have).abs() <= 1e-6 * have.abs().max(1.0),
+                    "{}: {key}: saved scale {want} but the config gives α/r = {have}",
+                    path.display()
+                );
             }
         }
         given.insert(mp, (at, bt));
     }
     let missing = RefCell::new(Vec::new());
-    let m = model.apply_reparameterization(Attach { cfg, given: Some(&given), missing: &missing });
+    let m = model.apply_reparameterization(Attach {
+        cfg,
+        given: Some(&given),
+        missing: &missing,
+    });
     let missing = missing.into_inner();
     if !missing.is_empty() {
-        bail!("{}: no adapter (or wrong shape) for {} targets, e.g. {}", path.display(), missing.len(), missing[0]);
+        bail!(
+            "{}: no adapter (or wrong shape) for {} targets, e.g. {}",
+            path.display(),
+            missing.len(),
+            missing[0]
+        );
     }
     Ok(m)
 }

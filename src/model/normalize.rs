@@ -6,27 +6,63 @@ pub const QUANTILE_EPS: f32 = 1e-6;
 
 /// `(x - q01) / (q99 - q01 + eps) * 2 - 1` on the first `q01.len()` dims; the rest pass through.
 pub fn quantile_normalize(x: &[f32], q01: &[f32], q99: &[f32]) -> Result<Vec<f32>> {
-    ensure!(q01.len() == q99.len(), "q01 has {} dims, q99 {}", q01.len(), q99.len());
-    ensure!(x.len() >= q01.len(), "value has {} dims, stats {}", x.len(), q01.len());
+    ensure!(
+        q01.len() == q99.len(),
+        "q01 has {} dims, q99 {}",
+        q01.len(),
+        q99.len()
+    );
+    ensure!(
+        x.len() >= q01.len(),
+        "value has {} dims, stats {}",
+        x.len(),
+        q01.len()
+    );
     Ok(x.iter()
         .enumerate()
-        .map(|(i, &v)| if i < q01.len() { (v - q01[i]) / (q99[i] - q01[i] + QUANTILE_EPS) * 2.0 - 1.0 } else { v })
+        .map(|(i, &v)| {
+            if i < q01.len() {
+                (v - q01[i]) / (q99[i] - q01[i] + QUANTILE_EPS) * 2.0 - 1.0
+            } else {
+                v
+            }
+        })
         .collect())
 }
 
 /// Inverse: `(x + 1) / 2 * (q99 - q01 + eps) + q01` on the first `q01.len()` dims.
 pub fn quantile_unnormalize(x: &[f32], q01: &[f32], q99: &[f32]) -> Result<Vec<f32>> {
-    ensure!(q01.len() == q99.len(), "q01 has {} dims, q99 {}", q01.len(), q99.len());
-    ensure!(x.len() >= q01.len(), "value has {} dims, stats {}", x.len(), q01.len());
+    ensure!(
+        q01.len() == q99.len(),
+        "q01 has {} dims, q99 {}",
+        q01.len(),
+        q99.len()
+    );
+    ensure!(
+        x.len() >= q01.len(),
+        "value has {} dims, stats {}",
+        x.len(),
+        q01.len()
+    );
     Ok(x.iter()
         .enumerate()
-        .map(|(i, &v)| if i < q01.len() { (v + 1.0) / 2.0 * (q99[i] - q01[i] + QUANTILE_EPS) + q01[i] } else { v })
+        .map(|(i, &v)| {
+            if i < q01.len() {
+                (v + 1.0) / 2.0 * (q99[i] - q01[i] + QUANTILE_EPS) + q01[i]
+            } else {
+                v
+            }
+        })
         .collect())
 }
 
 /// Zero-pads (or errors if longer) to the model dim.
 pub fn pad_to(x: &[f32], dim: usize) -> Result<Vec<f32>> {
-    ensure!(x.len() <= dim, "{} dims do not fit the model's {dim}", x.len());
+    ensure!(
+        x.len() <= dim,
+        "{} dims do not fit the model's {dim}",
+        x.len()
+    );
     let mut v = x.to_vec();
     v.resize(dim, 0.0);
     Ok(v)
@@ -70,9 +106,14 @@ impl NormStats {
         struct File {
             norm_stats: std::collections::BTreeMap<String, Quantiles>,
         }
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        let f: File = serde_json::from_str(&text).with_context(|| format!("parsing {} (openpi norm_stats.json)", path.display()))?;
-        Ok(Self { state: f.norm_stats.get("state").cloned(), actions: f.norm_stats.get("actions").cloned() })
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let f: File = serde_json::from_str(&text)
+            .with_context(|| format!("parsing {} (openpi norm_stats.json)", path.display()))?;
+        Ok(Self {
+            state: f.norm_stats.get("state").cloned(),
+            actions: f.norm_stats.get("actions").cloned(),
+        })
     }
 }
 
@@ -89,6 +130,9 @@ mod stats_tests {
         assert_eq!(s.state.as_ref().unwrap().q99, vec![1.0, 2.0]);
         assert_eq!(s.actions.as_ref().unwrap().q01, vec![0.5]);
         std::fs::write(&p, "{}").unwrap();
-        assert!(NormStats::from_openpi_json(&p).unwrap_err().to_string().contains("norm_stats"));
+        assert!(NormStats::from_openpi_json(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("norm_stats"));
     }
 }

@@ -45,7 +45,11 @@ impl Pi05Config {
 
     /// pi05_libero: H = 10, no state in the prompt.
     pub fn pi05_libero() -> Self {
-        Self { action_horizon: 10, discrete_state_input: false, ..Self::pi05_base() }
+        Self {
+            action_horizon: 10,
+            discrete_state_input: false,
+            ..Self::pi05_base()
+        }
     }
 
     /// Same structure, tiny widths: for CPU tests.
@@ -65,9 +69,39 @@ impl Pi05Config {
     /// Mid-size (same structure, ~1/8 widths, 4 layers, 56 px): parity and CPU benchmarks.
     pub fn mid() -> Self {
         Self {
-            siglip: SiglipConfig { image_size: 56, patch_size: 14, width: 144, depth: 4, heads: 2, mlp_dim: 538, eps: 1e-6, proj_dim: 256 },
-            gemma: GemmaConfig { width: 256, depth: 4, heads: 8, kv_heads: 1, head_dim: 32, mlp_dim: 2048, vocab: 4096, eps: 1e-6, rope_theta: 10_000.0 },
-            expert: ExpertConfig { width: 128, depth: 4, heads: 8, kv_heads: 1, head_dim: 32, mlp_dim: 512, eps: 1e-6, action_dim: 32, min_period: 4e-3, max_period: 4.0 },
+            siglip: SiglipConfig {
+                image_size: 56,
+                patch_size: 14,
+                width: 144,
+                depth: 4,
+                heads: 2,
+                mlp_dim: 538,
+                eps: 1e-6,
+                proj_dim: 256,
+            },
+            gemma: GemmaConfig {
+                width: 256,
+                depth: 4,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 32,
+                mlp_dim: 2048,
+                vocab: 4096,
+                eps: 1e-6,
+                rope_theta: 10_000.0,
+            },
+            expert: ExpertConfig {
+                width: 128,
+                depth: 4,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 32,
+                mlp_dim: 512,
+                eps: 1e-6,
+                action_dim: 32,
+                min_period: 4e-3,
+                max_period: 4.0,
+            },
             action_horizon: 10,
             max_token_len: 48,
             num_cameras: 3,
@@ -83,7 +117,9 @@ impl Pi05Config {
             "pi05_libero" => Ok(Self::pi05_libero()),
             "mid" => Ok(Self::mid()),
             "tiny" => Ok(Self::tiny()),
-            other => anyhow::bail!("unknown pi0.5 preset `{other}` (known: pi05_base, pi05_libero, mid, tiny)"),
+            other => anyhow::bail!(
+                "unknown pi0.5 preset `{other}` (known: pi05_base, pi05_libero, mid, tiny)"
+            ),
         }
     }
 
@@ -92,9 +128,12 @@ impl Pi05Config {
         if let Ok(c) = Self::preset(name_or_path) {
             return Ok(c);
         }
-        let text = std::fs::read_to_string(name_or_path).with_context(|| format!("reading pi0.5 config {name_or_path}"))?;
-        let cfg: Self = serde_json::from_str(&text).with_context(|| format!("parsing pi0.5 config {name_or_path}"))?;
-        cfg.validate().with_context(|| format!("invalid pi0.5 config {name_or_path}"))?;
+        let text = std::fs::read_to_string(name_or_path)
+            .with_context(|| format!("reading pi0.5 config {name_or_path}"))?;
+        let cfg: Self = serde_json::from_str(&text)
+            .with_context(|| format!("parsing pi0.5 config {name_or_path}"))?;
+        cfg.validate()
+            .with_context(|| format!("invalid pi0.5 config {name_or_path}"))?;
         Ok(cfg)
     }
 
@@ -103,8 +142,18 @@ impl Pi05Config {
         self.gemma.validate()?;
         self.expert.validate()?;
         let (g, e) = (&self.gemma, &self.expert);
-        ensure!(self.siglip.proj_dim == g.width, "siglip.proj_dim ({}) must equal gemma.width ({})", self.siglip.proj_dim, g.width);
-        ensure!(g.depth == e.depth, "gemma and expert depth differ ({} vs {})", g.depth, e.depth);
+        ensure!(
+            self.siglip.proj_dim == g.width,
+            "siglip.proj_dim ({}) must equal gemma.width ({})",
+            self.siglip.proj_dim,
+            g.width
+        );
+        ensure!(
+            g.depth == e.depth,
+            "gemma and expert depth differ ({} vs {})",
+            g.depth,
+            e.depth
+        );
         ensure!(
             g.heads == e.heads && g.kv_heads == e.kv_heads && g.head_dim == e.head_dim,
             "gemma and expert attention shapes differ (shared attention needs equal heads/kv_heads/head_dim)"
@@ -115,7 +164,11 @@ impl Pi05Config {
 
     /// The prompt settings this model expects (length, state in the prompt or not).
     pub fn prompt_config(&self) -> super::prompt::PromptConfig {
-        super::prompt::PromptConfig { max_len: self.max_token_len, discrete_state: self.discrete_state_input, ..Default::default() }
+        super::prompt::PromptConfig {
+            max_len: self.max_token_len,
+            discrete_state: self.discrete_state_input,
+            ..Default::default()
+        }
     }
 
     /// Prefix length: camera tokens + text tokens.
@@ -255,13 +308,36 @@ impl Pi05 {
         let [bt, l] = inp.tokens.dims();
         let s = &self.cfg.siglip;
         ensure!(bt == b, "batch mismatch: images {b}, tokens {bt}");
-        ensure!(nc == self.cfg.num_cameras, "expected {} camera slots, got {nc}", self.cfg.num_cameras);
-        ensure!(c == 3 && h == s.image_size && w == s.image_size, "images must be [B, {nc}, 3, {0}, {0}], got [{b}, {nc}, {c}, {h}, {w}]", s.image_size);
-        ensure!(inp.image_masks.len() == b && inp.image_masks.iter().all(|m| m.len() == nc), "image_masks must be [B={b}][cameras={nc}]");
-        ensure!(inp.token_masks.len() == b && inp.token_masks.iter().all(|m| m.len() == l), "token_masks must be [B={b}][L={l}]");
-        let ids = inp.tokens.to_data().convert::<i64>().try_into_vec::<i64>().map_err(|e| anyhow::anyhow!("reading token ids: {e:?}"))?;
+        ensure!(
+            nc == self.cfg.num_cameras,
+            "expected {} camera slots, got {nc}",
+            self.cfg.num_cameras
+        );
+        ensure!(
+            c == 3 && h == s.image_size && w == s.image_size,
+            "images must be [B, {nc}, 3, {0}, {0}], got [{b}, {nc}, {c}, {h}, {w}]",
+            s.image_size
+        );
+        ensure!(
+            inp.image_masks.len() == b && inp.image_masks.iter().all(|m| m.len() == nc),
+            "image_masks must be [B={b}][cameras={nc}]"
+        );
+        ensure!(
+            inp.token_masks.len() == b && inp.token_masks.iter().all(|m| m.len() == l),
+            "token_masks must be [B={b}][L={l}]"
+        );
+        let ids = inp
+            .tokens
+            .to_data()
+            .convert::<i64>()
+            .try_into_vec::<i64>()
+            .map_err(|e| anyhow::anyhow!("reading token ids: {e:?}"))?;
         let vocab = self.cfg.gemma.vocab as i64;
-        if let Some((i, id)) = ids.iter().enumerate().find(|(_, &id)| id < 0 || id >= vocab) {
+        if let Some((i, id)) = ids
+            .iter()
+            .enumerate()
+            .find(|(_, &id)| id < 0 || id >= vocab)
+        {
             anyhow::bail!("token id {id} at flat index {i} is outside the vocab (size {vocab})");
         }
         Ok(())
@@ -279,16 +355,27 @@ impl Pi05 {
         let [b, nc, c, h, w] = inp.images.dims();
         let t = self.cfg.siglip.tokens();
         let d = self.cfg.siglip.proj_dim;
-        let used: Vec<usize> = (0..nc).filter(|&cam| !skip_masked || inp.image_masks.iter().any(|m| m[cam])).collect();
+        let used: Vec<usize> = (0..nc)
+            .filter(|&cam| !skip_masked || inp.image_masks.iter().any(|m| m[cam]))
+            .collect();
         let vision = if used.len() == nc {
-            self.siglip.forward(inp.images.clone().reshape([b * nc, c, h, w])).reshape([b, nc * t, d])
+            self.siglip
+                .forward(inp.images.clone().reshape([b * nc, c, h, w]))
+                .reshape([b, nc * t, d])
         } else {
             let device = inp.images.device();
-            let mut per_cam: Vec<Tensor<3>> = (0..nc).map(|_| Tensor::zeros([b, t, d], &device)).collect();
+            let mut per_cam: Vec<Tensor<3>> =
+                (0..nc).map(|_| Tensor::zeros([b, t, d], &device)).collect();
             if !used.is_empty() {
-                let imgs: Vec<Tensor<5>> = used.iter().map(|&cam| inp.images.clone().narrow(1, cam, 1)).collect();
+                let imgs: Vec<Tensor<5>> = used
+                    .iter()
+                    .map(|&cam| inp.images.clone().narrow(1, cam, 1))
+                    .collect();
                 let n = used.len();
-                let vis = self.siglip.forward(Tensor::cat(imgs, 1).reshape([b * n, c, h, w])).reshape([b, n, t, d]);
+                let vis = self
+                    .siglip
+                    .forward(Tensor::cat(imgs, 1).reshape([b * n, c, h, w]))
+                    .reshape([b, n, t, d]);
                 for (j, &cam) in used.iter().enumerate() {
                     per_cam[cam] = vis.clone().narrow(1, j, 1).reshape([b, t, d]);
                 }
@@ -313,7 +400,10 @@ impl Pi05 {
     /// Suffix tokens `action_in_proj(x_t)` and the time condition.
     pub fn embed_suffix(&self, x_t: Tensor<3>, t: &[f32]) -> (Tensor<3>, Tensor<2>) {
         let device = x_t.device();
-        (self.expert.action_in.forward(x_t), self.expert.time_cond(t, &device))
+        (
+            self.expert.action_in.forward(x_t),
+            self.expert.time_cond(t, &device),
+        )
     }
 
     /// One pass of both streams through all layers. Keys are `[cache | prefix | suffix]`,
@@ -340,7 +430,13 @@ impl Pi05 {
         let ss = xs.as_ref().map_or(0, |x| x.dims()[1]);
         let mut new_cache = Vec::new();
         let mut hidden = Vec::new();
-        for (l, (pl, el)) in self.gemma.layers.iter().zip(&self.expert.layers).enumerate() {
+        for (l, (pl, el)) in self
+            .gemma
+            .layers
+            .iter()
+            .zip(&self.expert.layers)
+            .enumerate()
+        {
             let mut qs = Vec::new();
             let mut ks = Vec::new();
             let mut vs = Vec::new();
@@ -366,7 +462,13 @@ impl Pi05 {
                 ks.push(k);
                 vs.push(v);
             }
-            let cat = |v: Vec<Tensor<4>>| if v.len() == 1 { v.into_iter().next().unwrap() } else { Tensor::cat(v, 2) };
+            let cat = |v: Vec<Tensor<4>>| {
+                if v.len() == 1 {
+                    v.into_iter().next().unwrap()
+                } else {
+                    Tensor::cat(v, 2)
+                }
+            };
             let a = merge_heads(attention(cat(qs), cat(ks), cat(vs), Some(mask.clone())));
             if let Some(x) = xp.take() {
                 let x = x + pl.block.o.forward(a.clone().narrow(1, 0, sp));
@@ -387,19 +489,55 @@ impl Pi05 {
             (Some(x), Some(c)) => Some(self.expert.norm.forward(x, c).0),
             _ => None,
         };
-        let cache_out = if want_cache && sp > 0 { Some(KvCache { kv: new_cache, valid: Vec::new() }) } else { None };
-        JointOut { prefix: prefix_out, suffix: suffix_out, cache: cache_out, prefix_hidden: hidden }
+        let cache_out = if want_cache && sp > 0 {
+            Some(KvCache {
+                kv: new_cache,
+                valid: Vec::new(),
+            })
+        } else {
+            None
+        };
+        JointOut {
+            prefix: prefix_out,
+            suffix: suffix_out,
+            cache: cache_out,
+            prefix_hidden: hidden,
+        }
     }
 
     /// Uncached pass over `[prefix | suffix]` (training, and the reference for the cached path).
     /// Returns `v_t: [B, H, action_dim]` and the joint outputs.
-    pub fn forward_full(&self, prefix: &Prefix, x_t: Tensor<3>, t: &[f32], trace: bool) -> Result<(Tensor<3>, JointOut)> {
+    pub fn forward_full(
+        &self,
+        prefix: &Prefix,
+        x_t: Tensor<3>,
+        t: &[f32],
+        trace: bool,
+    ) -> Result<(Tensor<3>, JointOut)> {
         let device = prefix.emb.device();
         let [b, p, _] = prefix.emb.dims();
         let [bx, h, ad] = x_t.dims();
-        ensure!(bx == b && t.len() == b, "batch mismatch: prefix {b}, x_t {bx}, t {}", t.len());
-        ensure!(h == self.cfg.action_horizon && ad == self.cfg.expert.action_dim, "x_t must be [B, {}, {}], got [{bx}, {h}, {ad}]", self.cfg.action_horizon, self.cfg.expert.action_dim);
-        let valid: Vec<Vec<bool>> = prefix.valid.iter().map(|v| v.iter().copied().chain(std::iter::repeat_n(true, h)).collect()).collect();
+        ensure!(
+            bx == b && t.len() == b,
+            "batch mismatch: prefix {b}, x_t {bx}, t {}",
+            t.len()
+        );
+        ensure!(
+            h == self.cfg.action_horizon && ad == self.cfg.expert.action_dim,
+            "x_t must be [B, {}, {}], got [{bx}, {h}, {ad}]",
+            self.cfg.action_horizon,
+            self.cfg.expert.action_dim
+        );
+        let valid: Vec<Vec<bool>> = prefix
+            .valid
+            .iter()
+            .map(|v| {
+                v.iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(true, h))
+                    .collect()
+            })
+            .collect();
         let mut ar = vec![false; p + h];
         ar[p] = true;
         let mask = bool_tensor3(&make_attn_mask(&valid, &ar), &device);
@@ -411,7 +549,14 @@ impl Pi05 {
         let rope_p = Rope::new(&pos_p, hd, theta, &device);
         let rope_s = Rope::new(&pos_s, hd, theta, &device);
         let (xs, cond) = self.embed_suffix(x_t, t);
-        let out = self.joint(Some((prefix.emb.clone(), &rope_p)), Some((xs, cond, &rope_s)), mask, None, false, trace);
+        let out = self.joint(
+            Some((prefix.emb.clone(), &rope_p)),
+            Some((xs, cond, &rope_s)),
+            mask,
+            None,
+            false,
+            trace,
+        );
         let v = self.velocity(out.suffix.clone().context("no suffix output")?);
         Ok((v, out))
     }
@@ -423,9 +568,21 @@ impl Pi05 {
         let device = prefix.emb.device();
         let p = prefix.emb.dims()[1];
         let mask = bool_tensor3(&make_attn_mask(&prefix.valid, &vec![false; p]), &device);
-        let rope = Rope::new(&positions(&prefix.valid), self.cfg.gemma.head_dim, self.cfg.gemma.rope_theta, &device);
+        let rope = Rope::new(
+            &positions(&prefix.valid),
+            self.cfg.gemma.head_dim,
+            self.cfg.gemma.rope_theta,
+            &device,
+        );
         let mut out = if trace {
-            self.joint(Some((prefix.emb.clone(), &rope)), None, mask, None, true, true)
+            self.joint(
+                Some((prefix.emb.clone(), &rope)),
+                None,
+                mask,
+                None,
+                true,
+                true,
+            )
         } else {
             self.prefix_kv_only(prefix.emb.clone(), &rope, mask)
         };
@@ -450,26 +607,55 @@ impl Pi05 {
             let y = x + pl.block.o.forward(a);
             x = y.clone() + pl.block.mlp(pl.pre_ffw.forward(y));
         }
-        JointOut { prefix: None, suffix: None, cache: Some(KvCache { kv, valid: Vec::new() }), prefix_hidden: Vec::new() }
+        JointOut {
+            prefix: None,
+            suffix: None,
+            cache: Some(KvCache {
+                kv,
+                valid: Vec::new(),
+            }),
+            prefix_hidden: Vec::new(),
+        }
     }
 
     pub fn fill_cache(&self, prefix: &Prefix) -> KvCache {
-        self.prefix_pass(prefix, false).cache.expect("prefix pass always returns a cache")
+        self.prefix_pass(prefix, false)
+            .cache
+            .expect("prefix pass always returns a cache")
     }
 
     /// Velocity at `(x_t, t)` from the expert only, attending to the cached prefix.
     pub fn denoise_step(&self, cache: &KvCache, x_t: Tensor<3>, t: &[f32]) -> Result<Tensor<3>> {
         let device = x_t.device();
         let [b, h, ad] = x_t.dims();
-        ensure!(cache.valid.len() == b && t.len() == b, "batch mismatch: cache {}, x_t {b}, t {}", cache.valid.len(), t.len());
-        ensure!(h == self.cfg.action_horizon && ad == self.cfg.expert.action_dim, "x_t must be [B, {}, {}], got [{b}, {h}, {ad}]", self.cfg.action_horizon, self.cfg.expert.action_dim);
-        ensure!(cache.kv.len() == self.cfg.gemma.depth, "cache has {} layers, the model {}", cache.kv.len(), self.cfg.gemma.depth);
+        ensure!(
+            cache.valid.len() == b && t.len() == b,
+            "batch mismatch: cache {}, x_t {b}, t {}",
+            cache.valid.len(),
+            t.len()
+        );
+        ensure!(
+            h == self.cfg.action_horizon && ad == self.cfg.expert.action_dim,
+            "x_t must be [B, {}, {}], got [{b}, {h}, {ad}]",
+            self.cfg.action_horizon,
+            self.cfg.expert.action_dim
+        );
+        ensure!(
+            cache.kv.len() == self.cfg.gemma.depth,
+            "cache has {} layers, the model {}",
+            cache.kv.len(),
+            self.cfg.gemma.depth
+        );
         // Suffix rows see every valid prefix key and all suffix keys.
         let rows: Vec<Vec<Vec<bool>>> = cache
             .valid
             .iter()
             .map(|v| {
-                let row: Vec<bool> = v.iter().copied().chain(std::iter::repeat_n(true, h)).collect();
+                let row: Vec<bool> = v
+                    .iter()
+                    .copied()
+                    .chain(std::iter::repeat_n(true, h))
+                    .collect();
                 vec![row; h]
             })
             .collect();
@@ -482,9 +668,21 @@ impl Pi05 {
                 (0..h as i64).map(|i| n + i).collect()
             })
             .collect();
-        let rope = Rope::new(&pos, self.cfg.gemma.head_dim, self.cfg.gemma.rope_theta, &device);
+        let rope = Rope::new(
+            &pos,
+            self.cfg.gemma.head_dim,
+            self.cfg.gemma.rope_theta,
+            &device,
+        );
         let (xs, cond) = self.embed_suffix(x_t, t);
-        let out = self.joint(None, Some((xs, cond, &rope)), mask, Some(cache), false, false);
+        let out = self.joint(
+            None,
+            Some((xs, cond, &rope)),
+            mask,
+            Some(cache),
+            false,
+            false,
+        );
         Ok(self.velocity(out.suffix.context("no suffix output")?))
     }
 
@@ -492,7 +690,11 @@ impl Pi05 {
     fn velocity(&self, suffix_out: Tensor<3>) -> Tensor<3> {
         let s = suffix_out.dims()[1];
         let h = self.cfg.action_horizon;
-        super::layers::f32(self.expert.action_out.forward(suffix_out.narrow(1, s - h, h)))
+        super::layers::f32(
+            self.expert
+                .action_out
+                .forward(suffix_out.narrow(1, s - h, h)),
+        )
     }
 
     /// Dtype of the linear layers (f32 unless built with `Weights::compute`).
@@ -511,11 +713,21 @@ pub fn inputs_from_host(
     device: &Device,
 ) -> Result<Pi05Inputs> {
     let n: usize = image_shape.iter().product();
-    ensure!(images.len() == n, "images: {} values for shape {image_shape:?}", images.len());
+    ensure!(
+        images.len() == n,
+        "images: {} values for shape {image_shape:?}",
+        images.len()
+    );
     let b = tokens.len();
     let l = tokens.first().map_or(0, |t| t.len());
-    ensure!(tokens.iter().all(|t| t.len() == l), "token rows differ in length");
-    let ids: Vec<i64> = tokens.iter().flat_map(|t| t.iter().map(|&x| x as i64)).collect();
+    ensure!(
+        tokens.iter().all(|t| t.len() == l),
+        "token rows differ in length"
+    );
+    let ids: Vec<i64> = tokens
+        .iter()
+        .flat_map(|t| t.iter().map(|&x| x as i64))
+        .collect();
     Ok(Pi05Inputs {
         images: Tensor::from_data(TensorData::new(images, image_shape), device),
         image_masks,
@@ -526,21 +738,40 @@ pub fn inputs_from_host(
 
 /// Deterministic synthetic inputs: random images in [-1, 1], random token ids, and masks that
 /// vary per sample (sample `i` drops camera `(i + 2) % cams`, and has `i` fewer text tokens).
-pub fn synthetic_inputs(cfg: &Pi05Config, batch: usize, seed: u64, device: &Device) -> Result<Pi05Inputs> {
+pub fn synthetic_inputs(
+    cfg: &Pi05Config,
+    batch: usize,
+    seed: u64,
+    device: &Device,
+) -> Result<Pi05Inputs> {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let s = cfg.siglip.image_size;
     let nc = cfg.num_cameras;
     let shape = [batch, nc, 3, s, s];
-    let images: Vec<f32> = (0..shape.iter().product::<usize>()).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-    let image_masks = (0..batch).map(|i| (0..nc).map(|c| nc == 1 || c != (i + 2) % nc).collect()).collect();
+    let images: Vec<f32> = (0..shape.iter().product::<usize>())
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
+    let image_masks = (0..batch)
+        .map(|i| (0..nc).map(|c| nc == 1 || c != (i + 2) % nc).collect())
+        .collect();
     let l = cfg.max_token_len;
     let vocab = cfg.gemma.vocab.max(4) as u32;
     let mut tokens = Vec::new();
     let mut masks = Vec::new();
     for i in 0..batch {
         let real = l.saturating_sub(2 + i).max(1).min(l);
-        tokens.push((0..l).map(|j| if j < real { rng.random_range(3..vocab) } else { 0 }).collect::<Vec<u32>>());
+        tokens.push(
+            (0..l)
+                .map(|j| {
+                    if j < real {
+                        rng.random_range(3..vocab)
+                    } else {
+                        0
+                    }
+                })
+                .collect::<Vec<u32>>(),
+        );
         masks.push((0..l).map(|j| j < real).collect());
     }
     inputs_from_host(images, shape, image_masks, &tokens, masks, device)

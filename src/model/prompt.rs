@@ -22,7 +22,12 @@ pub struct PromptConfig {
 
 impl Default for PromptConfig {
     fn default() -> Self {
-        Self { max_len: 200, discrete_state: true, pad_id: 0, bos_token: None }
+        Self {
+            max_len: 200,
+            discrete_state: true,
+            pad_id: 0,
+            bos_token: None,
+        }
     }
 }
 
@@ -65,8 +70,15 @@ pub fn clean_task(task: &str) -> String {
 
 /// The pi05 prompt string (state must already be quantile-normalised and un-padded).
 pub fn pi05_text(task: &str, state: &[f32]) -> String {
-    let bins: Vec<String> = discretize_state(state).iter().map(|b| b.to_string()).collect();
-    format!("Task: {}, State: {};\nAction: ", clean_task(task), bins.join(" "))
+    let bins: Vec<String> = discretize_state(state)
+        .iter()
+        .map(|b| b.to_string())
+        .collect();
+    format!(
+        "Task: {}, State: {};\nAction: ",
+        clean_task(task),
+        bins.join(" ")
+    )
 }
 
 pub struct PromptBuilder {
@@ -77,13 +89,16 @@ pub struct PromptBuilder {
 
 impl PromptBuilder {
     pub fn from_file(path: &Path, cfg: PromptConfig) -> Result<Self> {
-        let tok = Tokenizer::from_file(path).map_err(|e| anyhow!("loading tokenizer {}: {e}", path.display()))?;
+        let tok = Tokenizer::from_file(path)
+            .map_err(|e| anyhow!("loading tokenizer {}: {e}", path.display()))?;
         Self::new(tok, cfg).with_context(|| format!("tokenizer {}", path.display()))
     }
 
     pub fn new(tok: Tokenizer, cfg: PromptConfig) -> Result<Self> {
         let bos = match &cfg.bos_token {
-            Some(t) => tok.token_to_id(t).with_context(|| format!("BOS token `{t}` not in the vocabulary"))?,
+            Some(t) => tok
+                .token_to_id(t)
+                .with_context(|| format!("BOS token `{t}` not in the vocabulary"))?,
             None => tok
                 .token_to_id("<bos>")
                 .or_else(|| tok.token_to_id("<s>"))
@@ -101,7 +116,10 @@ impl PromptBuilder {
     }
 
     fn encode(&self, text: &str) -> Result<Vec<u32>> {
-        let enc = self.tok.encode(text, false).map_err(|e| anyhow!("tokenizing {text:?}: {e}"))?;
+        let enc = self
+            .tok
+            .encode(text, false)
+            .map_err(|e| anyhow!("tokenizing {text:?}: {e}"))?;
         Ok(enc.get_ids().to_vec())
     }
 
@@ -125,6 +143,11 @@ impl PromptBuilder {
         let real = ids.len();
         ids.resize(n, self.cfg.pad_id);
         let mask = (0..n).map(|i| i < real).collect();
-        Ok(Prompt { ids, mask, truncated, text })
+        Ok(Prompt {
+            ids,
+            mask,
+            truncated,
+            text,
+        })
     }
 }

@@ -25,11 +25,29 @@ pub struct SiglipConfig {
 impl SiglipConfig {
     /// So400m/14 at 224 px, projected to Gemma-2B's 2048.
     pub fn so400m() -> Self {
-        Self { image_size: 224, patch_size: 14, width: 1152, depth: 27, heads: 16, mlp_dim: 4304, eps: 1e-6, proj_dim: 2048 }
+        Self {
+            image_size: 224,
+            patch_size: 14,
+            width: 1152,
+            depth: 27,
+            heads: 16,
+            mlp_dim: 4304,
+            eps: 1e-6,
+            proj_dim: 2048,
+        }
     }
 
     pub fn tiny() -> Self {
-        Self { image_size: 28, patch_size: 14, width: 32, depth: 2, heads: 2, mlp_dim: 48, eps: 1e-6, proj_dim: 64 }
+        Self {
+            image_size: 28,
+            patch_size: 14,
+            width: 32,
+            depth: 2,
+            heads: 2,
+            mlp_dim: 48,
+            eps: 1e-6,
+            proj_dim: 64,
+        }
     }
 
     pub fn grid(&self) -> usize {
@@ -41,17 +59,35 @@ impl SiglipConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure!(self.patch_size > 0 && self.image_size.is_multiple_of(self.patch_size), "siglip: image_size must be a multiple of patch_size");
-        ensure!(self.heads > 0 && self.width.is_multiple_of(self.heads), "siglip: width must be a multiple of heads");
+        ensure!(
+            self.patch_size > 0 && self.image_size.is_multiple_of(self.patch_size),
+            "siglip: image_size must be a multiple of patch_size"
+        );
+        ensure!(
+            self.heads > 0 && self.width.is_multiple_of(self.heads),
+            "siglip: width must be a multiple of heads"
+        );
         Ok(())
     }
 
     /// Parameters under `prefix` (the vision tower) and `proj_prefix` (the projector).
     pub fn specs(&self, prefix: &str, proj_prefix: &str, s: &mut Specs) {
         let (w, p) = (self.width, self.patch_size);
-        s.push(format!("{prefix}.embeddings.patch_embedding.weight"), vec![w, 3, p, p], ParamKind::Raw);
-        s.push(format!("{prefix}.embeddings.patch_embedding.bias"), vec![w], ParamKind::Bias);
-        s.push(format!("{prefix}.embeddings.position_embedding.weight"), vec![self.tokens(), w], ParamKind::Embedding);
+        s.push(
+            format!("{prefix}.embeddings.patch_embedding.weight"),
+            vec![w, 3, p, p],
+            ParamKind::Raw,
+        );
+        s.push(
+            format!("{prefix}.embeddings.patch_embedding.bias"),
+            vec![w],
+            ParamKind::Bias,
+        );
+        s.push(
+            format!("{prefix}.embeddings.position_embedding.weight"),
+            vec![self.tokens(), w],
+            ParamKind::Embedding,
+        );
         for i in 0..self.depth {
             let l = format!("{prefix}.encoder.layers.{i}");
             s.layer_norm(&format!("{l}.layer_norm1"), w);
@@ -88,7 +124,9 @@ impl SiglipLayer {
         let v = split_heads(self.v.forward(h), self.heads);
         let dh = q.dims()[3];
         let dt = v.dtype();
-        let scores = f32(q.mul_scalar((dh as f64).powf(-0.5)).matmul(k.swap_dims(2, 3)));
+        let scores = f32(q
+            .mul_scalar((dh as f64).powf(-0.5))
+            .matmul(k.swap_dims(2, 3)));
         let a = merge_heads(cast_to(softmax(scores, 3), dt).matmul(v));
         let x = x + self.o.forward(a);
         let h = self.ln2.forward(x.clone());
@@ -109,13 +147,34 @@ pub struct Siglip {
 }
 
 impl Siglip {
-    pub fn from_weights(cfg: &SiglipConfig, prefix: &str, proj_prefix: &str, w: &mut Weights, device: &Device) -> Result<Self> {
+    pub fn from_weights(
+        cfg: &SiglipConfig,
+        prefix: &str,
+        proj_prefix: &str,
+        w: &mut Weights,
+        device: &Device,
+    ) -> Result<Self> {
         cfg.validate()?;
         let (d, p) = (cfg.width, cfg.patch_size);
-        let kernel = w.tensor::<4>(&format!("{prefix}.embeddings.patch_embedding.weight"), [d, 3, p, p], device)?;
-        let bias = w.param1(&format!("{prefix}.embeddings.patch_embedding.bias"), d, device)?;
-        let patch = Linear { weight: Param::from_tensor(kernel.reshape([d, 3 * p * p]).transpose()), bias: Some(bias) };
-        let pos = Param::from_tensor(w.tensor::<2>(&format!("{prefix}.embeddings.position_embedding.weight"), [cfg.tokens(), d], device)?);
+        let kernel = w.tensor::<4>(
+            &format!("{prefix}.embeddings.patch_embedding.weight"),
+            [d, 3, p, p],
+            device,
+        )?;
+        let bias = w.param1(
+            &format!("{prefix}.embeddings.patch_embedding.bias"),
+            d,
+            device,
+        )?;
+        let patch = Linear {
+            weight: Param::from_tensor(kernel.reshape([d, 3 * p * p]).transpose()),
+            bias: Some(bias),
+        };
+        let pos = Param::from_tensor(w.tensor::<2>(
+            &format!("{prefix}.embeddings.position_embedding.weight"),
+            [cfg.tokens(), d],
+            device,
+        )?);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}.encoder.layers.{i}");
@@ -143,11 +202,17 @@ impl Siglip {
 
     pub fn export(&self, prefix: &str, proj_prefix: &str, w: &mut Weights) {
         let (d, p) = (self.cfg.width, self.cfg.patch_size);
-        w.put(format!("{prefix}.embeddings.patch_embedding.weight"), self.patch.weight.val().transpose().reshape([d, 3, p, p]));
+        w.put(
+            format!("{prefix}.embeddings.patch_embedding.weight"),
+            self.patch.weight.val().transpose().reshape([d, 3, p, p]),
+        );
         if let Some(b) = &self.patch.bias {
             w.put(format!("{prefix}.embeddings.patch_embedding.bias"), b.val());
         }
-        w.put(format!("{prefix}.embeddings.position_embedding.weight"), self.pos.val());
+        w.put(
+            format!("{prefix}.embeddings.position_embedding.weight"),
+            self.pos.val(),
+        );
         for (i, l) in self.layers.iter().enumerate() {
             let k = format!("{prefix}.encoder.layers.{i}");
             w.put_layer_norm(&format!("{k}.layer_norm1"), &l.ln1);
@@ -191,11 +256,21 @@ impl Siglip {
 }
 
 /// uint8 HWC images (`[N][H*W*3]`) -> float `[N, 3, H, W]` in [-1, 1] (`x/255*2-1`).
-pub fn images_from_u8(pixels: &[Vec<u8>], h: usize, w: usize, device: &Device) -> Result<Tensor<4>> {
+pub fn images_from_u8(
+    pixels: &[Vec<u8>],
+    h: usize,
+    w: usize,
+    device: &Device,
+) -> Result<Tensor<4>> {
     let n = pixels.len();
     let mut out = vec![0f32; n * 3 * h * w];
     for (i, img) in pixels.iter().enumerate() {
-        ensure!(img.len() == h * w * 3, "image {i}: {} bytes, expected {h}x{w}x3 = {}", img.len(), h * w * 3);
+        ensure!(
+            img.len() == h * w * 3,
+            "image {i}: {} bytes, expected {h}x{w}x3 = {}",
+            img.len(),
+            h * w * 3
+        );
         for y in 0..h {
             for x in 0..w {
                 for c in 0..3 {
@@ -205,7 +280,10 @@ pub fn images_from_u8(pixels: &[Vec<u8>], h: usize, w: usize, device: &Device) -
             }
         }
     }
-    Ok(Tensor::from_data(burn::tensor::TensorData::new(out, [n, 3, h, w]), device))
+    Ok(Tensor::from_data(
+        burn::tensor::TensorData::new(out, [n, 3, h, w]),
+        device,
+    ))
 }
 
 #[cfg(test)]
@@ -218,8 +296,19 @@ mod tests {
         // 1x2 image: pixel0 = (0, 255, 51), pixel1 = (255, 0, 102)
         let t = images_from_u8(&[vec![0, 255, 51, 255, 0, 102]], 1, 2, &d).unwrap();
         assert_eq!(t.dims(), [1, 3, 1, 2]);
-        let v = t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
-        let want = [-1.0, 1.0, 1.0, -1.0, 51.0 / 255.0 * 2.0 - 1.0, 102.0 / 255.0 * 2.0 - 1.0];
+        let v = t
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap();
+        let want = [
+            -1.0,
+            1.0,
+            1.0,
+            -1.0,
+            51.0 / 255.0 * 2.0 - 1.0,
+            102.0 / 255.0 * 2.0 - 1.0,
+        ];
         for (a, b) in v.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{v:?}");
         }

@@ -21,13 +21,22 @@ pub struct HostTensor {
 
 impl HostTensor {
     pub fn f32(shape: Vec<usize>, v: Vec<f32>) -> Self {
-        Self { shape, data: HostData::F32(v) }
+        Self {
+            shape,
+            data: HostData::F32(v),
+        }
     }
     pub fn i64(shape: Vec<usize>, v: Vec<i64>) -> Self {
-        Self { shape, data: HostData::I64(v) }
+        Self {
+            shape,
+            data: HostData::I64(v),
+        }
     }
     pub fn u8(shape: Vec<usize>, v: Vec<u8>) -> Self {
-        Self { shape, data: HostData::U8(v) }
+        Self {
+            shape,
+            data: HostData::U8(v),
+        }
     }
 
     /// Values as f32 (integers converted).
@@ -62,7 +71,11 @@ pub fn write_tensors(path: &Path, map: &TensorMap) -> Result<()> {
     }
     let mut views = Vec::with_capacity(bufs.len());
     for (k, dtype, shape, bytes) in &bufs {
-        views.push((k.clone(), safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).with_context(|| format!("tensor {k}"))?));
+        views.push((
+            k.clone(),
+            safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes)
+                .with_context(|| format!("tensor {k}"))?,
+        ));
     }
     let out = safetensors::serialize(views, None).context("serialising tensors")?;
     std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
@@ -70,26 +83,65 @@ pub fn write_tensors(path: &Path, map: &TensorMap) -> Result<()> {
 
 pub fn read_tensors(path: &Path) -> Result<TensorMap> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let st = SafeTensors::deserialize(&bytes).with_context(|| format!("parsing {}", path.display()))?;
+    let st =
+        SafeTensors::deserialize(&bytes).with_context(|| format!("parsing {}", path.display()))?;
     let mut map = TensorMap::new();
     for (k, v) in st.tensors() {
         let b = v.data();
         let data = match v.dtype() {
-            Dtype::F32 => HostData::F32(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()),
-            Dtype::F64 => HostData::F32(b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32).collect()),
-            Dtype::BF16 => HostData::F32(b.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect()),
-            Dtype::F16 => HostData::F32(b.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect()),
-            Dtype::I64 => HostData::I64(b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect()),
-            Dtype::I32 => HostData::I64(b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64).collect()),
+            Dtype::F32 => HostData::F32(
+                b.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            ),
+            Dtype::F64 => HostData::F32(
+                b.chunks_exact(8)
+                    .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                    .collect(),
+            ),
+            Dtype::BF16 => HostData::F32(
+                b.chunks_exact(2)
+                    .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                    .collect(),
+            ),
+            Dtype::F16 => HostData::F32(
+                b.chunks_exact(2)
+                    .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                    .collect(),
+            ),
+            Dtype::I64 => HostData::I64(
+                b.chunks_exact(8)
+                    .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+                    .collect(),
+            ),
+            Dtype::I32 => HostData::I64(
+                b.chunks_exact(4)
+                    .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as i64)
+                    .collect(),
+            ),
             Dtype::U8 | Dtype::BOOL => HostData::U8(b.to_vec()),
-            other => bail!("{}: tensor {k} has unsupported dtype {other:?}", path.display()),
+            other => bail!(
+                "{}: tensor {k} has unsupported dtype {other:?}",
+                path.display()
+            ),
         };
-        map.insert(k, HostTensor { shape: v.shape().to_vec(), data });
+        map.insert(
+            k,
+            HostTensor {
+                shape: v.shape().to_vec(),
+                data,
+            },
+        );
     }
     Ok(map)
 }
 
 /// Looks a tensor up by name, with the file in the error.
 pub fn get<'a>(map: &'a TensorMap, name: &str, file: &str) -> Result<&'a HostTensor> {
-    map.get(name).with_context(|| format!("{file}: no tensor named `{name}` (have: {})", map.keys().cloned().collect::<Vec<_>>().join(", ")))
+    map.get(name).with_context(|| {
+        format!(
+            "{file}: no tensor named `{name}` (have: {})",
+            map.keys().cloned().collect::<Vec<_>>().join(", ")
+        )
+    })
 }

@@ -37,18 +37,35 @@ pub fn joint_loss<R: Rng>(
     cfg: &EventLossConfig,
     dropout_rng: Option<&mut R>,
 ) -> Result<JointLoss> {
-    ensure!(actions.dims() == noise.dims(), "actions {:?} and noise {:?} differ in shape", actions.dims(), noise.dims());
+    ensure!(
+        actions.dims() == noise.dims(),
+        "actions {:?} and noise {:?} differ in shape",
+        actions.dims(),
+        noise.dims()
+    );
     let device = actions.device();
-    let tt = Tensor::<3>::from_data(burn::tensor::TensorData::new(t.to_vec(), [t.len(), 1, 1]), &device);
+    let tt = Tensor::<3>::from_data(
+        burn::tensor::TensorData::new(t.to_vec(), [t.len(), 1, 1]),
+        &device,
+    );
     let x_t = noise.clone() * tt.clone() + actions.clone() * tt.neg().add_scalar(1.0);
     let u_t = noise - actions;
     let (v_t, out) = model.forward_full(prefix, x_t, t, false)?;
     let flow = (v_t.clone() - u_t).powi_scalar(2).mean();
     // The prefix never attends to the suffix, so this equals the prefix-only pass's output.
-    let z = gather_z(out.prefix.context("joint pass returned no prefix stream")?, &prefix.valid)?;
+    let z = gather_z(
+        out.prefix.context("joint pass returned no prefix stream")?,
+        &prefix.valid,
+    )?;
     let logits = head.logits(z, dropout_rng);
     let event = event_loss(logits.clone(), labels, head.cfg.num_events, cfg)?;
-    Ok(JointLoss { total: flow.clone() + event.clone(), flow, event, logits, v_t })
+    Ok(JointLoss {
+        total: flow.clone() + event.clone(),
+        flow,
+        event,
+        logits,
+        v_t,
+    })
 }
 
 /// Single-frame convenience wrapper of [`joint_loss`].
@@ -65,16 +82,36 @@ pub fn joint_loss_inputs<R: Rng>(
     dropout_rng: Option<&mut R>,
 ) -> Result<JointLoss> {
     let prefix = model.embed_prefix(inp)?;
-    joint_loss(model, head, &prefix, actions, noise, t, labels, cfg, dropout_rng)
+    joint_loss(
+        model,
+        head,
+        &prefix,
+        actions,
+        noise,
+        t,
+        labels,
+        cfg,
+        dropout_rng,
+    )
 }
 
 /// Actions from `noise` plus event probabilities `[B, |E|+1]`, one prefix pass for both.
-pub fn sample_with_events(model: &Pi05, head: &EventHead, prefix: &Prefix, noise: Tensor<3>, num_steps: usize) -> Result<(Tensor<3>, Tensor<2>)> {
+pub fn sample_with_events(
+    model: &Pi05,
+    head: &EventHead,
+    prefix: &Prefix,
+    noise: Tensor<3>,
+    num_steps: usize,
+) -> Result<(Tensor<3>, Tensor<2>)> {
     ensure!(num_steps > 0, "num_steps must be > 0");
     let b = noise.dims()[0];
     // The traced prefix pass runs the last layer fully (the untraced one stops at its K/V).
     let out = model.prefix_pass(prefix, true);
-    let z = gather_z(out.prefix.context("prefix pass returned no prefix stream")?, &prefix.valid)?;
+    let z = gather_z(
+        out.prefix
+            .context("prefix pass returned no prefix stream")?,
+        &prefix.valid,
+    )?;
     let probs = head.probs(z);
     let cache = out.cache.context("prefix pass returned no KV cache")?;
     let dt = -1.0f32 / num_steps as f32;

@@ -60,19 +60,35 @@ impl VideoConfig {
 
     /// unimem default: every 4th layer, relative PE, delta attention (exact cache).
     pub fn unimem(depth: usize) -> Self {
-        Self { temporal_layers: Self::every(4, depth), pe: TemporalPe::RelativeKv, attn: TemporalAttn::Delta, pe_base: 10_000.0 }
+        Self {
+            temporal_layers: Self::every(4, depth),
+            pe: TemporalPe::RelativeKv,
+            attn: TemporalAttn::Delta,
+            pe_base: 10_000.0,
+        }
     }
 
     /// The reference's VideoEncoder: every 4th layer, residual absolute PE, plain attention.
     pub fn reference(depth: usize) -> Self {
-        Self { pe: TemporalPe::ResidualAbsolute, attn: TemporalAttn::Plain, ..Self::unimem(depth) }
+        Self {
+            pe: TemporalPe::ResidualAbsolute,
+            attn: TemporalAttn::Plain,
+            ..Self::unimem(depth)
+        }
     }
 
     pub fn validate(&self, depth: usize) -> Result<()> {
         let mut last = None;
         for &l in &self.temporal_layers {
-            ensure!(l < depth, "temporal layer {l} is outside SigLIP's {depth} layers");
-            ensure!(last.is_none_or(|p| p < l), "temporal_layers must be strictly increasing, got {:?}", self.temporal_layers);
+            ensure!(
+                l < depth,
+                "temporal layer {l} is outside SigLIP's {depth} layers"
+            );
+            ensure!(
+                last.is_none_or(|p| p < l),
+                "temporal_layers must be strictly increasing, got {:?}",
+                self.temporal_layers
+            );
             last = Some(l);
         }
         ensure!(self.pe_base > 0.0, "pe_base must be > 0");
@@ -100,7 +116,10 @@ pub fn embed_patches(siglip: &Siglip, images: Tensor<4>) -> Tensor<3> {
     let [n, c, h, wd] = images.dims();
     let p = siglip.cfg.patch_size;
     let (gh, gw) = (h / p, wd / p);
-    let patches = images.reshape([n, c, gh, p, gw, p]).permute([0, 2, 4, 1, 3, 5]).reshape([n, gh * gw, c * p * p]);
+    let patches = images
+        .reshape([n, c, gh, p, gw, p])
+        .permute([0, 2, 4, 1, 3, 5])
+        .reshape([n, gh * gw, c * p * p]);
     let x = siglip.patch.forward(patches) + siglip.pos.val().unsqueeze::<3>();
     match siglip.layers.first() {
         Some(l) => cast_to(x, l.q.weight.val().dtype()),
@@ -116,7 +135,9 @@ pub fn spatial(l: &SiglipLayer, x: Tensor<3>) -> Tensor<3> {
     let v = split_heads(l.v.forward(h), l.heads);
     let dh = q.dims()[3];
     let dt = v.dtype();
-    let scores = f32(q.mul_scalar((dh as f64).powf(-0.5)).matmul(k.swap_dims(2, 3)));
+    let scores = f32(q
+        .mul_scalar((dh as f64).powf(-0.5))
+        .matmul(k.swap_dims(2, 3)));
     let a = merge_heads(cast_to(softmax(scores, 3), dt).matmul(v));
     x + l.o.forward(a)
 }
@@ -131,7 +152,10 @@ pub fn mlp(l: &SiglipLayer, x: Tensor<3>) -> Tensor<3> {
 pub fn pe_kv(l: &SiglipLayer, n: usize, base: f64, device: &Device) -> (Tensor<2>, Tensor<2>) {
     let d = l.q.d_in();
     let pe = cast_to(sine_table(n, d, base, device), l.k.weight.val().dtype());
-    (pe.clone().matmul(l.k.weight.val()), pe.matmul(l.v.weight.val()))
+    (
+        pe.clone().matmul(l.k.weight.val()),
+        pe.matmul(l.v.weight.val()),
+    )
 }
 
 /// Writes the temporal attention output: `out(a)` (Plain) or `a·W_out` (Delta, bias cancels).
@@ -141,7 +165,10 @@ fn temporal_out(l: &SiglipLayer, a: Tensor<3>, attn: TemporalAttn) -> Tensor<3> 
         TemporalAttn::Delta => {
             let [m, s, d] = a.dims();
             let w = l.o.weight.val();
-            cast_to(a, w.dtype()).reshape([m * s, d]).matmul(w).reshape([m, s, d])
+            cast_to(a, w.dtype())
+                .reshape([m * s, d])
+                .matmul(w)
+                .reshape([m, s, d])
         }
     }
 }
@@ -155,24 +182,41 @@ pub fn temporal_full(l: &SiglipLayer, x: Tensor<4>, cfg: &VideoConfig) -> Tensor
         TemporalPe::ResidualAbsolute => {
             // frame i at position T-1-i: the current frame gets the zero row
             let idx: Vec<i64> = (0..t).map(|i| (t - 1 - i) as i64).collect();
-            let pe = sine_table(t, d, cfg.pe_base, &device).select(0, Tensor::<1, Int>::from_data(TensorData::new(idx, [t]), &device));
+            let pe = sine_table(t, d, cfg.pe_base, &device).select(
+                0,
+                Tensor::<1, Int>::from_data(TensorData::new(idx, [t]), &device),
+            );
             x.clone() + cast_to(pe, x.dtype()).reshape([1, t, 1, d])
         }
         TemporalPe::RelativeKv => x,
     };
     let h = l.ln1.forward(x.clone().reshape([n * t, s, d]));
-    let heads = |z: Tensor<3>| z.reshape([n, t, s, hh, dh]).permute([0, 2, 3, 1, 4]).reshape([n * s, hh, t, dh]);
+    let heads = |z: Tensor<3>| {
+        z.reshape([n, t, s, hh, dh])
+            .permute([0, 2, 3, 1, 4])
+            .reshape([n * s, hh, t, dh])
+    };
     let q = heads(l.q.forward(h.clone()).mul_scalar((dh as f64).powf(-0.5)));
     let k = heads(l.k.forward(h.clone()));
     let v = heads(l.v.forward(h));
     // [NS, H, T(i), T(j), dh]
     let mut kf = k.unsqueeze_dim::<5>(2).expand([n * s, hh, t, t, dh]);
-    let mut vf = v.clone().unsqueeze_dim::<5>(2).expand([n * s, hh, t, t, dh]);
+    let mut vf = v
+        .clone()
+        .unsqueeze_dim::<5>(2)
+        .expand([n * s, hh, t, t, dh]);
     if cfg.pe == TemporalPe::RelativeKv {
         let (kp, vp) = pe_kv(l, t, cfg.pe_base, &device);
-        let idx: Vec<i64> = (0..t).flat_map(|i| (0..t).map(move |j| if j <= i { (i - j) as i64 } else { 0 })).collect();
+        let idx: Vec<i64> = (0..t)
+            .flat_map(|i| (0..t).map(move |j| if j <= i { (i - j) as i64 } else { 0 }))
+            .collect();
         let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [t * t]), &device);
-        let rel = |p: Tensor<2>| p.select(0, idx.clone()).reshape([t, t, hh, dh]).permute([2, 0, 1, 3]).unsqueeze_dim::<5>(0);
+        let rel = |p: Tensor<2>| {
+            p.select(0, idx.clone())
+                .reshape([t, t, hh, dh])
+                .permute([2, 0, 1, 3])
+                .unsqueeze_dim::<5>(0)
+        };
         kf = kf + rel(kp);
         vf = vf + rel(vp);
     }
@@ -181,9 +225,15 @@ pub fn temporal_full(l: &SiglipLayer, x: Tensor<4>, cfg: &VideoConfig) -> Tensor
     }
     let logits = f32((q.unsqueeze_dim::<5>(3) * kf).sum_dim(4)).reshape([n * s, hh, t, t]);
     let masked: Vec<bool> = (0..t).flat_map(|i| (0..t).map(move |j| j > i)).collect();
-    let masked = Tensor::<2, Bool>::from_data(TensorData::new(masked, [t, t]), &device).reshape([1, 1, t, t]).expand([n * s, hh, t, t]);
+    let masked = Tensor::<2, Bool>::from_data(TensorData::new(masked, [t, t]), &device)
+        .reshape([1, 1, t, t])
+        .expand([n * s, hh, t, t]);
     let p = cast_to(softmax(logits.mask_fill(masked, MASK_VALUE), 3), vf.dtype());
-    let a = (p.unsqueeze_dim::<5>(4) * vf).sum_dim(3).reshape([n, s, hh, t, dh]).permute([0, 3, 1, 2, 4]).reshape([n * t, s, d]);
+    let a = (p.unsqueeze_dim::<5>(4) * vf)
+        .sum_dim(3)
+        .reshape([n, s, hh, t, dh])
+        .permute([0, 3, 1, 2, 4])
+        .reshape([n * t, s, d]);
     x + temporal_out(l, a, cfg.attn).reshape([n, t, s, d])
 }
 
@@ -203,7 +253,12 @@ pub fn block_kv(l: &SiglipLayer, x: Tensor<3>) -> (Tensor<3>, Tensor<3>) {
 
 /// Temporal block for the current frame only, against cached past keyframes (`RelativeKv`).
 /// `x: [N, S, D]`; returns `x + temporal(x)`.
-pub fn temporal_query(l: &SiglipLayer, x: Tensor<3>, past: Option<&PastKv>, cfg: &VideoConfig) -> Result<Tensor<3>> {
+pub fn temporal_query(
+    l: &SiglipLayer,
+    x: Tensor<3>,
+    past: Option<&PastKv>,
+    cfg: &VideoConfig,
+) -> Result<Tensor<3>> {
     if cfg.pe != TemporalPe::RelativeKv {
         bail!("the cached temporal block needs pe = relative_kv (with residual_absolute the cached states depend on the window position)");
     }
@@ -219,7 +274,11 @@ pub fn temporal_query(l: &SiglipLayer, x: Tensor<3>, past: Option<&PastKv>, cfg:
     let mut keys = vec![kc.clone().unsqueeze_dim::<4>(1)];
     let mut vals = vec![vc.clone().unsqueeze_dim::<4>(1)];
     if let Some(p) = past {
-        ensure!(p.k.dims() == [n, kn, s, d] && p.v.dims() == [n, kn, s, d], "cached keyframe K/V have shape {:?}, expected [{n}, {kn}, {s}, {d}]", p.k.dims());
+        ensure!(
+            p.k.dims() == [n, kn, s, d] && p.v.dims() == [n, kn, s, d],
+            "cached keyframe K/V have shape {:?}, expected [{n}, {kn}, {s}, {d}]",
+            p.k.dims()
+        );
         let (kp, vp) = pe_kv(l, t, cfg.pe_base, &device);
         // past slot j (0 = oldest) is at distance K - j from the current frame
         let idx: Vec<i64> = (0..kn).map(|j| (kn - j) as i64).collect();
@@ -228,16 +287,27 @@ pub fn temporal_query(l: &SiglipLayer, x: Tensor<3>, past: Option<&PastKv>, cfg:
         keys.insert(0, p.k.clone() + rel(kp));
         vals.insert(0, p.v.clone() + rel(vp));
     }
-    let heads = |z: Tensor<4>| z.reshape([n, t, s, hh, dh]).permute([0, 2, 3, 1, 4]).reshape([n * s, hh, t, dh]);
+    let heads = |z: Tensor<4>| {
+        z.reshape([n, t, s, hh, dh])
+            .permute([0, 2, 3, 1, 4])
+            .reshape([n * s, hh, t, dh])
+    };
     let kf = heads(Tensor::cat(keys, 1));
     let mut vf = heads(Tensor::cat(vals, 1));
     if cfg.attn == TemporalAttn::Delta {
         vf = vf - vc.reshape([n * s, hh, 1, dh]);
     }
     let qh = q.reshape([n * s, hh, 1, dh]);
-    let logits = f32((qh.unsqueeze_dim::<5>(3) * kf.unsqueeze_dim::<5>(2)).sum_dim(4)).reshape([n * s, hh, 1, t]);
+    let logits = f32((qh.unsqueeze_dim::<5>(3) * kf.unsqueeze_dim::<5>(2)).sum_dim(4)).reshape([
+        n * s,
+        hh,
+        1,
+        t,
+    ]);
     let p = cast_to(softmax(logits, 3), vf.dtype());
-    let a = (p.reshape([n * s, hh, t, 1]) * vf).sum_dim(2).reshape([n, s, d]);
+    let a = (p.reshape([n * s, hh, t, 1]) * vf)
+        .sum_dim(2)
+        .reshape([n, s, d]);
     Ok(x + temporal_out(l, a, cfg.attn))
 }
 
@@ -267,11 +337,29 @@ pub fn prefix_from_tower(model: &Pi05, tower: Tensor<3>, inp: &Pi05Inputs) -> Re
     let [bt, l] = inp.tokens.dims();
     let nc = model.cfg.num_cameras;
     let [m, s, _] = tower.dims();
-    ensure!(m == bt * nc, "tower has {m} rows, expected batch {bt} x {nc} cameras");
-    ensure!(s == model.cfg.siglip.tokens(), "tower has {s} tokens per frame, expected {}", model.cfg.siglip.tokens());
-    ensure!(inp.image_masks.len() == bt && inp.image_masks.iter().all(|r| r.len() == nc), "image_masks must be [B={bt}][cameras={nc}]");
-    ensure!(inp.token_masks.len() == bt && inp.token_masks.iter().all(|r| r.len() == l), "token_masks must be [B={bt}][L={l}]");
-    let ids = inp.tokens.to_data().convert::<i64>().try_to_vec::<i64>().map_err(|e| anyhow::anyhow!("reading token ids: {e:?}"))?;
+    ensure!(
+        m == bt * nc,
+        "tower has {m} rows, expected batch {bt} x {nc} cameras"
+    );
+    ensure!(
+        s == model.cfg.siglip.tokens(),
+        "tower has {s} tokens per frame, expected {}",
+        model.cfg.siglip.tokens()
+    );
+    ensure!(
+        inp.image_masks.len() == bt && inp.image_masks.iter().all(|r| r.len() == nc),
+        "image_masks must be [B={bt}][cameras={nc}]"
+    );
+    ensure!(
+        inp.token_masks.len() == bt && inp.token_masks.iter().all(|r| r.len() == l),
+        "token_masks must be [B={bt}][L={l}]"
+    );
+    let ids = inp
+        .tokens
+        .to_data()
+        .convert::<i64>()
+        .try_to_vec::<i64>()
+        .map_err(|e| anyhow::anyhow!("reading token ids: {e:?}"))?;
     let vocab = model.cfg.gemma.vocab as i64;
     if let Some(id) = ids.iter().find(|&&id| id < 0 || id >= vocab) {
         bail!("token id {id} is outside the vocab (size {vocab})");
@@ -294,10 +382,20 @@ pub fn prefix_from_tower(model: &Pi05, tower: Tensor<3>, inp: &Pi05Inputs) -> Re
 }
 
 /// Full video prefix: `frames: [B, cams, T, 3, H, W]` (last frame = current).
-pub fn video_prefix(model: &Pi05, cfg: &VideoConfig, frames: Tensor<6>, inp: &Pi05Inputs) -> Result<Prefix> {
+pub fn video_prefix(
+    model: &Pi05,
+    cfg: &VideoConfig,
+    frames: Tensor<6>,
+    inp: &Pi05Inputs,
+) -> Result<Prefix> {
     let [b, nc, t, c, h, w] = frames.dims();
     let sz = model.cfg.siglip.image_size;
-    ensure!(nc == model.cfg.num_cameras && c == 3 && h == sz && w == sz, "frames must be [B, {}, T, 3, {sz}, {sz}], got {:?}", model.cfg.num_cameras, frames.dims());
+    ensure!(
+        nc == model.cfg.num_cameras && c == 3 && h == sz && w == sz,
+        "frames must be [B, {}, T, 3, {sz}, {sz}], got {:?}",
+        model.cfg.num_cameras,
+        frames.dims()
+    );
     let tower = encode_video(&model.siglip, cfg, frames.reshape([b * nc, t, c, h, w]))?;
     prefix_from_tower(model, tower, inp)
 }

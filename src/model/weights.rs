@@ -50,7 +50,11 @@ impl Specs {
         self.0.push(ParamSpec { key, shape, kind });
     }
     pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool) {
-        self.push(format!("{prefix}.weight"), vec![d_out, d_in], ParamKind::LinearWeight);
+        self.push(
+            format!("{prefix}.weight"),
+            vec![d_out, d_in],
+            ParamKind::LinearWeight,
+        );
         if bias {
             self.push(format!("{prefix}.bias"), vec![d_out], ParamKind::Bias);
         }
@@ -59,7 +63,11 @@ impl Specs {
         self.push(format!("{prefix}.weight"), vec![d], ParamKind::NormWeight);
     }
     pub fn layer_norm(&mut self, prefix: &str, d: usize) {
-        self.push(format!("{prefix}.weight"), vec![d], ParamKind::LayerNormWeight);
+        self.push(
+            format!("{prefix}.weight"),
+            vec![d],
+            ParamKind::LayerNormWeight,
+        );
         self.push(format!("{prefix}.bias"), vec![d], ParamKind::Bias);
     }
 }
@@ -80,20 +88,33 @@ impl Weights {
 
     /// Removes and returns a tensor, checking its shape.
     pub fn take(&mut self, key: &str, shape: &[usize]) -> Result<(Vec<usize>, Vec<f32>)> {
-        let (s, d) = self.map.remove(key).with_context(|| format!("missing weight `{key}`"))?;
+        let (s, d) = self
+            .map
+            .remove(key)
+            .with_context(|| format!("missing weight `{key}`"))?;
         if s != shape {
             bail!("weight `{key}` has shape {s:?}, expected {shape:?}");
         }
         Ok((s, d))
     }
 
-    pub fn tensor<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+    pub fn tensor<const D: usize>(
+        &mut self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Result<Tensor<D>> {
         let (s, d) = self.take(key, &shape)?;
         Ok(Tensor::from_data(TensorData::new(d, s), device))
     }
 
     /// Like [`Weights::tensor`], cast to the compute dtype.
-    pub fn tensor_compute<const D: usize>(&mut self, key: &str, shape: [usize; D], device: &Device) -> Result<Tensor<D>> {
+    pub fn tensor_compute<const D: usize>(
+        &mut self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Result<Tensor<D>> {
         let t = self.tensor(key, shape, device)?;
         Ok(match self.compute {
             Some(dt) => t.cast(dt),
@@ -105,17 +126,50 @@ impl Weights {
         Ok(Param::from_tensor(self.tensor::<1>(key, [d], device)?))
     }
 
-    pub fn linear(&mut self, prefix: &str, d_in: usize, d_out: usize, bias: bool, device: &Device) -> Result<Linear> {
+    pub fn linear(
+        &mut self,
+        prefix: &str,
+        d_in: usize,
+        d_out: usize,
+        bias: bool,
+        device: &Device,
+    ) -> Result<Linear> {
         let w = self.tensor_compute::<2>(&format!("{prefix}.weight"), [d_out, d_in], device)?;
-        let bias = if bias { Some(Param::from_tensor(self.tensor_compute::<1>(&format!("{prefix}.bias"), [d_out], device)?)) } else { None };
-        Ok(Linear { weight: Param::from_tensor(w.transpose()), bias })
+        let bias = if bias {
+            Some(Param::from_tensor(self.tensor_compute::<1>(
+                &format!("{prefix}.bias"),
+                [d_out],
+                device,
+            )?))
+        } else {
+            None
+        };
+        Ok(Linear {
+            weight: Param::from_tensor(w.transpose()),
+            bias,
+        })
     }
 
-    pub fn rms(&mut self, prefix: &str, d: usize, eps: f64, device: &Device) -> Result<GemmaRmsNorm> {
-        Ok(GemmaRmsNorm { weight: self.param1(&format!("{prefix}.weight"), d, device)?, eps })
+    pub fn rms(
+        &mut self,
+        prefix: &str,
+        d: usize,
+        eps: f64,
+        device: &Device,
+    ) -> Result<GemmaRmsNorm> {
+        Ok(GemmaRmsNorm {
+            weight: self.param1(&format!("{prefix}.weight"), d, device)?,
+            eps,
+        })
     }
 
-    pub fn layer_norm(&mut self, prefix: &str, d: usize, eps: f64, device: &Device) -> Result<LayerNorm> {
+    pub fn layer_norm(
+        &mut self,
+        prefix: &str,
+        d: usize,
+        eps: f64,
+        device: &Device,
+    ) -> Result<LayerNorm> {
         Ok(LayerNorm {
             weight: self.param1(&format!("{prefix}.weight"), d, device)?,
             bias: Param::from_tensor(self.tensor::<1>(&format!("{prefix}.bias"), [d], device)?),
@@ -127,7 +181,11 @@ impl Weights {
 
     pub fn put<const D: usize>(&mut self, key: impl Into<String>, t: Tensor<D>) {
         let shape = t.dims().to_vec();
-        let data = t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        let data = t
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap_or_default();
         self.insert(key, shape, data);
     }
 
@@ -171,7 +229,9 @@ impl Weights {
                 ParamKind::LayerNormWeight => (1.0, 0.1),
                 ParamKind::Embedding => (0.0, 0.5),
             };
-            let data = (0..n).map(|_| (mean + std * normal(&mut rng)) as f32).collect();
+            let data = (0..n)
+                .map(|_| (mean + std * normal(&mut rng)) as f32)
+                .collect();
             w.insert(s.key.clone(), s.shape.clone(), data);
         }
         w

@@ -34,7 +34,9 @@ impl Slot {
         match *self {
             Slot::Pad | Slot::Dropped { .. } => None,
             Slot::Initial => Some(0),
-            Slot::Keyframe { frame, .. } | Slot::Stride { frame } | Slot::Current { frame } => Some(frame),
+            Slot::Keyframe { frame, .. } | Slot::Stride { frame } | Slot::Current { frame } => {
+                Some(frame)
+            }
         }
     }
 }
@@ -77,7 +79,13 @@ pub fn plan_draw(index: &SampleIndex, cfg: &SamplesConfig, draw: u64) -> SampleP
 }
 
 /// The sample at frame `t` of episode `episode`, with the random choices of draw `draw`.
-pub fn plan_at(index: &SampleIndex, cfg: &SamplesConfig, episode: usize, t: usize, draw: u64) -> SamplePlan {
+pub fn plan_at(
+    index: &SampleIndex,
+    cfg: &SamplesConfig,
+    episode: usize,
+    t: usize,
+    draw: u64,
+) -> SamplePlan {
     let ep = &index.episodes[episode];
     let mut rng = SampleRng::new(cfg.seed, draw);
     // Both dropouts are drawn in every mode so that a mode change does not shift the other draws.
@@ -104,7 +112,11 @@ pub fn plan_at(index: &SampleIndex, cfg: &SamplesConfig, episode: usize, t: usiz
                     // Independent draw per camera, as the reference does per image key.
                     let c = w.candidates(t);
                     let frame = c[rng.below(c.len())];
-                    s.push(if keyframes_dropped { Slot::Dropped { event: w.id } } else { Slot::Keyframe { frame, event: w.id } });
+                    s.push(if keyframes_dropped {
+                        Slot::Dropped { event: w.id }
+                    } else {
+                        Slot::Keyframe { frame, event: w.id }
+                    });
                 }
             }
         }
@@ -131,7 +143,10 @@ pub fn plan_at(index: &SampleIndex, cfg: &SamplesConfig, episode: usize, t: usiz
     };
     let effective = match mode {
         Mode::Video => Mode::Video,
-        _ => match (mode.uses_text() && !text_dropped, mode.uses_keyframes() && !keyframes_dropped) {
+        _ => match (
+            mode.uses_text() && !text_dropped,
+            mode.uses_keyframes() && !keyframes_dropped,
+        ) {
             (true, true) => Mode::Full,
             (true, false) => Mode::TextOnly,
             (false, true) => Mode::KeyframeOnly,
@@ -148,7 +163,9 @@ pub fn plan_at(index: &SampleIndex, cfg: &SamplesConfig, episode: usize, t: usiz
             action_mask.push(true);
         } else {
             match cfg.action_pad {
-                ActionPad::RepeatLast => actions.extend_from_slice(&ep.actions[(ep.len - 1) * ad..ep.len * ad]),
+                ActionPad::RepeatLast => {
+                    actions.extend_from_slice(&ep.actions[(ep.len - 1) * ad..ep.len * ad])
+                }
                 ActionPad::Zero => actions.extend(std::iter::repeat_n(0.0, ad)),
             }
             action_mask.push(false);

@@ -24,7 +24,13 @@ pub enum Mode {
 }
 
 impl Mode {
-    pub const ALL: [Mode; 5] = [Mode::Full, Mode::TextOnly, Mode::KeyframeOnly, Mode::NoMemory, Mode::Video];
+    pub const ALL: [Mode; 5] = [
+        Mode::Full,
+        Mode::TextOnly,
+        Mode::KeyframeOnly,
+        Mode::NoMemory,
+        Mode::Video,
+    ];
     pub fn uses_text(self) -> bool {
         matches!(self, Mode::Full | Mode::TextOnly)
     }
@@ -41,7 +47,9 @@ impl Mode {
         }
     }
     pub fn parse(s: &str) -> Option<Mode> {
-        Mode::ALL.into_iter().find(|m| m.as_str() == s.replace('-', "_"))
+        Mode::ALL
+            .into_iter()
+            .find(|m| m.as_str() == s.replace('-', "_"))
     }
 }
 
@@ -112,7 +120,13 @@ pub struct LoaderConfig {
 
 impl Default for LoaderConfig {
     fn default() -> Self {
-        LoaderConfig { batch_size: 32, threads: 0, prefetch: 2, cache_mib: 256, resized_cache_mib: 256 }
+        LoaderConfig {
+            batch_size: 32,
+            threads: 0,
+            prefetch: 2,
+            cache_mib: 256,
+            resized_cache_mib: 256,
+        }
     }
 }
 
@@ -192,7 +206,8 @@ impl SamplesConfig {
     }
 
     pub fn parse(text: &str, path: &Path) -> Result<SamplesConfig, RuleError> {
-        let mut c: SamplesConfig = serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
+        let mut c: SamplesConfig =
+            serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         c.source = Some((path.to_path_buf(), text.to_string()));
         c.check()?;
         Ok(c)
@@ -202,7 +217,12 @@ impl SamplesConfig {
     pub fn error_at(&self, keys: &[&str], message: String) -> RuleError {
         match &self.source {
             Some((p, t)) => RuleError::at(p, t, keys, message),
-            None => RuleError { path: PathBuf::from("<config>"), line: 0, column: 0, message },
+            None => RuleError {
+                path: PathBuf::from("<config>"),
+                line: 0,
+                column: 0,
+                message,
+            },
         }
     }
 
@@ -214,22 +234,41 @@ impl SamplesConfig {
         if self.keyframe_window == 0 {
             return Err(self.error_at(&["keyframe_window"], "keyframe_window must be >= 1".into()));
         }
-        for (k, p) in [("text_dropout", self.text_dropout), ("keyframe_dropout", self.keyframe_dropout)] {
+        for (k, p) in [
+            ("text_dropout", self.text_dropout),
+            ("keyframe_dropout", self.keyframe_dropout),
+        ] {
             if !(0.0..=1.0).contains(&p) {
-                return Err(self.error_at(&[k], format!("{k} must be a probability in [0, 1], got {p}")));
+                return Err(self.error_at(
+                    &[k],
+                    format!("{k} must be a probability in [0, 1], got {p}"),
+                ));
             }
         }
         if self.action_horizon == 0 {
             return Err(self.error_at(&["action_horizon"], "action_horizon must be >= 1".into()));
         }
-        if self.video_stride_s.is_nan() || self.video_stride_s <= 0.0 || !self.video_stride_s.is_finite() {
-            return Err(self.error_at(&["video_stride_s"], format!("video_stride_s must be > 0, got {}", self.video_stride_s)));
+        if self.video_stride_s.is_nan()
+            || self.video_stride_s <= 0.0
+            || !self.video_stride_s.is_finite()
+        {
+            return Err(self.error_at(
+                &["video_stride_s"],
+                format!("video_stride_s must be > 0, got {}", self.video_stride_s),
+            ));
         }
         if self.video_frames == Some(0) {
             return Err(self.error_at(&["video_frames"], "video_frames must be >= 1".into()));
         }
-        if self.image_size[0] == 0 || self.image_size[1] == 0 || self.image_size[0] > 4096 || self.image_size[1] > 4096 {
-            return Err(self.error_at(&["image_size"], format!("image_size {:?} must be within 1..=4096", self.image_size)));
+        if self.image_size[0] == 0
+            || self.image_size[1] == 0
+            || self.image_size[0] > 4096
+            || self.image_size[1] > 4096
+        {
+            return Err(self.error_at(
+                &["image_size"],
+                format!("image_size {:?} must be within 1..=4096", self.image_size),
+            ));
         }
         if self.tolerance_s.is_nan() || self.tolerance_s < 0.0 {
             return Err(self.error_at(&["tolerance_s"], "tolerance_s must be >= 0".into()));
@@ -237,14 +276,23 @@ impl SamplesConfig {
         for (i, d) in self.decisive.iter().enumerate() {
             let idx = i.to_string();
             if d.frames == 0 {
-                return Err(self.error_at(&["decisive", idx.as_str(), "frames"], format!("decisive range {i}: frames must be >= 1")));
+                return Err(self.error_at(
+                    &["decisive", idx.as_str(), "frames"],
+                    format!("decisive range {i}: frames must be >= 1"),
+                ));
             }
             if d.factor.is_nan() || d.factor <= 0.0 || !d.factor.is_finite() {
-                return Err(self.error_at(&["decisive", idx.as_str(), "factor"], format!("decisive range {i}: factor must be > 0, got {}", d.factor)));
+                return Err(self.error_at(
+                    &["decisive", idx.as_str(), "factor"],
+                    format!("decisive range {i}: factor must be > 0, got {}", d.factor),
+                ));
             }
         }
         if self.loader.batch_size == 0 {
-            return Err(self.error_at(&["loader", "batch_size"], "loader.batch_size must be >= 1".into()));
+            return Err(self.error_at(
+                &["loader", "batch_size"],
+                "loader.batch_size must be >= 1".into(),
+            ));
         }
         Ok(())
     }
@@ -256,7 +304,11 @@ impl SamplesConfig {
                 let known: Vec<&str> = vocabulary.iter().map(|(n, _)| n.as_str()).collect();
                 return Err(self.error_at(
                     &["decisive", i.to_string().as_str(), "after"],
-                    format!("decisive range {i} names unknown event `{}` (events of {from}: {})", d.after, known.join(", ")),
+                    format!(
+                        "decisive range {i} names unknown event `{}` (events of {from}: {})",
+                        d.after,
+                        known.join(", ")
+                    ),
                 ));
             }
         }

@@ -44,7 +44,10 @@ pub fn windows_from_labels(labels: &[i64], keyframe_window: usize) -> Vec<Window
             continue;
         }
         if l != last {
-            out.push(Window { id: l, frames: vec![f] });
+            out.push(Window {
+                id: l,
+                frames: vec![f],
+            });
             last = l;
         } else if let Some(w) = out.last_mut() {
             if w.frames.len() < keyframe_window {
@@ -136,10 +139,18 @@ pub fn read_events(root: &Path) -> Result<Vec<EventRow>> {
     crate::label::summary::read_event_rows(&p)
 }
 
-fn pick_column(ds: &Dataset, given: &Option<String>, defaults: &[&str], what: &str) -> Result<String> {
+fn pick_column(
+    ds: &Dataset,
+    given: &Option<String>,
+    defaults: &[&str],
+    what: &str,
+) -> Result<String> {
     if let Some(c) = given {
         if ds.meta.info.feature(c).is_none() {
-            bail!("{}: the {what} column {c:?} named in the config is not a feature of the dataset", ds.root().display());
+            bail!(
+                "{}: the {what} column {c:?} named in the config is not a feature of the dataset",
+                ds.root().display()
+            );
         }
         return Ok(c.clone());
     }
@@ -147,12 +158,18 @@ fn pick_column(ds: &Dataset, given: &Option<String>, defaults: &[&str], what: &s
         .iter()
         .find(|c| ds.meta.info.feature(c).is_some())
         .map(|c| c.to_string())
-        .ok_or_else(|| anyhow!("{}: no {what} column (looked for {defaults:?}); name it in the samples config", ds.root().display()))
+        .ok_or_else(|| {
+            anyhow!(
+                "{}: no {what} column (looked for {defaults:?}); name it in the samples config",
+                ds.root().display()
+            )
+        })
 }
 
 fn string_column(ep: &crate::dataset::Episode, name: &str) -> Result<Vec<String>> {
     let col = ep.column(name)?;
-    let c = arrow::compute::cast(col, &DataType::Utf8).with_context(|| format!("episode {}, column {name:?}: not text", ep.meta.index))?;
+    let c = arrow::compute::cast(col, &DataType::Utf8)
+        .with_context(|| format!("episode {}, column {name:?}: not text", ep.meta.index))?;
     let s = c.as_string::<i32>();
     if s.null_count() > 0 {
         bail!("episode {}, column {name:?}: has null rows", ep.meta.index);
@@ -174,7 +191,9 @@ impl SampleIndex {
         let events = read_events(&root)?;
         let mut vocabulary = BTreeMap::new();
         for e in &events {
-            vocabulary.entry(e.id).or_insert_with(|| (e.event.clone(), e.phrase.clone()));
+            vocabulary
+                .entry(e.id)
+                .or_insert_with(|| (e.event.clone(), e.phrase.clone()));
         }
         let cameras = match &cfg.cameras {
             Some(c) => c.clone(),
@@ -182,28 +201,49 @@ impl SampleIndex {
         };
         let mut camera_sizes = Vec::new();
         for c in &cameras {
-            let f = info.feature(c).ok_or_else(|| anyhow!("{}: camera {c:?} is not a feature (cameras: {:?})", root.display(), info.camera_keys()))?;
+            let f = info.feature(c).ok_or_else(|| {
+                anyhow!(
+                    "{}: camera {c:?} is not a feature (cameras: {:?})",
+                    root.display(),
+                    info.camera_keys()
+                )
+            })?;
             if !f.is_video() {
                 bail!("{}: camera {c:?} is stored as {:?}; the samples loader reads video features only (not implemented for image columns)", root.display(), f.dtype);
             }
-            let (h, w) = (f.shape.first().copied().unwrap_or(0), f.shape.get(1).copied().unwrap_or(0));
+            let (h, w) = (
+                f.shape.first().copied().unwrap_or(0),
+                f.shape.get(1).copied().unwrap_or(0),
+            );
             camera_sizes.push((w as u32, h as u32));
         }
         let state_cols = match &cfg.state {
             Some(s) => {
                 for c in s {
                     if info.feature(c).is_none() {
-                        bail!("{}: state column {c:?} named in the config is not a feature", root.display());
+                        bail!(
+                            "{}: state column {c:?} named in the config is not a feature",
+                            root.display()
+                        );
                     }
                 }
                 s.clone()
             }
-            None => vec![pick_column(ds, &None, &["observation.state", "state"], "state")?],
+            None => vec![pick_column(
+                ds,
+                &None,
+                &["observation.state", "state"],
+                "state",
+            )?],
         };
         let action_col = pick_column(ds, &cfg.action, &["action", "actions"], "action")?;
         let has_ts = info.feature("timestamp").is_some();
         let has_task_index = info.feature("task_index").is_some();
-        let mut cols: Vec<&str> = vec![cfg.label_column.as_str(), cfg.history_column.as_str(), action_col.as_str()];
+        let mut cols: Vec<&str> = vec![
+            cfg.label_column.as_str(),
+            cfg.history_column.as_str(),
+            action_col.as_str(),
+        ];
         cols.extend(state_cols.iter().map(String::as_str));
         if has_ts {
             cols.push("timestamp");
@@ -250,14 +290,19 @@ impl SampleIndex {
                     Some(t) => t.clone(),
                     None if has_task_index => {
                         let ti = crate::dataset::meta::as_i64_vec(ep.column("task_index")?)?;
-                        ti.first().and_then(|&k| ds.meta.tasks.get(k as usize)).cloned().unwrap_or_default()
+                        ti.first()
+                            .and_then(|&k| ds.meta.tasks.get(k as usize))
+                            .cloned()
+                            .unwrap_or_default()
                     }
                     None => String::new(),
                 };
                 let videos = cameras
                     .iter()
                     .map(|c| {
-                        ep.meta.videos.get(c).cloned().ok_or_else(|| anyhow!("episode {i}: no video segment for camera {c:?}"))
+                        ep.meta.videos.get(c).cloned().ok_or_else(|| {
+                            anyhow!("episode {i}: no video segment for camera {c:?}")
+                        })
                     })
                     .collect::<Result<Vec<_>>>()?;
                 let mut decisive = vec![false; n];
@@ -283,7 +328,20 @@ impl SampleIndex {
                 let windows = windows_from_labels(&labels, cfg.keyframe_window);
                 let events = by_ep.get(&(i as i64)).cloned().unwrap_or_default();
                 Ok((
-                    EpisodeIndex { episode: i, len: n, task, labels, history, timestamps, state, actions, windows, events, decisive, videos },
+                    EpisodeIndex {
+                        episode: i,
+                        len: n,
+                        task,
+                        labels,
+                        history,
+                        timestamps,
+                        state,
+                        actions,
+                        windows,
+                        events,
+                        decisive,
+                        videos,
+                    },
                     weights,
                     state_dim,
                     action_dim,
@@ -297,7 +355,10 @@ impl SampleIndex {
             let (e, w, sd, ad) = r?;
             all_weights.push(w);
             if *state_dim.get_or_insert(sd) != sd || *action_dim.get_or_insert(ad) != ad {
-                bail!("episode {}: state/action widths {sd}/{ad} differ from earlier episodes", e.episode);
+                bail!(
+                    "episode {}: state/action widths {sd}/{ad} differ from earlier episodes",
+                    e.episode
+                );
             }
             episodes.push(e);
         }
@@ -345,18 +406,28 @@ impl SampleIndex {
 
     /// The sampling weight of a global frame.
     pub fn weight(&self, global: usize) -> f64 {
-        self.cumulative[global] - if global == 0 { 0.0 } else { self.cumulative[global - 1] }
+        self.cumulative[global]
+            - if global == 0 {
+                0.0
+            } else {
+                self.cumulative[global - 1]
+            }
     }
 
     /// Weighted draw with replacement: draw `i` of `seed` gives a global frame, the same on any thread.
     pub fn draw(&self, seed: u64, i: u64) -> usize {
         let total = *self.cumulative.last().expect("non-empty index");
         let u = unit_f64(seed, i, 0) * total;
-        self.cumulative.partition_point(|&c| c <= u).min(self.cumulative.len() - 1)
+        self.cumulative
+            .partition_point(|&c| c <= u)
+            .min(self.cumulative.len() - 1)
     }
 
     pub fn decisive_frames(&self) -> usize {
-        self.episodes.iter().map(|e| e.decisive.iter().filter(|&&d| d).count()).sum()
+        self.episodes
+            .iter()
+            .map(|e| e.decisive.iter().filter(|&&d| d).count())
+            .sum()
     }
 
     /// Expected share of draws that land on a decisive frame (their weight over the total).
@@ -380,6 +451,9 @@ impl SampleIndex {
         if id < 0 {
             return "null".into();
         }
-        self.vocabulary.get(&id).map(|(n, _)| n.clone()).unwrap_or_else(|| format!("id{id}"))
+        self.vocabulary
+            .get(&id)
+            .map(|(n, _)| n.clone())
+            .unwrap_or_else(|| format!("id{id}"))
     }
 }

@@ -47,7 +47,10 @@ pub struct FrameCache {
 
 impl FrameCache {
     pub fn new(budget_bytes: usize) -> FrameCache {
-        FrameCache { budget: budget_bytes, ..Default::default() }
+        FrameCache {
+            budget: budget_bytes,
+            ..Default::default()
+        }
     }
     pub fn get(&mut self, k: &FrameKey) -> Option<Arc<Native>> {
         self.tick += 1;
@@ -67,7 +70,9 @@ impl FrameCache {
         self.map.insert(k, (v, self.tick));
         self.lru.insert(self.tick, k);
         while self.bytes > self.budget {
-            let Some((_, old)) = self.lru.pop_first() else { break };
+            let Some((_, old)) = self.lru.pop_first() else {
+                break;
+            };
             if let Some((v, _)) = self.map.remove(&old) {
                 self.bytes -= v.data.len();
             }
@@ -138,8 +143,17 @@ pub struct Loader {
 
 impl Loader {
     /// `threads` 0 takes `cfg.loader.threads`, and 0 there one per core.
-    pub fn new(index: Arc<SampleIndex>, cfg: SamplesConfig, threads: usize, skip_bad_frames: bool) -> Result<Loader> {
-        let n = if threads > 0 { threads } else { cfg.loader.threads };
+    pub fn new(
+        index: Arc<SampleIndex>,
+        cfg: SamplesConfig,
+        threads: usize,
+        skip_bad_frames: bool,
+    ) -> Result<Loader> {
+        let n = if threads > 0 {
+            threads
+        } else {
+            cfg.loader.threads
+        };
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(n)
             .thread_name(|i| format!("unimem-samples-{i}"))
@@ -165,19 +179,27 @@ impl Loader {
 
     /// Bytes held by the (native, resized) frame caches.
     pub fn cache_bytes(&self) -> (usize, usize) {
-        (self.cache.lock().map(|c| c.bytes()).unwrap_or(0), self.resized.lock().map(|c| c.bytes()).unwrap_or(0))
+        (
+            self.cache.lock().map(|c| c.bytes()).unwrap_or(0),
+            self.resized.lock().map(|c| c.bytes()).unwrap_or(0),
+        )
     }
 
     /// Bytes of one batch's images.
     pub fn batch_bytes(&self) -> usize {
         let [w, h] = self.cfg.image_size;
-        self.cfg.loader.batch_size * self.index.cameras.len() * self.cfg.frames_per_camera() * (w * h * 3) as usize
+        self.cfg.loader.batch_size
+            * self.index.cameras.len()
+            * self.cfg.frames_per_camera()
+            * (w * h * 3) as usize
     }
 
     /// Batch `number`: draws `number*B .. (number+1)*B` of the sampler.
     pub fn batch(&self, number: u64) -> Result<Batch> {
         let b = self.cfg.loader.batch_size as u64;
-        let plans: Vec<SamplePlan> = (number * b..(number + 1) * b).map(|d| plan_draw(&self.index, &self.cfg, d)).collect();
+        let plans: Vec<SamplePlan> = (number * b..(number + 1) * b)
+            .map(|d| plan_draw(&self.index, &self.cfg, d))
+            .collect();
         let mut batch = self.load(plans)?;
         batch.number = number;
         Ok(batch)
@@ -188,19 +210,32 @@ impl Loader {
         let [w, h] = self.cfg.image_size;
         let fb = (w * h * 3) as usize;
         let ncam = self.index.cameras.len();
-        let slots = plans.first().map(|p| p.slots.first().map_or(0, Vec::len)).unwrap_or(0);
+        let slots = plans
+            .first()
+            .map(|p| p.slots.first().map_or(0, Vec::len))
+            .unwrap_or(0);
         // Frames this batch needs, resized; kept here so that eviction cannot lose them mid-batch.
         let mut ready: HashMap<FrameKey, Arc<Native>> = HashMap::new();
         let mut native: Vec<(FrameKey, Arc<Native>)> = Vec::new();
         let mut missing: BTreeMap<(usize, usize), Vec<usize>> = BTreeMap::new();
         {
-            let mut resized = self.resized.lock().map_err(|_| anyhow!("frame cache lock poisoned"))?;
-            let mut cache = self.cache.lock().map_err(|_| anyhow!("frame cache lock poisoned"))?;
+            let mut resized = self
+                .resized
+                .lock()
+                .map_err(|_| anyhow!("frame cache lock poisoned"))?;
+            let mut cache = self
+                .cache
+                .lock()
+                .map_err(|_| anyhow!("frame cache lock poisoned"))?;
             let mut seen = std::collections::HashSet::new();
             for p in &plans {
                 for (c, s) in p.slots.iter().enumerate() {
                     for f in s.iter().filter_map(|s| s.source()) {
-                        let k = FrameKey { camera: c, episode: p.episode, frame: f };
+                        let k = FrameKey {
+                            camera: c,
+                            episode: p.episode,
+                            frame: f,
+                        };
                         if !seen.insert(k) {
                             continue;
                         }
@@ -224,11 +259,18 @@ impl Loader {
                 (k, v)
             })
             .collect();
-        let decoded: Vec<Result<Decoded>> =
-            self.pool.install(|| groups.par_iter().map(|((c, e), frames)| self.decode_group(*c, *e, frames)).collect());
+        let decoded: Vec<Result<Decoded>> = self.pool.install(|| {
+            groups
+                .par_iter()
+                .map(|((c, e), frames)| self.decode_group(*c, *e, frames))
+                .collect()
+        });
         let mut skipped = 0;
         {
-            let mut cache = self.cache.lock().map_err(|_| anyhow!("frame cache lock poisoned"))?;
+            let mut cache = self
+                .cache
+                .lock()
+                .map_err(|_| anyhow!("frame cache lock poisoned"))?;
             for r in decoded {
                 let (frames, sk) = r?;
                 skipped += sk;
@@ -245,14 +287,20 @@ impl Loader {
                 .map(|(k, src)| {
                     let (fw, fh) = fit(src.width, src.height, w, h, resize);
                     let r = scale(src, fw, fh).with_context(|| {
-                        format!("episode {}, camera {}, frame {}: resizing", k.episode, self.index.cameras[k.camera], k.frame)
+                        format!(
+                            "episode {}, camera {}, frame {}: resizing",
+                            k.episode, self.index.cameras[k.camera], k.frame
+                        )
                     })?;
                     Ok((*k, r))
                 })
                 .collect::<Result<Vec<_>>>()
         })?;
         {
-            let mut resized = self.resized.lock().map_err(|_| anyhow!("frame cache lock poisoned"))?;
+            let mut resized = self
+                .resized
+                .lock()
+                .map_err(|_| anyhow!("frame cache lock poisoned"))?;
             for (k, v) in scaled {
                 resized.insert(k, v.clone());
                 ready.insert(k, v);
@@ -261,23 +309,51 @@ impl Loader {
         let per_sample = ncam * slots * fb;
         let mut images = vec![0u8; plans.len() * per_sample];
         self.pool.install(|| {
-            images.par_chunks_mut(per_sample.max(1)).zip(plans.par_iter()).for_each(|(out, p)| {
-                for (c, s) in p.slots.iter().enumerate() {
-                    for (j, slot) in s.iter().enumerate() {
-                        if let Some(f) = slot.source() {
-                            let k = FrameKey { camera: c, episode: p.episode, frame: f };
-                            place(&ready[&k], &mut out[(c * slots + j) * fb..(c * slots + j + 1) * fb], w, h);
+            images
+                .par_chunks_mut(per_sample.max(1))
+                .zip(plans.par_iter())
+                .for_each(|(out, p)| {
+                    for (c, s) in p.slots.iter().enumerate() {
+                        for (j, slot) in s.iter().enumerate() {
+                            if let Some(f) = slot.source() {
+                                let k = FrameKey {
+                                    camera: c,
+                                    episode: p.episode,
+                                    frame: f,
+                                };
+                                place(
+                                    &ready[&k],
+                                    &mut out[(c * slots + j) * fb..(c * slots + j + 1) * fb],
+                                    w,
+                                    h,
+                                );
+                            }
                         }
                     }
-                }
-            })
+                })
         });
-        self.stats.samples.fetch_add(plans.len() as u64, Ordering::Relaxed);
-        Ok(Batch { number: 0, plans, cameras: ncam, slots, width: w, height: h, images, skipped_frames: skipped })
+        self.stats
+            .samples
+            .fetch_add(plans.len() as u64, Ordering::Relaxed);
+        Ok(Batch {
+            number: 0,
+            plans,
+            cameras: ncam,
+            slots,
+            width: w,
+            height: h,
+            images,
+            skipped_frames: skipped,
+        })
     }
 
     fn take_reader(&self, path: &PathBuf) -> Result<VideoReader> {
-        if let Some(r) = self.readers.lock().ok().and_then(|mut m| m.get_mut(path).and_then(Vec::pop)) {
+        if let Some(r) = self
+            .readers
+            .lock()
+            .ok()
+            .and_then(|mut m| m.get_mut(path).and_then(Vec::pop))
+        {
             return Ok(r);
         }
         VideoReader::open(path)
@@ -298,13 +374,28 @@ impl Loader {
         let seg = &ep.videos[camera];
         let cam = &self.index.cameras[camera];
         let path = self.index.root.join(&seg.path);
-        let ts: Vec<f64> = frames.iter().map(|&f| seg.from_timestamp + ep.timestamps[f]).collect();
-        let mut reader = self.take_reader(&path).with_context(|| format!("episode {episode}, camera {cam}"))?;
+        let ts: Vec<f64> = frames
+            .iter()
+            .map(|&f| seg.from_timestamp + ep.timestamps[f])
+            .collect();
+        let mut reader = self
+            .take_reader(&path)
+            .with_context(|| format!("episode {episode}, camera {cam}"))?;
         let (nw, nh) = (reader.info().width, reader.info().height);
         let tol = self.cfg.tolerance_s;
         let mut out: Vec<(FrameKey, Arc<Native>)> = Vec::with_capacity(frames.len());
-        let key = |f: usize| FrameKey { camera, episode, frame: f };
-        let native = |fr: RgbFrame| Arc::new(Native { width: fr.width, height: fr.height, data: fr.data });
+        let key = |f: usize| FrameKey {
+            camera,
+            episode,
+            frame: f,
+        };
+        let native = |fr: RgbFrame| {
+            Arc::new(Native {
+                width: fr.width,
+                height: fr.height,
+                data: fr.data,
+            })
+        };
         // Seek when decoding from the keyframe before a target is cheaper than decoding through
         // from the previous target (short-GOP files), else decode on (long-GOP files).
         let fps = self.index.fps;
@@ -321,13 +412,16 @@ impl Loader {
                 j += 1;
             }
             // The run's first frame always seeks: a pooled reader may sit anywhere.
-            res = reader.frame_at(ts[i], tol, None).map(|fr| out.push((key(frames[i]), native(fr)))).and_then(|()| {
-                let base = i + 1;
-                reader.frames_at(&ts[base..j], tol, None, |k, fr| {
-                    out.push((key(frames[base + k]), native(fr)));
-                    Ok(())
-                })
-            });
+            res = reader
+                .frame_at(ts[i], tol, None)
+                .map(|fr| out.push((key(frames[i]), native(fr))))
+                .and_then(|()| {
+                    let base = i + 1;
+                    reader.frames_at(&ts[base..j], tol, None, |k, fr| {
+                        out.push((key(frames[base + k]), native(fr)));
+                        Ok(())
+                    })
+                });
             if res.is_err() {
                 break;
             }
@@ -348,13 +442,24 @@ impl Loader {
                     Ok(fr) => out.push((key(frames[i]), native(fr))),
                     Err(_) => {
                         skipped += 1;
-                        out.push((key(frames[i]), Arc::new(Native { width: nw, height: nh, data: vec![0u8; (nw * nh * 3) as usize] })));
+                        out.push((
+                            key(frames[i]),
+                            Arc::new(Native {
+                                width: nw,
+                                height: nh,
+                                data: vec![0u8; (nw * nh * 3) as usize],
+                            }),
+                        ));
                     }
                 }
             }
-            self.stats.skipped.fetch_add(skipped as u64, Ordering::Relaxed);
+            self.stats
+                .skipped
+                .fetch_add(skipped as u64, Ordering::Relaxed);
         }
-        self.stats.decoded.fetch_add(frames.len() as u64, Ordering::Relaxed);
+        self.stats
+            .decoded
+            .fetch_add(frames.len() as u64, Ordering::Relaxed);
         self.give_reader(reader);
         Ok((out, skipped))
     }
@@ -379,7 +484,11 @@ impl Loader {
                 }
             })
             .expect("spawning the prefetch thread");
-        Stream { rx: Some(rx), stop, handle: Some(handle) }
+        Stream {
+            rx: Some(rx),
+            stop,
+            handle: Some(handle),
+        }
     }
 }
 
@@ -389,7 +498,10 @@ pub fn fit(w: u32, h: u32, tw: u32, th: u32, resize: Resize) -> (u32, u32) {
         Resize::Stretch => (tw, th),
         Resize::Letterbox => {
             let ratio = (w as f64 / tw as f64).max(h as f64 / th as f64);
-            (((w as f64 / ratio) as u32).clamp(1, tw), ((h as f64 / ratio) as u32).clamp(1, th))
+            (
+                ((w as f64 / ratio) as u32).clamp(1, tw),
+                ((h as f64 / ratio) as u32).clamp(1, th),
+            )
         }
     }
 }
@@ -411,13 +523,32 @@ fn scale(src: &Native, fw: u32, fh: u32) -> Result<Arc<Native>> {
     if (src.width, src.height) == (fw, fh) {
         return Ok(Arc::new(src.clone()));
     }
-    let (sw, sh, fwu, fhu) = (src.width as usize, src.height as usize, fw as usize, fh as usize);
+    let (sw, sh, fwu, fhu) = (
+        src.width as usize,
+        src.height as usize,
+        fw as usize,
+        fh as usize,
+    );
     SCALER.with(|cell| {
         let mut cell = cell.borrow_mut();
         let key = (src.width, src.height, fw, fh);
         if cell.as_ref().is_none_or(|s| s.key != key) {
-            let ctx = scaling::Context::get(Pixel::RGB24, src.width, src.height, Pixel::RGB24, fw, fh, scaling::Flags::BILINEAR)
-                .map_err(|e| anyhow!("swscale rgb24 {}x{} -> {fw}x{fh}: {e}", src.width, src.height))?;
+            let ctx = scaling::Context::get(
+                Pixel::RGB24,
+                src.width,
+                src.height,
+                Pixel::RGB24,
+                fw,
+                fh,
+                scaling::Flags::BILINEAR,
+            )
+            .map_err(|e| {
+                anyhow!(
+                    "swscale rgb24 {}x{} -> {fw}x{fh}: {e}",
+                    src.width,
+                    src.height
+                )
+            })?;
             *cell = Some(RgbScaler {
                 key,
                 ctx,
@@ -429,16 +560,23 @@ fn scale(src: &Native, fw: u32, fh: u32) -> Result<Arc<Native>> {
         let stride = s.src.stride(0);
         let plane = s.src.data_mut(0);
         for y in 0..sh {
-            plane[y * stride..y * stride + sw * 3].copy_from_slice(&src.data[y * sw * 3..(y + 1) * sw * 3]);
+            plane[y * stride..y * stride + sw * 3]
+                .copy_from_slice(&src.data[y * sw * 3..(y + 1) * sw * 3]);
         }
-        s.ctx.run(&s.src, &mut s.dst).map_err(|e| anyhow!("swscale run: {e}"))?;
+        s.ctx
+            .run(&s.src, &mut s.dst)
+            .map_err(|e| anyhow!("swscale run: {e}"))?;
         let stride = s.dst.stride(0);
         let plane = s.dst.data(0);
         let mut data = Vec::with_capacity(fwu * fhu * 3);
         for y in 0..fhu {
             data.extend_from_slice(&plane[y * stride..y * stride + fwu * 3]);
         }
-        Ok(Arc::new(Native { width: fw, height: fh, data }))
+        Ok(Arc::new(Native {
+            width: fw,
+            height: fh,
+            data,
+        }))
     })
 }
 

@@ -42,7 +42,9 @@ pub mod rng {
 
     impl SampleRng {
         pub fn new(seed: u64, draw: u64) -> SampleRng {
-            SampleRng { state: hash3(seed, draw, 1) }
+            SampleRng {
+                state: hash3(seed, draw, 1),
+            }
         }
         pub fn next_u64(&mut self) -> u64 {
             self.state = self.state.wrapping_add(0x9e37_79b9_7f4a_7c15);

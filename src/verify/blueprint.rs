@@ -3,8 +3,8 @@
 
 use anyhow::Result;
 use rerun::blueprint::{
-    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, StateTimelineView, Tabs, TextDocumentView,
-    TextLogView, TimePanel, TimeSeriesView, Vertical,
+    Blueprint, BlueprintActivation, ContainerLike, Horizontal, Spatial2DView, StateTimelineView,
+    Tabs, TextDocumentView, TextLogView, TimePanel, TimeSeriesView, Vertical,
 };
 use rerun::{EntityPath, RecordingStream};
 
@@ -30,34 +30,76 @@ pub fn episode_tab(l: &EpisodeLayout) -> ContainerLike {
         .cameras
         .iter()
         .map(|c| {
-            let short = c.last().map(|x| x.unescaped_str().to_string()).unwrap_or_default();
+            let short = c
+                .last()
+                .map(|x| x.unescaped_str().to_string())
+                .unwrap_or_default();
             Spatial2DView::new(short).with_origin(c.clone()).into()
         })
         .collect();
     let mut plots: Vec<ContainerLike> = Vec::new();
     let mut shares = Vec::new();
     if l.has_signals {
-        plots.push(TimeSeriesView::new("signals + event windows").with_origin(p.clone()).with_contents([q(p, "signals"), q(p, "labels/windows"), q(p, "labels/detections")]).into());
+        plots.push(
+            TimeSeriesView::new("signals + event windows")
+                .with_origin(p.clone())
+                .with_contents([
+                    q(p, "signals"),
+                    q(p, "labels/windows"),
+                    q(p, "labels/detections"),
+                ])
+                .into(),
+        );
         shares.push(3.0);
     }
     if l.has_labels {
-        plots.push(StateTimelineView::new("event spans").with_origin(p.clone()).with_contents([q(p, "labels/phase")]).into());
+        plots.push(
+            StateTimelineView::new("event spans")
+                .with_origin(p.clone())
+                .with_contents([q(p, "labels/phase")])
+                .into(),
+        );
         shares.push(1.0);
-        plots.push(TimeSeriesView::new("event id").with_origin(p.clone()).with_contents([q(p, "labels/event_id"), q(p, "labels/detections")]).into());
+        plots.push(
+            TimeSeriesView::new("event id")
+                .with_origin(p.clone())
+                .with_contents([q(p, "labels/event_id"), q(p, "labels/detections")])
+                .into(),
+        );
         shares.push(1.0);
     }
     if l.has_rules {
-        plots.push(TimeSeriesView::new("rule quantities").with_origin(p.clone()).with_contents([q(p, "rules/**")]).into());
+        plots.push(
+            TimeSeriesView::new("rule quantities")
+                .with_origin(p.clone())
+                .with_contents([q(p, "rules/**")])
+                .into(),
+        );
         shares.push(2.0);
     }
-    plots.push(TimeSeriesView::new("raw state/action").with_origin(p.clone()).with_contents([q(p, "raw")]).into());
+    plots.push(
+        TimeSeriesView::new("raw state/action")
+            .with_origin(p.clone())
+            .with_contents([q(p, "raw")])
+            .into(),
+    );
     shares.push(2.0);
     let text = Vertical::new([
-        TextDocumentView::new("History").with_origin(p.clone()).with_contents([q(p, "history")]).into(),
-        TextLogView::new("events, History, warnings").with_origin(p.clone()).with_contents([q(p, "log/**")]).into(),
+        TextDocumentView::new("History")
+            .with_origin(p.clone())
+            .with_contents([q(p, "history")])
+            .into(),
+        TextLogView::new("events, History, warnings")
+            .with_origin(p.clone())
+            .with_contents([q(p, "log/**")])
+            .into(),
     ])
     .with_row_shares([1.0, 5.0]);
-    let below = Horizontal::new([Vertical::new(plots).with_row_shares(shares).into(), text.into()]).with_column_shares([3.0, 1.0]);
+    let below = Horizontal::new([
+        Vertical::new(plots).with_row_shares(shares).into(),
+        text.into(),
+    ])
+    .with_column_shares([3.0, 1.0]);
     let mut rows: Vec<ContainerLike> = Vec::new();
     let mut row_shares = Vec::new();
     if !cams.is_empty() {
@@ -66,7 +108,10 @@ pub fn episode_tab(l: &EpisodeLayout) -> ContainerLike {
     }
     rows.push(below.into());
     row_shares.push(3.0);
-    Vertical::new(rows).with_row_shares(row_shares).with_name(name).into()
+    Vertical::new(rows)
+        .with_row_shares(row_shares)
+        .with_name(name)
+        .into()
 }
 
 /// Sends the layout into the recording and makes it active and default.
@@ -76,6 +121,12 @@ pub fn send(rec: &RecordingStream, episodes: &[EpisodeLayout]) -> Result<()> {
         .with_auto_views(false)
         .with_auto_layout(false)
         .with_time_panel(TimePanel::new().with_timeline("frame_index"));
-    bp.send(rec, BlueprintActivation { make_active: true, make_default: true })?;
+    bp.send(
+        rec,
+        BlueprintActivation {
+            make_active: true,
+            make_default: true,
+        },
+    )?;
     Ok(())
 }

@@ -111,7 +111,10 @@ pub struct EpisodeView {
 
 /// The message for a dataset without label columns.
 pub fn not_labeled_message(root: &Path, column: &str) -> String {
-    let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
+    let name = root
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "dataset".into());
     format!(
         "{}: not labeled (no `{column}` column). Label it first:\n  unimem label --task <TASK> --dataset {}\n\
 then verify the labeled copy:\n  unimem verify --dataset out/labeled/{name}\n\
@@ -141,11 +144,18 @@ fn infer_task(dir: &Path, events: &[StoredEvent]) -> Option<Task> {
 
 /// Opens the dataset without checking its video files: a missing mp4 becomes a warning later.
 pub fn open_dataset(root: &Path) -> Result<Dataset> {
-    Ok(Dataset { meta: Meta::load(root)? })
+    Ok(Dataset {
+        meta: Meta::load(root)?,
+    })
 }
 
 /// Writes the recording of `root` to `sink`. `progress` is called once per episode.
-pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn()) -> Result<VerifyReport> {
+pub fn record(
+    root: &Path,
+    sink: &Sink,
+    opts: &VerifyOptions,
+    progress: &dyn Fn(),
+) -> Result<VerifyReport> {
     let ds = open_dataset(root)?;
     let mut report = VerifyReport::default();
     let labeled = ds.meta.info.feature(&opts.label_column).is_some();
@@ -157,7 +167,10 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
         if p.is_file() {
             Some(read_events(&p)?)
         } else {
-            report.warnings.push(format!("{}: missing, so detections (trigger frames) are not shown; the label spans are", p.display()));
+            report.warnings.push(format!(
+                "{}: missing, so detections (trigger frames) are not shown; the label spans are",
+                p.display()
+            ));
             None
         }
     } else {
@@ -167,7 +180,9 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
     let task = match &opts.task {
         Some(n) => Some(label::load_task(&opts.tasks_dir, n)?),
         None => {
-            let t = stored_events.as_deref().and_then(|ev| infer_task(&opts.tasks_dir, ev));
+            let t = stored_events
+                .as_deref()
+                .and_then(|ev| infer_task(&opts.tasks_dir, ev));
             match &t {
                 Some(t) => report.notes.push(format!("task {} inferred from meta/events.jsonl (override with --task)", t.name)),
                 None => report.notes.push("no task given or inferred: rule diagnostics and missing-event checks are off (pass --task)".into()),
@@ -178,7 +193,11 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
     let labelers_all = label::load_labelers(&opts.labelers_dir).unwrap_or_default();
     let labeler: Option<Labeler> = match &opts.labeler {
         Some(n) => Some(label::load_labeler(&opts.labelers_dir, n)?),
-        None => match label::detect_labeler(&labelers_all, &label::run::feature_names(&ds), task.as_ref()) {
+        None => match label::detect_labeler(
+            &labelers_all,
+            &label::run::feature_names(&ds),
+            task.as_ref(),
+        ) {
             Ok(l) => Some(l.clone()),
             Err(e) if task.is_some() && opts.task.is_some() => return Err(e),
             Err(e) => {
@@ -193,19 +212,29 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
     report.task = task.as_ref().map(|t| t.name.clone());
     report.labeler = labeler.as_ref().map(|l| l.name.clone());
 
-    let which: Vec<usize> = opts.episodes.clone().unwrap_or_else(|| (0..ds.num_episodes()).collect());
+    let which: Vec<usize> = opts
+        .episodes
+        .clone()
+        .unwrap_or_else(|| (0..ds.num_episodes()).collect());
     for &i in &which {
         ds.episode_meta(i)?;
     }
 
-    let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| "dataset".into());
-    let builder = rerun::RecordingStreamBuilder::new("unimem_verify").recording_id(format!("unimem-verify-{name}"));
+    let name = root
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "dataset".into());
+    let builder = rerun::RecordingStreamBuilder::new("unimem_verify")
+        .recording_id(format!("unimem-verify-{name}"));
     let rec = match sink {
         Sink::File(p) => {
             if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
             }
-            builder.save(p).with_context(|| format!("creating {}", p.display()))?
+            builder
+                .save(p)
+                .with_context(|| format!("creating {}", p.display()))?
         }
         Sink::Spawn => {
             if find_on_path("rerun").is_none() {
@@ -215,7 +244,9 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
         }
         Sink::Connect(addr) => {
             let url = connect_url(addr);
-            builder.connect_grpc_opts(url.clone()).with_context(|| format!("connecting to {url}"))?
+            builder
+                .connect_grpc_opts(url.clone())
+                .with_context(|| format!("connecting to {url}"))?
         }
     };
 
@@ -227,11 +258,21 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
         let prefix = streams::episode_prefix(ep.meta.index);
         let times = streams::Times::of(&ep, ds.meta.info.fps)?;
 
-        streams::log_raw(&ctx, &prefix, &ep, &times, &[opts.label_column.as_str(), opts.history_column.as_str()])?;
+        streams::log_raw(
+            &ctx,
+            &prefix,
+            &ep,
+            &times,
+            &[opts.label_column.as_str(), opts.history_column.as_str()],
+        )?;
         let sig = match &labeler {
             Some(l) => {
                 let present = label::run::feature_names(&ds);
-                let cols: Vec<String> = l.columns(None).into_iter().filter(|c| present.contains(c)).collect();
+                let cols: Vec<String> = l
+                    .columns(None)
+                    .into_iter()
+                    .filter(|c| present.contains(c))
+                    .collect();
                 let raw = label::run::raw_episode(&ep, ds.meta.info.fps, &cols)?;
                 match l.extract(&raw, None) {
                     Ok(s) => Some(s),
@@ -248,7 +289,13 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
         }
 
         let live = match (&task, &sig) {
-            (Some(t), Some(s)) => match label::label_signals(t, s, &LabelOptions { diagnostics: opts.diagnostics }) {
+            (Some(t), Some(s)) => match label::label_signals(
+                t,
+                s,
+                &LabelOptions {
+                    diagnostics: opts.diagnostics,
+                },
+            ) {
                 Ok(l) => Some(l),
                 Err(e) => {
                     warnings.push(format!("re-running task {}: {e}", t.name));
@@ -266,7 +313,11 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
                 Vec::new()
             });
             if let Some(all) = &stored_events {
-                view.events = all.iter().filter(|e| e.episode_index == ep.meta.index).cloned().collect();
+                view.events = all
+                    .iter()
+                    .filter(|e| e.episode_index == ep.meta.index)
+                    .cloned()
+                    .collect();
             }
         } else if let Some(l) = &live {
             view.labels = l.labels.clone();
@@ -285,17 +336,29 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
                     history_from: r.history_from,
                 })
                 .collect();
-            warnings.push("labels shown are a live run of the rules (the dataset stores none)".into());
+            warnings
+                .push("labels shown are a live run of the rules (the dataset stores none)".into());
         }
         if let Some(l) = &live {
             view.missing = l.missing.clone();
             warnings.extend(l.warnings.iter().cloned());
             view.diagnostics = l.diagnostics.clone();
             if labeled && stored_events.is_some() {
-                let a: Vec<(&str, usize)> = view.events.iter().map(|e| (e.event.as_str(), e.trigger)).collect();
-                let b: Vec<(&str, usize)> = l.events.iter().map(|e| (e.event.as_str(), e.trigger)).collect();
+                let a: Vec<(&str, usize)> = view
+                    .events
+                    .iter()
+                    .map(|e| (e.event.as_str(), e.trigger))
+                    .collect();
+                let b: Vec<(&str, usize)> = l
+                    .events
+                    .iter()
+                    .map(|e| (e.event.as_str(), e.trigger))
+                    .collect();
                 if a != b {
-                    warnings.push(format!("stored detections {a:?} differ from a re-run of task {}: {b:?}", task.as_ref().map_or("", |t| t.name.as_str())));
+                    warnings.push(format!(
+                        "stored detections {a:?} differ from a re-run of task {}: {b:?}",
+                        task.as_ref().map_or("", |t| t.name.as_str())
+                    ));
                 }
             }
         }
@@ -303,9 +366,22 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
             warnings.push(format!("missing event {m}"));
         }
 
-        let cams = streams::log_cameras(&mut ctx, &prefix, &ep, &times, opts.decode_frames, &mut warnings)?;
-        report.video_streams += cams.iter().filter(|c| c.kind == streams::CameraKind::Video).count();
-        report.image_streams += cams.iter().filter(|c| c.kind != streams::CameraKind::Video).count();
+        let cams = streams::log_cameras(
+            &mut ctx,
+            &prefix,
+            &ep,
+            &times,
+            opts.decode_frames,
+            &mut warnings,
+        )?;
+        report.video_streams += cams
+            .iter()
+            .filter(|c| c.kind == streams::CameraKind::Video)
+            .count();
+        report.image_streams += cams
+            .iter()
+            .filter(|c| c.kind != streams::CameraKind::Video)
+            .count();
         if labeled || live.is_some() {
             streams::log_labels(&ctx, &prefix, &view, &times)?;
             streams::log_events(&ctx, &prefix, &view, &times)?;
@@ -320,7 +396,13 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
         report.episodes += 1;
         report.frames += ep.len();
         report.events += view.events.len();
-        report.warnings.extend(warnings.iter().map(|w| if w.starts_with("episode ") { w.clone() } else { format!("episode {i}: {w}") }));
+        report.warnings.extend(warnings.iter().map(|w| {
+            if w.starts_with("episode ") {
+                w.clone()
+            } else {
+                format!("episode {i}: {w}")
+            }
+        }));
         layouts.push(blueprint::EpisodeLayout {
             prefix,
             cameras: cams.iter().map(|c| c.entity.clone()).collect(),
@@ -335,7 +417,8 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
         rerun_log_global_warning(&rec, w)?;
     }
     blueprint::send(&rec, &layouts)?;
-    rec.flush_blocking().map_err(|e| anyhow!("flushing the recording: {e}"))?;
+    rec.flush_blocking()
+        .map_err(|e| anyhow!("flushing the recording: {e}"))?;
     drop(ctx);
     drop(rec);
     Ok(report)
@@ -343,17 +426,32 @@ pub fn record(root: &Path, sink: &Sink, opts: &VerifyOptions, progress: &dyn Fn(
 
 fn rerun_log_global_warning(rec: &rerun::RecordingStream, w: &str) -> Result<()> {
     rec.set_time_sequence("frame_index", 0);
-    rec.log("warnings", &rerun::TextLog::new(w.to_string()).with_level(rerun::TextLogLevel::WARN))?;
+    rec.log(
+        "warnings",
+        &rerun::TextLog::new(w.to_string()).with_level(rerun::TextLogLevel::WARN),
+    )?;
     Ok(())
 }
 
 fn string_column(ep: &crate::dataset::Episode, name: &str) -> Result<Vec<String>> {
     use arrow::array::{Array, AsArray};
     let col = ep.column(name)?;
-    let c = arrow::compute::cast(col, &arrow::datatypes::DataType::Utf8)
-        .map_err(|e| anyhow!("episode {}, column {name:?}: not a string column: {e}", ep.meta.index))?;
+    let c = arrow::compute::cast(col, &arrow::datatypes::DataType::Utf8).map_err(|e| {
+        anyhow!(
+            "episode {}, column {name:?}: not a string column: {e}",
+            ep.meta.index
+        )
+    })?;
     let s = c.as_string::<i32>();
-    Ok((0..s.len()).map(|i| if s.is_null(i) { String::new() } else { s.value(i).to_string() }).collect())
+    Ok((0..s.len())
+        .map(|i| {
+            if s.is_null(i) {
+                String::new()
+            } else {
+                s.value(i).to_string()
+            }
+        })
+        .collect())
 }
 
 /// `host:port` or a full `rerun+http://…/proxy` URL.
@@ -368,7 +466,9 @@ pub fn connect_url(addr: &str) -> String {
 /// First executable named `name` on PATH.
 pub fn find_on_path(name: &str) -> Option<PathBuf> {
     let path = std::env::var_os("PATH")?;
-    std::env::split_paths(&path).map(|d| d.join(name)).find(|p| p.is_file())
+    std::env::split_paths(&path)
+        .map(|d| d.join(name))
+        .find(|p| p.is_file())
 }
 
 /// The rerun CLI: `$UNIMEM_RERUN`, else `<crate>/.venv/bin/rerun`, else `rerun` on PATH.
@@ -396,5 +496,8 @@ pub(crate) fn video_users(ds: &Dataset) -> HashMap<PathBuf, usize> {
 
 /// Event id → name, from the events shown.
 pub(crate) fn id_names(view: &EpisodeView) -> BTreeMap<i64, String> {
-    view.events.iter().map(|e| (e.id, e.event.clone())).collect()
+    view.events
+        .iter()
+        .map(|e| (e.id, e.event.clone()))
+        .collect()
 }

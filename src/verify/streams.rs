@@ -18,7 +18,13 @@ use crate::label::{Diagnostics, Signals};
 pub const VIEWER_CODECS: &[&str] = &["av1", "h264", "hevc", "h265", "vp9"];
 
 /// Columns that are indices, not signals.
-const INDEX_COLUMNS: &[&str] = &["timestamp", "frame_index", "episode_index", "index", "task_index"];
+const INDEX_COLUMNS: &[&str] = &[
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+];
 
 pub struct Context<'a> {
     pub ds: &'a Dataset,
@@ -31,7 +37,13 @@ pub struct Context<'a> {
 
 impl<'a> Context<'a> {
     pub fn new(ds: &'a Dataset, rec: &'a RecordingStream) -> Self {
-        Context { ds, rec, assets: HashMap::new(), users: super::video_users(ds), video_bytes: 0 }
+        Context {
+            ds,
+            rec,
+            assets: HashMap::new(),
+            users: super::video_users(ds),
+            video_bytes: 0,
+        }
     }
 }
 
@@ -49,7 +61,10 @@ impl Times {
         } else {
             (0..n).map(|i| i as f64 / fps).collect()
         };
-        Ok(Times { frame_index: (0..n as i64).collect(), timestamp })
+        Ok(Times {
+            frame_index: (0..n as i64).collect(),
+            timestamp,
+        })
     }
     pub fn columns(&self) -> [TimeColumn; 2] {
         self.columns_at(&(0..self.frame_index.len()).collect::<Vec<_>>())
@@ -79,27 +94,51 @@ pub fn episode_prefix(index: i64) -> EntityPath {
 /// `prefix/a/b/…`, each part taken literally (dots, brackets and spaces are escaped).
 pub fn child(prefix: &EntityPath, parts: &[&str]) -> EntityPath {
     let mut v: Vec<EntityPathPart> = prefix.iter().cloned().collect();
-    v.extend(parts.iter().filter(|p| !p.is_empty()).map(|p| EntityPathPart::new(*p)));
+    v.extend(
+        parts
+            .iter()
+            .filter(|p| !p.is_empty())
+            .map(|p| EntityPathPart::new(*p)),
+    );
     EntityPath::new(v)
 }
 
-fn send_series(ctx: &Context, path: &EntityPath, times: &Times, dim: usize, values: &[f64], names: Vec<String>) -> Result<()> {
-    ctx.rec.log_static(path.clone(), &rerun::SeriesLines::new().with_names(names))?;
+fn send_series(
+    ctx: &Context,
+    path: &EntityPath,
+    times: &Times,
+    dim: usize,
+    values: &[f64],
+    names: Vec<String>,
+) -> Result<()> {
+    ctx.rec
+        .log_static(path.clone(), &rerun::SeriesLines::new().with_names(names))?;
     let n = times.len();
     ctx.rec.send_columns(
         path.clone(),
         times.columns(),
-        rerun::Scalars::update_fields().with_scalars(values.iter().copied()).columns(std::iter::repeat_n(dim, n))?,
+        rerun::Scalars::update_fields()
+            .with_scalars(values.iter().copied())
+            .columns(std::iter::repeat_n(dim, n))?,
     )?;
     Ok(())
 }
 
 /// Raw state/action: every numeric feature but the index columns, one line per dimension named
 /// `feature/name` from info.json, all in one entity (see [`send_group`] for why).
-pub fn log_raw(ctx: &Context, prefix: &EntityPath, ep: &Episode, times: &Times, skip: &[&str]) -> Result<()> {
+pub fn log_raw(
+    ctx: &Context,
+    prefix: &EntityPath,
+    ep: &Episode,
+    times: &Times,
+    skip: &[&str],
+) -> Result<()> {
     let mut cols: Vec<(String, Vec<f64>)> = Vec::new();
     for f in &ctx.ds.meta.info.features {
-        if !f.is_numeric() || INDEX_COLUMNS.contains(&f.name.as_str()) || skip.contains(&f.name.as_str()) {
+        if !f.is_numeric()
+            || INDEX_COLUMNS.contains(&f.name.as_str())
+            || skip.contains(&f.name.as_str())
+        {
             continue;
         }
         if ep.batch.column_by_name(&f.name).is_none() {
@@ -109,19 +148,29 @@ pub fn log_raw(ctx: &Context, prefix: &EntityPath, ep: &Episode, times: &Times, 
         let names = match f.dim_names() {
             Some(n) if n.len() == dim => n.into_iter().map(|d| format!("{}/{d}", f.name)).collect(),
             _ if dim == 1 => vec![f.name.clone()],
-            _ => (0..dim).map(|k| format!("{}[{k}]", f.name)).collect::<Vec<_>>(),
+            _ => (0..dim)
+                .map(|k| format!("{}[{k}]", f.name))
+                .collect::<Vec<_>>(),
         };
         for (k, name) in names.into_iter().enumerate() {
             cols.push((name, values.iter().skip(k).step_by(dim).copied().collect()));
         }
     }
-    let cols: Vec<(String, &[f64])> = cols.iter().map(|(a, b)| (a.clone(), b.as_slice())).collect();
+    let cols: Vec<(String, &[f64])> = cols
+        .iter()
+        .map(|(a, b)| (a.clone(), b.as_slice()))
+        .collect();
     send_group(ctx, &child(prefix, &["raw"]), times, &cols)
 }
 
 /// Several same-length series as one multi-line entity: one row id and time per frame instead of
 /// one per series, which keeps the .rrd close to the payload.
-fn send_group(ctx: &Context, path: &EntityPath, times: &Times, cols: &[(String, &[f64])]) -> Result<()> {
+fn send_group(
+    ctx: &Context,
+    path: &EntityPath,
+    times: &Times,
+    cols: &[(String, &[f64])],
+) -> Result<()> {
     let n = times.len();
     let cols: Vec<&(String, &[f64])> = cols.iter().filter(|(_, v)| v.len() == n).collect();
     if cols.is_empty() {
@@ -131,7 +180,14 @@ fn send_group(ctx: &Context, path: &EntityPath, times: &Times, cols: &[(String, 
     for f in 0..n {
         flat.extend(cols.iter().map(|(_, v)| v[f]));
     }
-    send_series(ctx, path, times, cols.len(), &flat, cols.iter().map(|(name, _)| name.clone()).collect())
+    send_series(
+        ctx,
+        path,
+        times,
+        cols.len(),
+        &flat,
+        cols.iter().map(|(name, _)| name.clone()).collect(),
+    )
 }
 
 /// Every signal the labeler defines, one line each named `name [unit]`, in one entity.
@@ -139,7 +195,15 @@ pub fn log_signals(ctx: &Context, prefix: &EntityPath, sig: &Signals, times: &Ti
     let cols: Vec<(String, &[f64])> = sig
         .map
         .iter()
-        .map(|(name, v)| (format!("{name} [{}]", sig.units.get(name).map(String::as_str).unwrap_or("raw")), v.as_slice()))
+        .map(|(name, v)| {
+            (
+                format!(
+                    "{name} [{}]",
+                    sig.units.get(name).map(String::as_str).unwrap_or("raw")
+                ),
+                v.as_slice(),
+            )
+        })
         .collect();
     send_group(ctx, &child(prefix, &["signals"]), times, &cols)
 }
@@ -147,16 +211,35 @@ pub fn log_signals(ctx: &Context, prefix: &EntityPath, sig: &Signals, times: &Ti
 /// The event id per frame (-1 = none), the spans as a state lane (StateTimeline view) and, per
 /// event, a thick line over its windows (NaN elsewhere) that sits with the signals, plus a point
 /// per detection.
-pub fn log_labels(ctx: &Context, prefix: &EntityPath, view: &EpisodeView, times: &Times) -> Result<()> {
+pub fn log_labels(
+    ctx: &Context,
+    prefix: &EntityPath,
+    view: &EpisodeView,
+    times: &Times,
+) -> Result<()> {
     let n = times.len().min(view.labels.len());
     let rows: Vec<usize> = (0..n).collect();
     let ids: Vec<f64> = view.labels[..n].iter().map(|&v| v as f64).collect();
     let p = child(prefix, &["labels", "event_id"]);
-    ctx.rec.log_static(p.clone(), &rerun::SeriesLines::new().with_names(["event id (-1 = none)"]))?;
-    ctx.rec.send_columns(p, times.columns_at(&rows), rerun::Scalars::update_fields().with_scalars(ids).columns_of_unit_batches()?)?;
+    ctx.rec.log_static(
+        p.clone(),
+        &rerun::SeriesLines::new().with_names(["event id (-1 = none)"]),
+    )?;
+    ctx.rec.send_columns(
+        p,
+        times.columns_at(&rows),
+        rerun::Scalars::update_fields()
+            .with_scalars(ids)
+            .columns_of_unit_batches()?,
+    )?;
 
     let names = super::id_names(view);
-    let name_of = |id: i64| names.get(&id).cloned().unwrap_or_else(|| format!("id {id}"));
+    let name_of = |id: i64| {
+        names
+            .get(&id)
+            .cloned()
+            .unwrap_or_else(|| format!("id {id}"))
+    };
     let phase = child(prefix, &["labels", "phase"]);
     let mut prev: Option<i64> = None;
     for (f, &id) in view.labels[..n].iter().enumerate() {
@@ -166,13 +249,20 @@ pub fn log_labels(ctx: &Context, prefix: &EntityPath, view: &EpisodeView, times:
         prev = Some(id);
         times.set(ctx.rec, f);
         // A null state (documented as a gap) fails `rerun rrd verify` 0.36.3, so "no event" is a lane value.
-        let state = if id >= 0 { name_of(id) } else { "(none)".to_string() };
-        ctx.rec.log(phase.clone(), &rerun::StateChange::single(state))?;
+        let state = if id >= 0 {
+            name_of(id)
+        } else {
+            "(none)".to_string()
+        };
+        ctx.rec
+            .log(phase.clone(), &rerun::StateChange::single(state))?;
     }
 
     let mut by_event: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
     for e in &view.events {
-        let v = by_event.entry(e.event.as_str()).or_insert_with(|| vec![f64::NAN; n]);
+        let v = by_event
+            .entry(e.event.as_str())
+            .or_insert_with(|| vec![f64::NAN; n]);
         if let (Some(a), Some(b)) = (e.window_start, e.window_end) {
             for x in v.iter_mut().take(b.min(n.saturating_sub(1)) + 1).skip(a) {
                 *x = e.id as f64;
@@ -181,24 +271,57 @@ pub fn log_labels(ctx: &Context, prefix: &EntityPath, view: &EpisodeView, times:
     }
     if !by_event.is_empty() {
         let p = child(prefix, &["labels", "windows"]);
-        let cols: Vec<(String, &[f64])> = by_event.iter().map(|(ev, v)| (format!("{ev} window"), v.as_slice())).collect();
+        let cols: Vec<(String, &[f64])> = by_event
+            .iter()
+            .map(|(ev, v)| (format!("{ev} window"), v.as_slice()))
+            .collect();
         send_group(ctx, &p, times, &cols)?;
-        ctx.rec.log_static(p, &rerun::SeriesLines::new().with_names(cols.iter().map(|c| c.0.clone())).with_widths(vec![6.0f32; cols.len()]))?;
+        ctx.rec.log_static(
+            p,
+            &rerun::SeriesLines::new()
+                .with_names(cols.iter().map(|c| c.0.clone()))
+                .with_widths(vec![6.0f32; cols.len()]),
+        )?;
     }
 
-    let det: Vec<usize> = view.events.iter().map(|e| e.trigger).filter(|&t| t < n).collect();
+    let det: Vec<usize> = view
+        .events
+        .iter()
+        .map(|e| e.trigger)
+        .filter(|&t| t < n)
+        .collect();
     if !det.is_empty() {
         let p = child(prefix, &["labels", "detections"]);
-        ctx.rec.log_static(p.clone(), &rerun::SeriesPoints::new().with_names(["detection"]).with_marker_sizes([6.0f32]))?;
-        let vals: Vec<f64> = view.events.iter().filter(|e| e.trigger < n).map(|e| e.id as f64).collect();
-        ctx.rec.send_columns(p, times.columns_at(&det), rerun::Scalars::update_fields().with_scalars(vals).columns_of_unit_batches()?)?;
+        ctx.rec.log_static(
+            p.clone(),
+            &rerun::SeriesPoints::new()
+                .with_names(["detection"])
+                .with_marker_sizes([6.0f32]),
+        )?;
+        let vals: Vec<f64> = view
+            .events
+            .iter()
+            .filter(|e| e.trigger < n)
+            .map(|e| e.id as f64)
+            .collect();
+        ctx.rec.send_columns(
+            p,
+            times.columns_at(&det),
+            rerun::Scalars::update_fields()
+                .with_scalars(vals)
+                .columns_of_unit_batches()?,
+        )?;
     }
     Ok(())
 }
 
 /// The text of one detection, e.g. "scooped beans @ 312 (window 307–332)".
 pub fn event_text(e: &super::StoredEvent) -> String {
-    let what = if e.phrase.is_empty() { e.event.as_str() } else { e.phrase.as_str() };
+    let what = if e.phrase.is_empty() {
+        e.event.as_str()
+    } else {
+        e.phrase.as_str()
+    };
     match (e.window_start, e.window_end) {
         (Some(a), Some(b)) => format!("{what} @ {} (window {a}–{b})", e.trigger),
         _ => format!("{what} @ {} (window clamped away)", e.trigger),
@@ -206,18 +329,31 @@ pub fn event_text(e: &super::StoredEvent) -> String {
 }
 
 /// One INFO text entry per detection, at its trigger frame.
-pub fn log_events(ctx: &Context, prefix: &EntityPath, view: &EpisodeView, times: &Times) -> Result<()> {
+pub fn log_events(
+    ctx: &Context,
+    prefix: &EntityPath,
+    view: &EpisodeView,
+    times: &Times,
+) -> Result<()> {
     let p = child(prefix, &["log", "events"]);
     for e in &view.events {
         times.set(ctx.rec, e.trigger.min(times.len().saturating_sub(1)));
-        ctx.rec.log(p.clone(), &rerun::TextLog::new(event_text(e)).with_level(rerun::TextLogLevel::INFO))?;
+        ctx.rec.log(
+            p.clone(),
+            &rerun::TextLog::new(event_text(e)).with_level(rerun::TextLogLevel::INFO),
+        )?;
     }
     Ok(())
 }
 
 /// The History string: a text entry where it changes, and a text document that always shows
 /// the current one.
-pub fn log_history(ctx: &Context, prefix: &EntityPath, view: &EpisodeView, times: &Times) -> Result<()> {
+pub fn log_history(
+    ctx: &Context,
+    prefix: &EntityPath,
+    view: &EpisodeView,
+    times: &Times,
+) -> Result<()> {
     let log = child(prefix, &["log", "history"]);
     let doc = child(prefix, &["history"]);
     let mut prev: Option<&str> = None;
@@ -227,28 +363,45 @@ pub fn log_history(ctx: &Context, prefix: &EntityPath, view: &EpisodeView, times
         }
         prev = Some(h);
         times.set(ctx.rec, f);
-        ctx.rec.log(log.clone(), &rerun::TextLog::new(h.clone()).with_level(rerun::TextLogLevel::INFO))?;
-        ctx.rec.log(doc.clone(), &rerun::TextDocument::new(h.clone()))?;
+        ctx.rec.log(
+            log.clone(),
+            &rerun::TextLog::new(h.clone()).with_level(rerun::TextLogLevel::INFO),
+        )?;
+        ctx.rec
+            .log(doc.clone(), &rerun::TextDocument::new(h.clone()))?;
     }
     Ok(())
 }
 
 /// Missing events and warnings: WARN entries at frame 0 of the episode.
-pub fn log_warnings(ctx: &Context, prefix: &EntityPath, warnings: &[String], times: &Times) -> Result<()> {
+pub fn log_warnings(
+    ctx: &Context,
+    prefix: &EntityPath,
+    warnings: &[String],
+    times: &Times,
+) -> Result<()> {
     if times.is_empty() {
         return Ok(());
     }
     let p = child(prefix, &["log", "warnings"]);
     times.set(ctx.rec, 0);
     for w in warnings {
-        ctx.rec.log(p.clone(), &rerun::TextLog::new(w.clone()).with_level(rerun::TextLogLevel::WARN))?;
+        ctx.rec.log(
+            p.clone(),
+            &rerun::TextLog::new(w.clone()).with_level(rerun::TextLogLevel::WARN),
+        )?;
     }
     Ok(())
 }
 
 /// The rules' intermediate quantities: per-frame series as lines, scalar values (limits,
 /// levels) as constant lines, frames/lists/groups as DEBUG text at the frames they name.
-pub fn log_diagnostics(ctx: &Context, prefix: &EntityPath, d: &Diagnostics, times: &Times) -> Result<()> {
+pub fn log_diagnostics(
+    ctx: &Context,
+    prefix: &EntityPath,
+    d: &Diagnostics,
+    times: &Times,
+) -> Result<()> {
     let n = times.len();
     let split = |name: &str| -> (String, String) {
         match name.split_once('.') {
@@ -259,15 +412,24 @@ pub fn log_diagnostics(ctx: &Context, prefix: &EntityPath, d: &Diagnostics, time
     // One entity per step: its per-frame series, then its scalar values as constant lines.
     let mut steps: std::collections::BTreeMap<String, Vec<(String, Vec<f64>)>> = Default::default();
     for (name, vals) in &d.series {
-        steps.entry(split(name).0).or_default().push((name.clone(), vals.clone()));
+        steps
+            .entry(split(name).0)
+            .or_default()
+            .push((name.clone(), vals.clone()));
     }
     for (name, v) in &d.values {
         if let Some(v) = v.filter(|v| v.is_finite()) {
-            steps.entry(split(name).0).or_default().push((format!("{name} = {v}"), vec![v; n]));
+            steps
+                .entry(split(name).0)
+                .or_default()
+                .push((format!("{name} = {v}"), vec![v; n]));
         }
     }
     for (step, cols) in &steps {
-        let cols: Vec<(String, &[f64])> = cols.iter().map(|(a, b)| (a.clone(), b.as_slice())).collect();
+        let cols: Vec<(String, &[f64])> = cols
+            .iter()
+            .map(|(a, b)| (a.clone(), b.as_slice()))
+            .collect();
         send_group(ctx, &child(prefix, &["rules", step]), times, &cols)?;
     }
     let p = child(prefix, &["log", "rules"]);
@@ -278,16 +440,27 @@ pub fn log_diagnostics(ctx: &Context, prefix: &EntityPath, d: &Diagnostics, time
             Some(f) => format!("{name} = frame {f}"),
             None => format!("{name} = none"),
         };
-        ctx.rec.log(p.clone(), &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG))?;
+        ctx.rec.log(
+            p.clone(),
+            &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::DEBUG),
+        )?;
     }
     if n > 0 {
         times.set(ctx.rec, 0);
         for (name, l) in &d.lists {
-            ctx.rec.log(p.clone(), &rerun::TextLog::new(format!("{name} = frames {l:?}")).with_level(rerun::TextLogLevel::DEBUG))?;
+            ctx.rec.log(
+                p.clone(),
+                &rerun::TextLog::new(format!("{name} = frames {l:?}"))
+                    .with_level(rerun::TextLogLevel::DEBUG),
+            )?;
         }
         for (name, g) in &d.groups {
             let s: Vec<String> = g.iter().map(|[a, b]| format!("{a}–{b}")).collect();
-            ctx.rec.log(p.clone(), &rerun::TextLog::new(format!("{name} = groups [{}]", s.join(", "))).with_level(rerun::TextLogLevel::DEBUG))?;
+            ctx.rec.log(
+                p.clone(),
+                &rerun::TextLog::new(format!("{name} = groups [{}]", s.join(", ")))
+                    .with_level(rerun::TextLogLevel::DEBUG),
+            )?;
         }
     }
     Ok(())
@@ -316,7 +489,14 @@ pub struct Camera {
 /// file: a v3.0 file shared by several episodes lives under `/videos/…` and the episodes'
 /// frame references point at it) and one frame reference per row at `from_timestamp +
 /// timestamp`. A missing file is a warning; the recording goes on without that camera.
-pub fn log_cameras(ctx: &mut Context, prefix: &EntityPath, ep: &Episode, times: &Times, decode: bool, warnings: &mut Vec<String>) -> Result<Vec<Camera>> {
+pub fn log_cameras(
+    ctx: &mut Context,
+    prefix: &EntityPath,
+    ep: &Episode,
+    times: &Times,
+    decode: bool,
+    warnings: &mut Vec<String>,
+) -> Result<Vec<Camera>> {
     let mut out = Vec::new();
     let fps = ctx.ds.meta.info.fps;
     for f in ctx.ds.meta.info.features.clone() {
@@ -324,45 +504,95 @@ pub fn log_cameras(ctx: &mut Context, prefix: &EntityPath, ep: &Episode, times: 
             continue;
         }
         let entity = child(prefix, &["cameras", &f.name]);
-        let (h, w) = (f.shape.first().copied().unwrap_or(0) as u32, f.shape.get(1).copied().unwrap_or(0) as u32);
+        let (h, w) = (
+            f.shape.first().copied().unwrap_or(0) as u32,
+            f.shape.get(1).copied().unwrap_or(0) as u32,
+        );
         if f.is_image() {
             for row in 0..times.len() {
                 let png = ep.image_png(&f.name, row)?;
                 times.set(ctx.rec, row);
-                ctx.rec.log(entity.clone(), &rerun::EncodedImage::from_file_contents(png.to_vec()))?;
+                ctx.rec.log(
+                    entity.clone(),
+                    &rerun::EncodedImage::from_file_contents(png.to_vec()),
+                )?;
             }
-            out.push(Camera { key: f.name.clone(), entity, kind: CameraKind::Stored, width: w, height: h });
+            out.push(Camera {
+                key: f.name.clone(),
+                entity,
+                kind: CameraKind::Stored,
+                width: w,
+                height: h,
+            });
             continue;
         }
         let Some(seg) = ep.meta.videos.get(&f.name).cloned() else {
-            warnings.push(format!("camera {}: no video segment in the metadata; left out", f.name));
+            warnings.push(format!(
+                "camera {}: no video segment in the metadata; left out",
+                f.name
+            ));
             continue;
         };
         let path = ctx.ds.path(&seg.path);
         if !path.is_file() {
-            warnings.push(format!("camera {}: video file {} is missing; left out", f.name, path.display()));
+            warnings.push(format!(
+                "camera {}: video file {} is missing; left out",
+                f.name,
+                path.display()
+            ));
             continue;
         }
-        let codec = f.raw.get("info").and_then(|i| i.get("video.codec")).and_then(|c| c.as_str()).map(str::to_string);
+        let codec = f
+            .raw
+            .get("info")
+            .and_then(|i| i.get("video.codec"))
+            .and_then(|c| c.as_str())
+            .map(str::to_string);
         let playable = codec.as_deref().is_none_or(|c| VIEWER_CODECS.contains(&c));
-        let want: Vec<f64> = times.timestamp.iter().map(|t| seg.from_timestamp + t).collect();
+        let want: Vec<f64> = times
+            .timestamp
+            .iter()
+            .map(|t| seg.from_timestamp + t)
+            .collect();
         if !decode && playable {
             match log_video(ctx, &entity, &f.name, &path, &seg.path, &want, times) {
                 Ok(Some(off)) => {
                     if off > 0.5 / fps {
-                        warnings.push(format!("camera {}: frame references are up to {:.3} s from the row timestamps", f.name, off));
+                        warnings.push(format!(
+                            "camera {}: frame references are up to {:.3} s from the row timestamps",
+                            f.name, off
+                        ));
                     }
-                    out.push(Camera { key: f.name.clone(), entity, kind: CameraKind::Video, width: w, height: h });
+                    out.push(Camera {
+                        key: f.name.clone(),
+                        entity,
+                        kind: CameraKind::Video,
+                        width: w,
+                        height: h,
+                    });
                     continue;
                 }
                 Ok(None) => {}
-                Err(e) => warnings.push(format!("camera {}: {e:#}; falling back to decoded frames", f.name)),
+                Err(e) => warnings.push(format!(
+                    "camera {}: {e:#}; falling back to decoded frames",
+                    f.name
+                )),
             }
         } else if !decode {
-            warnings.push(format!("camera {}: codec {} does not play in the Rerun viewer; logging decoded frames", f.name, codec.unwrap_or_default()));
+            warnings.push(format!(
+                "camera {}: codec {} does not play in the Rerun viewer; logging decoded frames",
+                f.name,
+                codec.unwrap_or_default()
+            ));
         }
         match log_decoded(ctx, &entity, &path, &want, times, fps) {
-            Ok((dw, dh)) => out.push(Camera { key: f.name.clone(), entity, kind: CameraKind::Decoded, width: dw, height: dh }),
+            Ok((dw, dh)) => out.push(Camera {
+                key: f.name.clone(),
+                entity,
+                kind: CameraKind::Decoded,
+                width: dw,
+                height: dh,
+            }),
             Err(e) => warnings.push(format!("camera {}: {e:#}; left out", f.name)),
         }
     }
@@ -384,12 +614,18 @@ fn log_video(
     let (asset_entity, pts) = match ctx.assets.get(rel) {
         Some(a) => a.clone(),
         None => {
-            let asset = rerun::AssetVideo::from_file_path(path).with_context(|| format!("reading {}", path.display()))?;
-            let pts = asset.read_frame_timestamps_nanos().map_err(|e| anyhow!("{}: Rerun cannot parse the mp4: {e}", path.display()))?;
+            let asset = rerun::AssetVideo::from_file_path(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let pts = asset
+                .read_frame_timestamps_nanos()
+                .map_err(|e| anyhow!("{}: Rerun cannot parse the mp4: {e}", path.display()))?;
             let ae = if shared {
                 // rel is `videos/<key>/chunk-…/file-….mp4` in v3.0; other layouts keep their path.
                 let mut parts = vec!["videos".to_string()];
-                let rel_parts: Vec<String> = rel.iter().map(|p| p.to_string_lossy().to_string()).collect();
+                let rel_parts: Vec<String> = rel
+                    .iter()
+                    .map(|p| p.to_string_lossy().to_string())
+                    .collect();
                 let skip = usize::from(rel_parts.first().is_some_and(|p| p == "videos"));
                 if rel_parts.get(skip).is_none_or(|p| p != key) {
                     parts.push(key.to_string());
@@ -401,7 +637,8 @@ fn log_video(
             };
             ctx.rec.log_static(ae.clone(), &asset)?;
             ctx.video_bytes += std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-            ctx.assets.insert(rel.to_path_buf(), (ae.clone(), pts.clone()));
+            ctx.assets
+                .insert(rel.to_path_buf(), (ae.clone(), pts.clone()));
             (ae, pts)
         }
     };
@@ -415,27 +652,48 @@ fn log_video(
             let ns = (t * 1e9).round() as i64;
             let i = pts.partition_point(|&p| p < ns);
             let cand = [i.saturating_sub(1), i.min(pts.len() - 1)];
-            let best = cand.into_iter().min_by_key(|&k| (pts[k] - ns).abs()).unwrap_or(0);
+            let best = cand
+                .into_iter()
+                .min_by_key(|&k| (pts[k] - ns).abs())
+                .unwrap_or(0);
             worst = worst.max((pts[best] - ns).abs() as f64 / 1e9);
             pts[best]
         })
         .collect();
-    let mut fr = rerun::VideoFrameReference::update_fields().with_many_timestamp(refs.into_iter().map(rerun::components::VideoTimestamp::from_nanos));
+    let mut fr = rerun::VideoFrameReference::update_fields().with_many_timestamp(
+        refs.into_iter()
+            .map(rerun::components::VideoTimestamp::from_nanos),
+    );
     if asset_entity != *entity {
-        fr = fr.with_many_video_reference(std::iter::repeat_n(asset_entity.to_string(), times.len()));
+        fr = fr
+            .with_many_video_reference(std::iter::repeat_n(asset_entity.to_string(), times.len()));
     }
-    ctx.rec.send_columns(entity.clone(), times.columns(), fr.columns_of_unit_batches()?)?;
+    ctx.rec.send_columns(
+        entity.clone(),
+        times.columns(),
+        fr.columns_of_unit_batches()?,
+    )?;
     Ok(Some(worst))
 }
 
 /// Fallback: decode every frame and log it as an RGB image.
-fn log_decoded(ctx: &Context, entity: &EntityPath, path: &std::path::Path, want: &[f64], times: &Times, fps: f64) -> Result<(u32, u32)> {
+fn log_decoded(
+    ctx: &Context,
+    entity: &EntityPath,
+    path: &std::path::Path,
+    want: &[f64],
+    times: &Times,
+    fps: f64,
+) -> Result<(u32, u32)> {
     let mut r = VideoReader::open(path)?;
     let mut size = (0, 0);
     r.frames_at(want, 0.5 / fps, None, |i, f| {
         size = (f.width, f.height);
         times.set(ctx.rec, i);
-        ctx.rec.log(entity.clone(), &rerun::Image::from_rgb24(f.data, [f.width, f.height]))?;
+        ctx.rec.log(
+            entity.clone(),
+            &rerun::Image::from_rgb24(f.data, [f.width, f.height]),
+        )?;
         Ok(())
     })?;
     Ok(size)
@@ -443,15 +701,23 @@ fn log_decoded(ctx: &Context, entity: &EntityPath, path: &std::path::Path, want:
 
 /// Keyframes: at each detection frame, an outline with the event name over every camera,
 /// cleared on the next frame.
-pub fn log_keyframes(ctx: &Context, view: &EpisodeView, cams: &[Camera], times: &Times) -> Result<()> {
+pub fn log_keyframes(
+    ctx: &Context,
+    view: &EpisodeView,
+    cams: &[Camera],
+    times: &Times,
+) -> Result<()> {
     let n = times.len();
     for e in view.events.iter().filter(|e| e.trigger < n) {
         for c in cams.iter().filter(|c| c.width > 0 && c.height > 0) {
             let p = child(&c.entity, &["keyframe"]);
             times.set(ctx.rec, e.trigger);
-            let b = rerun::Boxes2D::from_mins_and_sizes([(0.0f32, 0.0f32)], [(c.width as f32, c.height as f32)])
-                .with_labels([format!("{} @ {}", e.event, e.trigger)])
-                .with_colors([rerun::Color::from_rgb(255, 200, 0)]);
+            let b = rerun::Boxes2D::from_mins_and_sizes(
+                [(0.0f32, 0.0f32)],
+                [(c.width as f32, c.height as f32)],
+            )
+            .with_labels([format!("{} @ {}", e.event, e.trigger)])
+            .with_colors([rerun::Color::from_rgb(255, 200, 0)]);
             ctx.rec.log(p.clone(), &b)?;
             if e.trigger + 1 < n {
                 times.set(ctx.rec, e.trigger + 1);

@@ -48,6 +48,10 @@ pub fn python() -> PathBuf {
         return PathBuf::from(p);
     }
     let venv = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(venv.exists(), "{} missing: run ./setup.sh first (it creates the test venv)", venv.display());
+    assert!(
+        venv.exists(),
+        "{} missing: run ./setup.sh first (it creates the test venv)",
+        venv.display()
+    );
     venv
 }

@@ -110,14 +110,38 @@ impl Xarm {
 
     pub fn episode(&self, index: i64) -> RawEpisode {
         let mut columns = BTreeMap::new();
-        columns.insert("observation.state".into(), col(6, &[self.x.clone(), self.y.clone(), self.z.clone(), self.roll.clone(), self.pitch.clone(), self.yaw.clone()]));
-        columns.insert("observation.gripper_position".into(), col(1, std::slice::from_ref(&self.grip)));
+        columns.insert(
+            "observation.state".into(),
+            col(
+                6,
+                &[
+                    self.x.clone(),
+                    self.y.clone(),
+                    self.z.clone(),
+                    self.roll.clone(),
+                    self.pitch.clone(),
+                    self.yaw.clone(),
+                ],
+            ),
+        );
+        columns.insert(
+            "observation.gripper_position".into(),
+            col(1, std::slice::from_ref(&self.grip)),
+        );
         let act: Vec<Vec<f64>> = vec![vec![0.0; self.n]; 7];
         columns.insert("action".into(), col(7, &act));
         if let Some(h) = &self.human_event {
-            columns.insert("observation.human_event".into(), col(1, std::slice::from_ref(h)));
+            columns.insert(
+                "observation.human_event".into(),
+                col(1, std::slice::from_ref(h)),
+            );
         }
-        RawEpisode { episode_index: index, fps: 20.0, len: self.n, columns }
+        RawEpisode {
+            episode_index: index,
+            fps: 20.0,
+            len: self.n,
+            columns,
+        }
     }
 }
 
@@ -134,31 +158,84 @@ pub struct Panda {
 
 impl Panda {
     pub fn new(n: usize) -> Panda {
-        Panda { n, x: vec![0.5; n], y: vec![0.0; n], z: vec![1.0; n], dz: vec![0.0; n], grip_cmd: vec![-1.0; n] }
+        Panda {
+            n,
+            x: vec![0.5; n],
+            y: vec![0.0; n],
+            z: vec![1.0; n],
+            dz: vec![0.0; n],
+            grip_cmd: vec![-1.0; n],
+        }
     }
 
     pub fn episode(&self, index: i64) -> RawEpisode {
         let n = self.n;
         let mut columns = BTreeMap::new();
         let zero = vec![0.0; n];
-        columns.insert("observation.state".into(), col(8, &[self.x.clone(), self.y.clone(), self.z.clone(), vec![3.0; n], zero.clone(), zero.clone(), vec![0.03; n], vec![-0.03; n]]));
-        columns.insert("action".into(), col(7, &[zero.clone(), zero.clone(), self.dz.clone(), zero.clone(), zero.clone(), zero.clone(), self.grip_cmd.clone()]));
-        RawEpisode { episode_index: index, fps: 10.0, len: n, columns }
+        columns.insert(
+            "observation.state".into(),
+            col(
+                8,
+                &[
+                    self.x.clone(),
+                    self.y.clone(),
+                    self.z.clone(),
+                    vec![3.0; n],
+                    zero.clone(),
+                    zero.clone(),
+                    vec![0.03; n],
+                    vec![-0.03; n],
+                ],
+            ),
+        );
+        columns.insert(
+            "action".into(),
+            col(
+                7,
+                &[
+                    zero.clone(),
+                    zero.clone(),
+                    self.dz.clone(),
+                    zero.clone(),
+                    zero.clone(),
+                    zero.clone(),
+                    self.grip_cmd.clone(),
+                ],
+            ),
+        );
+        RawEpisode {
+            episode_index: index,
+            fps: 10.0,
+            len: n,
+            columns,
+        }
     }
 }
 
 /// Found trigger frames of `event`, in order.
 pub fn triggers(r: &unimem::label::EpisodeLabels, event: &str) -> Vec<usize> {
-    r.events.iter().filter(|e| e.event == event).map(|e| e.trigger).collect()
+    r.events
+        .iter()
+        .filter(|e| e.event == event)
+        .map(|e| e.trigger)
+        .collect()
 }
 
 /// Assert each `(event, true frames)` is detected within ±2 frames, occurrence by occurrence.
 pub fn assert_within(r: &unimem::label::EpisodeLabels, truth: &[(&str, &[usize])]) {
     for (ev, frames) in truth {
         let got = triggers(r, ev);
-        assert_eq!(got.len(), frames.len(), "event `{ev}`: found {got:?}, true {frames:?}; all events {:?}", r.events);
+        assert_eq!(
+            got.len(),
+            frames.len(),
+            "event `{ev}`: found {got:?}, true {frames:?}; all events {:?}",
+            r.events
+        );
         for (g, t) in got.iter().zip(frames.iter()) {
-            assert!(g.abs_diff(*t) <= 2, "event `{ev}`: found frame {g}, true frame {t} (more than ±2 off)");
+            assert!(
+                g.abs_diff(*t) <= 2,
+                "event `{ev}`: found frame {g}, true frame {t} (more than ±2 off)"
+            );
         }
     }
 }

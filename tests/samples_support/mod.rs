@@ -17,8 +17,14 @@ pub fn label_into(src: &str, task: &str, dst: &Path) {
     let ds = Dataset::open(&root().join("data-samples").join(src)).unwrap();
     let t = label::load_task(&root().join("tasks"), task).unwrap();
     let labs = label::load_labelers(&root().join("labelers")).unwrap();
-    let l = label::detect_labeler(&labs, &run::feature_names(&ds), Some(&t)).unwrap().clone();
-    let opts = run::LabelRunOptions { out: Some(dst.to_path_buf()), overwrite: true, ..Default::default() };
+    let l = label::detect_labeler(&labs, &run::feature_names(&ds), Some(&t))
+        .unwrap()
+        .clone();
+    let opts = run::LabelRunOptions {
+        out: Some(dst.to_path_buf()),
+        overwrite: true,
+        ..Default::default()
+    };
     run::label_dataset(&ds, &t, &l, &opts, &|| {}).unwrap();
 }
 
@@ -36,7 +42,11 @@ fn labeled() -> &'static Labeled {
         let panda = dir.path().join("panda");
         label_into("xarm_tapscooppour_v21", "TapScoopPour", &xarm);
         label_into("panda_sim_v30", "UpDown", &panda);
-        Labeled { _dir: dir, xarm, panda }
+        Labeled {
+            _dir: dir,
+            xarm,
+            panda,
+        }
     })
 }
 

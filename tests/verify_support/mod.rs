@@ -18,9 +18,14 @@ pub fn labeled(dir: &Path, sample: &str, task: &str) -> PathBuf {
     let ds = Dataset::open(&repo().join("data-samples").join(sample)).unwrap();
     let t = label::load_task(&repo().join("tasks"), task).unwrap();
     let labelers = label::load_labelers(&repo().join("labelers")).unwrap();
-    let l = label::detect_labeler(&labelers, &run::feature_names(&ds), Some(&t)).unwrap().clone();
+    let l = label::detect_labeler(&labelers, &run::feature_names(&ds), Some(&t))
+        .unwrap()
+        .clone();
     let out = dir.join(sample);
-    let opts = run::LabelRunOptions { out: Some(out.clone()), ..Default::default() };
+    let opts = run::LabelRunOptions {
+        out: Some(out.clone()),
+        ..Default::default()
+    };
     run::label_dataset(&ds, &t, &l, &opts, &|| {}).unwrap();
     out
 }
@@ -29,7 +34,9 @@ const INSTALL: &str = "python3 -m venv .venv && .venv/bin/pip install rerun-sdk=
 
 /// `$UNIMEM_RERUN`, else `<crate>/.venv/bin/rerun`. Fails loudly when absent.
 pub fn rerun_cli() -> PathBuf {
-    let p = std::env::var_os("UNIMEM_RERUN").map(PathBuf::from).unwrap_or_else(|| repo().join(".venv/bin/rerun"));
+    let p = std::env::var_os("UNIMEM_RERUN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".venv/bin/rerun"));
     assert!(
         p.is_file(),
         "the rerun CLI 0.36.3 is needed at {} (or set UNIMEM_RERUN): run in the crate root:\n  {INSTALL}",
@@ -41,21 +48,45 @@ pub fn rerun_cli() -> PathBuf {
 /// The Python beside the rerun CLI (same venv).
 pub fn python() -> PathBuf {
     let p = rerun_cli().with_file_name("python");
-    assert!(p.is_file(), "no python beside {} (the rerun-sdk venv): {INSTALL}", rerun_cli().display());
+    assert!(
+        p.is_file(),
+        "no python beside {} (the rerun-sdk venv): {INSTALL}",
+        rerun_cli().display()
+    );
     p
 }
 
 /// `rerun rrd verify FILE` must accept the file.
 pub fn rrd_verify(file: &Path) {
-    let out = Command::new(rerun_cli()).args(["rrd", "verify"]).arg(file).output().unwrap();
-    let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    assert!(out.status.success() && text.contains("verified without error"), "rerun rrd verify {} failed:\n{text}", file.display());
+    let out = Command::new(rerun_cli())
+        .args(["rrd", "verify"])
+        .arg(file)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        out.status.success() && text.contains("verified without error"),
+        "rerun rrd verify {} failed:\n{text}",
+        file.display()
+    );
 }
 
 /// The .rrd as `{"entities": {path: {components, rows, static, texts, frames}}, "blueprints": n}`.
 pub fn dump(file: &Path) -> Value {
-    let out = Command::new(python()).arg(repo().join("tests/verify_support/dump_rrd.py")).arg(file).output().unwrap();
-    assert!(out.status.success(), "dump_rrd.py failed: {}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(python())
+        .arg(repo().join("tests/verify_support/dump_rrd.py"))
+        .arg(file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "dump_rrd.py failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
@@ -64,12 +95,18 @@ pub fn entity<'a>(d: &'a Value, path: &str) -> Option<&'a Value> {
 }
 
 pub fn has_component(d: &Value, path: &str, comp: &str) -> bool {
-    entity(d, path).and_then(|e| e["components"].as_array()).is_some_and(|c| c.iter().any(|x| x == comp))
+    entity(d, path)
+        .and_then(|e| e["components"].as_array())
+        .is_some_and(|c| c.iter().any(|x| x == comp))
 }
 
 pub fn texts(d: &Value, path: &str) -> Vec<(Option<i64>, String)> {
     entity(d, path)
         .and_then(|e| e["texts"].as_array())
-        .map(|t| t.iter().map(|x| (x[0].as_i64(), x[1].as_str().unwrap_or("").to_string())).collect())
+        .map(|t| {
+            t.iter()
+                .map(|x| (x[0].as_i64(), x[1].as_str().unwrap_or("").to_string()))
+                .collect()
+        })
         .unwrap_or_default()
 }

@@ -87,7 +87,10 @@ mod tests {
         // already closed at frame 0: no close crossing at 0
         assert!(threshold_crossings(&[0.5, 0.5], 0.25, true, Edge::Close).is_empty());
         // crossing on the last frame is found
-        assert_eq!(threshold_crossings(&[0.0, 0.0, 0.9], 0.25, true, Edge::Close), vec![2]);
+        assert_eq!(
+            threshold_crossings(&[0.0, 0.0, 0.9], 0.25, true, Edge::Close),
+            vec![2]
+        );
         assert!(threshold_crossings(&[], 0.25, true, Edge::Close).is_empty());
         assert!(threshold_crossings(&[0.9], 0.25, true, Edge::Close).is_empty());
     }

@@ -5,7 +5,13 @@ use super::span;
 
 /// Index of the min (or max) of `sig` over `[from, to)` among frames where `mask` holds.
 /// NaN is skipped; ties give the earliest frame; `None` when nothing qualifies.
-pub fn arg_extremum(sig: &[f64], from: usize, to: usize, ext: Extremum, mask: Option<&dyn Fn(usize) -> bool>) -> Option<usize> {
+pub fn arg_extremum(
+    sig: &[f64],
+    from: usize,
+    to: usize,
+    ext: Extremum,
+    mask: Option<&dyn Fn(usize) -> bool>,
+) -> Option<usize> {
     let (a, b) = span(sig.len(), from, to)?;
     let mut best: Option<(usize, f64)> = None;
     for i in a..b {
@@ -49,7 +55,10 @@ mod tests {
         assert_eq!(arg_extremum(&s, 0, 4, Extremum::Min, None), Some(2));
         let m = |i: usize| i != 2;
         assert_eq!(arg_extremum(&s, 0, 4, Extremum::Min, Some(&m)), Some(3));
-        assert_eq!(arg_extremum(&s, 0, 4, Extremum::Min, Some(&|_| false)), None);
+        assert_eq!(
+            arg_extremum(&s, 0, 4, Extremum::Min, Some(&|_| false)),
+            None
+        );
         assert_eq!(arg_extremum(&[f64::NAN], 0, 1, Extremum::Max, None), None);
     }
 }

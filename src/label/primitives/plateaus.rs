@@ -11,7 +11,11 @@ pub fn plateau(sig: &[f64], c: usize, len: usize, tol: f64) -> Option<usize> {
         return None;
     }
     let end = (c + len.max(1)).min(n);
-    let p = sig[c..end].iter().copied().filter(|v| !v.is_nan()).fold(f64::NEG_INFINITY, f64::max);
+    let p = sig[c..end]
+        .iter()
+        .copied()
+        .filter(|v| !v.is_nan())
+        .fold(f64::NEG_INFINITY, f64::max);
     if p == f64::NEG_INFINITY {
         return Some(c);
     }
@@ -56,7 +60,7 @@ mod tests {
         let g = [0.0, 0.3, 0.5, 0.795, 0.8, 0.8];
         assert_eq!(plateau(&g, 1, 60, 0.01), Some(3));
         assert_eq!(plateau(&g, 1, 2, 0.01), Some(2)); // window [1,3): max 0.5
-        // ties: first frame at the plateau wins
+                                                      // ties: first frame at the plateau wins
         assert_eq!(plateau(&[0.0, 0.8, 0.8], 1, 60, 0.0), Some(1));
     }
 
@@ -75,7 +79,7 @@ mod tests {
         let v = [0.0, 1.0, 1.0, 0.0, -1.0, -1.0];
         assert_eq!(lift_apex(&v, 0, 6), Some(4));
         assert_eq!(lift_apex(&v, 0, 4), None); // end is exclusive
-        // a fall before any rise does not count
+                                               // a fall before any rise does not count
         assert_eq!(lift_apex(&[0.0, -1.0, 1.0, -1.0], 0, 4), Some(3));
         assert_eq!(lift_apex(&v, 5, 6), None); // empty range
         assert_eq!(lift_apex(&v, 9, 3), None);

@@ -5,7 +5,13 @@ use super::span;
 /// Running max from `start` over `[start, end)`. Once `max - series[start] >= min_rise` the
 /// search is armed, and the argmax so far is returned as soon as a value drops to
 /// `max - drop_tol` or below. Otherwise the final running-max index.
-pub fn first_rise_peak(s: &[f64], start: usize, end: usize, min_rise: f64, drop_tol: f64) -> Option<usize> {
+pub fn first_rise_peak(
+    s: &[f64],
+    start: usize,
+    end: usize,
+    min_rise: f64,
+    drop_tol: f64,
+) -> Option<usize> {
     let (a, b) = span(s.len(), start, end)?;
     let base = s[a];
     let (mut best, mut best_i, mut armed) = (base, a, false);
@@ -35,7 +41,11 @@ pub fn large_rise_onset(
     drop_tol: f64,
 ) -> Option<usize> {
     let apex = first_rise_peak(s, start, end, min_rise, drop_tol)?;
-    let valley = s[start..=apex].iter().copied().filter(|v| !v.is_nan()).fold(f64::INFINITY, f64::min);
+    let valley = s[start..=apex]
+        .iter()
+        .copied()
+        .filter(|v| !v.is_nan())
+        .fold(f64::INFINITY, f64::min);
     (start..=apex).rev().find(|&i| s[i] <= valley + base_band)
 }
 
@@ -59,8 +69,14 @@ mod tests {
         assert_eq!(first_rise_peak(&[1.0, 2.0], 2, 9, 1.0, 1.0), None);
         assert_eq!(first_rise_peak(&[3.0], 0, 1, 1.0, 1.0), Some(0));
         // ties keep the first maximum
-        assert_eq!(first_rise_peak(&[0.0, 30.0, 30.0, 0.0], 0, 4, 20.0, 8.0), Some(1));
-        assert_eq!(first_rise_peak(&[0.0, f64::NAN, 30.0, 0.0], 0, 4, 20.0, 8.0), Some(2));
+        assert_eq!(
+            first_rise_peak(&[0.0, 30.0, 30.0, 0.0], 0, 4, 20.0, 8.0),
+            Some(1)
+        );
+        assert_eq!(
+            first_rise_peak(&[0.0, f64::NAN, 30.0, 0.0], 0, 4, 20.0, 8.0),
+            Some(2)
+        );
     }
 
     #[test]

@@ -53,9 +53,18 @@ pub fn extremum_band(sig: &[f64], from: usize, to: usize, ext: Extremum, band: f
 
 /// Frames in `[from, to)` with `mask(i)`, grouped while consecutive members are at most `gap`
 /// apart; the first `max_groups` groups as inclusive `(start, end)` pairs.
-pub fn mask_groups(n: usize, from: usize, to: usize, mask: &dyn Fn(usize) -> bool, gap: usize, max_groups: usize) -> Vec<(usize, usize)> {
+pub fn mask_groups(
+    n: usize,
+    from: usize,
+    to: usize,
+    mask: &dyn Fn(usize) -> bool,
+    gap: usize,
+    max_groups: usize,
+) -> Vec<(usize, usize)> {
     let mut out: Vec<(usize, usize)> = Vec::new();
-    let Some((a, b)) = span(n, from, to) else { return out };
+    let Some((a, b)) = span(n, from, to) else {
+        return out;
+    };
     let mut cur: Option<(usize, usize)> = None;
     for i in a..b {
         if !mask(i) {
@@ -88,12 +97,22 @@ mod tests {
     #[test]
     fn run_start_needs_all_conditions() {
         // x falls by 1 per step from frame 3
-        let x: Vec<f64> = (0..20).map(|i| if i < 3 { 100.0 } else { 100.0 - (i - 3) as f64 }).collect();
-        let dx: Vec<f64> = (0..20).map(|i| if i == 0 { 0.0 } else { x[i] - x[i - 1] }).collect();
+        let x: Vec<f64> = (0..20)
+            .map(|i| if i < 3 { 100.0 } else { 100.0 - (i - 3) as f64 })
+            .collect();
+        let dx: Vec<f64> = (0..20)
+            .map(|i| if i == 0 { 0.0 } else { x[i] - x[i - 1] })
+            .collect();
         let run = |j: usize| dx[j] < 0.0;
         let yes = |_: usize| true;
-        assert_eq!(run_start(20, 0, 20, 5, &yes, &run, Some((&x, Net::Drop, 5.0))), Some(3));
-        assert_eq!(run_start(20, 0, 20, 5, &yes, &run, Some((&x, Net::Drop, 6.0))), None);
+        assert_eq!(
+            run_start(20, 0, 20, 5, &yes, &run, Some((&x, Net::Drop, 5.0))),
+            Some(3)
+        );
+        assert_eq!(
+            run_start(20, 0, 20, 5, &yes, &run, Some((&x, Net::Drop, 6.0))),
+            None
+        );
         let point = |i: usize| i >= 5;
         assert_eq!(run_start(20, 0, 20, 5, &point, &run, None), Some(5));
         // last admissible start is n-K-1
@@ -119,7 +138,10 @@ mod tests {
         let m = [1, 1, 0, 0, 1, 0, 0, 0, 0, 1, 1];
         let mask = |i: usize| m[i] == 1;
         assert_eq!(mask_groups(11, 0, 11, &mask, 3, 9), vec![(0, 4), (9, 10)]);
-        assert_eq!(mask_groups(11, 0, 11, &mask, 1, 9), vec![(0, 1), (4, 4), (9, 10)]);
+        assert_eq!(
+            mask_groups(11, 0, 11, &mask, 1, 9),
+            vec![(0, 1), (4, 4), (9, 10)]
+        );
         assert_eq!(mask_groups(11, 0, 11, &mask, 1, 2), vec![(0, 1), (4, 4)]);
         assert_eq!(mask_groups(11, 5, 11, &mask, 1, 9), vec![(9, 10)]);
         assert!(mask_groups(11, 11, 11, &mask, 1, 9).is_empty());

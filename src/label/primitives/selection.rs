@@ -29,11 +29,23 @@ pub fn offset_clamped(raw: i64, add: i64, lo: i64, hi: i64) -> Option<i64> {
 
 /// Activity stop before an anchor: the last `i` in `[max(after, anchor - width), anchor)` with
 /// `‖(s_0[i], s_1[i], …)‖ > thr`, plus one; the anchor itself when none is active.
-pub fn activity_stop(sigs: &[&[f64]], anchor: usize, after: usize, width: usize, thr: f64) -> usize {
+pub fn activity_stop(
+    sigs: &[&[f64]],
+    anchor: usize,
+    after: usize,
+    width: usize,
+    thr: f64,
+) -> usize {
     let lo = after.max(anchor.saturating_sub(width));
     (lo..anchor)
         .rev()
-        .find(|&i| sigs.iter().map(|s| s.get(i).copied().unwrap_or(0.0).powi(2)).sum::<f64>().sqrt() > thr)
+        .find(|&i| {
+            sigs.iter()
+                .map(|s| s.get(i).copied().unwrap_or(0.0).powi(2))
+                .sum::<f64>()
+                .sqrt()
+                > thr
+        })
         .map(|i| i + 1)
         .unwrap_or(anchor)
 }

@@ -30,9 +30,23 @@ pub fn window_stat(sig: &[f64], start: usize, width: usize, stat: Stat) -> f64 {
             let m = w.iter().sum::<f64>() / len;
             (w.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / len).sqrt()
         }
-        Stat::Min => w.iter().copied().fold(f64::INFINITY, |a, b| if b.is_nan() || a.is_nan() { f64::NAN } else { a.min(b) }),
-        Stat::Max => w.iter().copied().fold(f64::NEG_INFINITY, |a, b| if b.is_nan() || a.is_nan() { f64::NAN } else { a.max(b) }),
-        Stat::Range => window_stat(sig, start, width, Stat::Max) - window_stat(sig, start, width, Stat::Min),
+        Stat::Min => w.iter().copied().fold(f64::INFINITY, |a, b| {
+            if b.is_nan() || a.is_nan() {
+                f64::NAN
+            } else {
+                a.min(b)
+            }
+        }),
+        Stat::Max => w.iter().copied().fold(f64::NEG_INFINITY, |a, b| {
+            if b.is_nan() || a.is_nan() {
+                f64::NAN
+            } else {
+                a.max(b)
+            }
+        }),
+        Stat::Range => {
+            window_stat(sig, start, width, Stat::Max) - window_stat(sig, start, width, Stat::Min)
+        }
         Stat::CountPositive | Stat::FracPositive => {
             if w.iter().any(|v| v.is_nan()) {
                 return f64::NAN;
@@ -56,8 +70,18 @@ pub struct WindowTest<'a> {
 
 /// First window start `i` in `[from, to)` (to clamped to `n`) whose window `[i, i+width)`
 /// passes every test. Windows that run past the end are truncated, as Python slicing does.
-pub fn sliding_first(n: usize, from: usize, to: usize, width: usize, tests: &[WindowTest]) -> Option<usize> {
-    (from..to.min(n)).find(|&i| tests.iter().all(|t| (t.pred)(window_stat(t.sig, i, width, t.stat))))
+pub fn sliding_first(
+    n: usize,
+    from: usize,
+    to: usize,
+    width: usize,
+    tests: &[WindowTest],
+) -> Option<usize> {
+    (from..to.min(n)).find(|&i| {
+        tests
+            .iter()
+            .all(|t| (t.pred)(window_stat(t.sig, i, width, t.stat)))
+    })
 }
 
 /// A closed interval test, optionally also accepting the mirrored interval `[-hi, -lo]`
@@ -89,19 +113,31 @@ mod tests {
     fn first_passing_window() {
         let s = [0.0, 0.0, 5.0, 5.0, 5.0, 5.0, 0.0];
         let hi = |v: f64| v >= 5.0;
-        let t = [WindowTest { sig: &s, stat: Stat::Min, pred: &hi }];
+        let t = [WindowTest {
+            sig: &s,
+            stat: Stat::Min,
+            pred: &hi,
+        }];
         assert_eq!(sliding_first(7, 0, 7, 3, &t), Some(2));
         assert_eq!(sliding_first(7, 3, 7, 3, &t), Some(3));
         assert_eq!(sliding_first(7, 4, 7, 3, &t), None); // every later window holds the final 0
         assert_eq!(sliding_first(7, 0, 2, 3, &t), None); // to is exclusive
         assert_eq!(sliding_first(7, 9, 12, 3, &t), None); // empty range
-        // a window running past the end is truncated, like Python slicing
+                                                          // a window running past the end is truncated, like Python slicing
         let s2 = [0.0, 0.0, 5.0, 5.0];
-        let t2 = [WindowTest { sig: &s2, stat: Stat::Min, pred: &hi }];
+        let t2 = [WindowTest {
+            sig: &s2,
+            stat: Stat::Min,
+            pred: &hi,
+        }];
         assert_eq!(sliding_first(4, 0, 4, 3, &t2), Some(2));
         // NaN in a window fails every test on it
         let s3 = [5.0, f64::NAN, 5.0, 5.0, 5.0];
-        let t3 = [WindowTest { sig: &s3, stat: Stat::Min, pred: &hi }];
+        let t3 = [WindowTest {
+            sig: &s3,
+            stat: Stat::Min,
+            pred: &hi,
+        }];
         assert_eq!(sliding_first(5, 0, 5, 2, &t3), Some(2));
     }
 

@@ -1,0 +1,412 @@
+//! AdamW with global-norm clipping and the warmup-cosine schedule, as optax runs them in the
+//! reference (unimem-reference.md §2.5). The state is keyed by module path, so a checkpoint is a
+//! plain safetensors map and a resumed run does exactly the same float operations.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, ensure, Result};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Gradients, Tensor, TensorData};
+
+use super::config::OptimConfig;
+use crate::model::tensor_io::{HostTensor, TensorMap};
+
+/// optax `warmup_cosine_decay_schedule(init = peak/(warmup+1), peak, warmup, decay_steps, end)`,
+/// evaluated at the 0-based optimizer step.
+pub fn learning_rate(o: &OptimConfig, step: u64) -> f64 {
+    let init = o.peak_lr / (o.warmup_steps as f64 + 1.0);
+    if o.warmup_steps > 0 && step < o.warmup_steps {
+        return init + (o.peak_lr - init) * step as f64 / o.warmup_steps as f64;
+    }
+    let span = o.decay_steps.saturating_sub(o.warmup_steps);
+    if span == 0 {
+        return o.end_lr;
+    }
+    let t = ((step - o.warmup_steps) as f64 / span as f64).min(1.0);
+    let cos = 0.5 * (1.0 + (std::f64::consts::PI * t).cos());
+    o.end_lr + (o.peak_lr - o.end_lr) * cos
+}
+
+fn host(t: Tensor<1>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap_or_default()
+}
+
+/// Path-tracking helper shared by the visitors and mappers here.
+#[derive(Default)]
+struct PathStack(Vec<String>);
+
+impl PathStack {
+    fn push(&mut self, name: &str) {
+        self.0.push(name.to_string());
+    }
+    fn pop(&mut self) {
+        self.0.pop();
+    }
+    fn path(&self) -> String {
+        self.0.join(".")
+    }
+}
+
+/// Gradients summed over micro-batches, flattened, by path.
+#[derive(Default)]
+pub struct GradAccum {
+    pub grads: BTreeMap<String, Tensor<1>>,
+    pub micro: usize,
+}
+
+struct Collect<'a> {
+    path: PathStack,
+    grads: &'a Gradients,
+    out: &'a mut BTreeMap<String, Tensor<1>>,
+}
+
+impl ModuleVisitor for Collect<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        if !t.is_require_grad() {
+            return;
+        }
+        if let Some(g) = t.grad(self.grads) {
+            let n: usize = g.dims().iter().product();
+            let g = g.reshape([n]);
+            let key = self.path.path();
+            let sum = match self.out.remove(&key) {
+                Some(acc) => acc + g,
+                None => g,
+            };
+            self.out.insert(key, sum);
+        }
+    }
+}
+
+impl GradAccum {
+    /// Adds the gradients of `module`'s trainable parameters from one backward pass.
+    pub fn add<M: Module>(&mut self, module: &M, grads: &Gradients) {
+        let mut v = Collect {
+            path: PathStack::default(),
+            grads,
+            out: &mut self.grads,
+        };
+        module.visit(&mut v);
+        self.micro += 1;
+    }
+
+    /// `sqrt(Σ g²)` of the averaged gradient.
+    pub fn global_norm(&self) -> f64 {
+        let scale = 1.0 / self.micro.max(1) as f64;
+        let mut s = 0.0f64;
+        for g in self.grads.values() {
+            s += host(g.clone().powi_scalar(2).sum())[0] as f64;
+        }
+        s.sqrt() * scale
+    }
+}
+
+/// One Adam moment pair; `Pending` holds host values from a checkpoint until the first step.
+#[allow(clippy::large_enum_variant)]
+enum Moments {
+    Live { m: Tensor<1>, v: Tensor<1> },
+    Pending { m: Vec<f32>, v: Vec<f32> },
+}
+
+pub struct AdamW {
+    pub cfg: OptimConfig,
+    /// Optimizer steps taken (the bias corrections use `count`).
+    pub count: u64,
+    state: BTreeMap<String, Moments>,
+}
+
+/// What one update did.
+#[derive(Debug, Clone, Copy)]
+pub struct StepInfo {
+    pub lr: f64,
+    pub grad_norm: f64,
+    pub clipped: bool,
+    pub updated: usize,
+}
+
+struct Apply<'a> {
+    path: PathStack,
+    opt: &'a mut AdamW,
+    grads: &'a BTreeMap<String, Tensor<1>>,
+    /// averaging × clipping
+    gscale: f64,
+    lr: f64,
+    head_prefix: &'a str,
+    updated: usize,
+}
+
+impl ModuleMapper for Apply<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let key = self.path.path();
+        let Some(g) = self.grads.get(&key) else {
+            return param;
+        };
+        let (id, value, mapper) = param.consume();
+        let dims = value.dims();
+        let n: usize = dims.iter().product();
+        let p = value.inner().reshape([n]);
+        let g = g.clone().mul_scalar(self.gscale);
+        let c = &self.opt.cfg;
+        let (b1, b2) = (c.b1, c.b2);
+        let (m, v) = match self.opt.state.remove(&key) {
+            Some(Moments::Live { m, v }) => (m, v),
+            Some(Moments::Pending { m, v }) => {
+                let d = g.device();
+                (
+                    Tensor::from_data(TensorData::new(m, [n]), &d),
+                    Tensor::from_data(TensorData::new(v, [n]), &d),
+                )
+            }
+            None => (g.zeros_like(), g.zeros_like()),
+        };
+        let m = m.mul_scalar(b1) + g.clone().mul_scalar(1.0 - b1);
+        let v = v.mul_scalar(b2) + g.powi_scalar(2).mul_scalar(1.0 - b2);
+        let t = self.opt.count as i32 + 1;
+        let bc1 = 1.0 - b1.powi(t);
+        let bc2 = 1.0 - b2.powi(t);
+        let lr = if key.starts_with(self.head_prefix) {
+            self.lr * c.head_lr_multiplier
+        } else {
+            self.lr
+        };
+        let upd = m.clone().div_scalar(bc1) / (v.clone().div_scalar(bc2).sqrt().add_scalar(c.eps))
+            + p.clone().mul_scalar(c.weight_decay);
+        let newp = p - upd.mul_scalar(lr);
+        self.opt.state.insert(key, Moments::Live { m, v });
+        self.updated += 1;
+        let t = Tensor::from_inner(newp.reshape(dims)).require_grad();
+        Param::from_mapped_value(id, t, mapper)
+    }
+}
+
+impl AdamW {
+    pub fn new(cfg: OptimConfig) -> Self {
+        Self {
+            cfg,
+            count: 0,
+            state: BTreeMap::new(),
+        }
+    }
+
+    /// Averages, clips and applies `acc` to `module`; `head_prefix` names the event head's
+    /// parameters (they get `head_lr_multiplier`).
+    pub fn step<M: Module>(
+        &mut self,
+        module: M,
+        acc: &GradAccum,
+        head_prefix: &str,
+    ) -> (M, StepInfo) {
+        let lr = learning_rate(&self.cfg, self.count);
+        let norm = acc.global_norm();
+        let clip = self.cfg.clip_norm;
+        let clipped = clip > 0.0 && norm > clip;
+        let mut gscale = 1.0 / acc.micro.max(1) as f64;
+        if clipped {
+            gscale *= clip / norm;
+        }
+        let mut ap = Apply {
+            path: PathStack::default(),
+            opt: self,
+            grads: &acc.grads,
+            gscale,
+            lr,
+            head_prefix,
+            updated: 0,
+        };
+        let module = module.map(&mut ap);
+        let updated = ap.updated;
+        self.count += 1;
+        (
+            module,
+            StepInfo {
+                lr,
+                grad_norm: norm,
+                clipped,
+                updated,
+            },
+        )
+    }
+
+    /// Moments as `m.{path}` / `v.{path}` f32 tensors.
+    pub fn state_map(&self) -> TensorMap {
+        let mut map = TensorMap::new();
+        for (k, s) in &self.state {
+            let (m, v) = match s {
+                Moments::Live { m, v } => (host(m.clone()), host(v.clone())),
+                Moments::Pending { m, v } => (m.clone(), v.clone()),
+            };
+            map.insert(format!("m.{k}"), HostTensor::f32(vec![m.len()], m));
+            map.insert(format!("v.{k}"), HostTensor::f32(vec![v.len()], v));
+        }
+        map
+    }
+
+    pub fn load_state(&mut self, map: &TensorMap, count: u64) -> Result<()> {
+        self.state.clear();
+        for (k, t) in map {
+            let Some(path) = k.strip_prefix("m.") else {
+                continue;
+            };
+            let Some(v) = map.get(&format!("v.{path}")) else {
+                bail!("optimizer state has m.{path} but no v.{path}")
+            };
+            let (m, v) = (t.to_f32(), v.to_f32());
+            ensure!(
+                m.len() == v.len(),
+                "optimizer state {path}: m has {} values, v {}",
+                m.len(),
+                v.len()
+            );
+            self.state
+                .insert(path.to_string(), Moments::Pending { m, v });
+        }
+        ensure!(
+            map.keys().filter(|k| k.starts_with("v.")).count() == self.state.len(),
+            "optimizer state has v.* entries without m.*"
+        );
+        self.count = count;
+        Ok(())
+    }
+}
+
+// ---- trainable parameters by path (checkpoints) ----
+
+struct Values<'a> {
+    path: PathStack,
+    out: &'a mut TensorMap,
+}
+
+impl ModuleVisitor for Values<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        if t.is_require_grad() {
+            let shape = t.dims().to_vec();
+            let data = t
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap_or_default();
+            self.out
+                .insert(self.path.path(), HostTensor::f32(shape, data));
+        }
+    }
+}
+
+/// The values of every trainable parameter (adapters included), f32, by module path.
+pub fn trainable_values<M: Module>(module: &M) -> TensorMap {
+    let mut out = TensorMap::new();
+    module.visit(&mut Values {
+        path: PathStack::default(),
+        out: &mut out,
+    });
+    out
+}
+
+struct Load<'a> {
+    path: PathStack,
+    map: &'a TensorMap,
+    used: usize,
+    errors: Vec<String>,
+}
+
+impl ModuleMapper for Load<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let key = self.path.path();
+        let (id, value, mapper) = param.consume();
+        if !value.is_require_grad() {
+            return Param::from_mapped_value(id, value, mapper);
+        }
+        let Some(h) = self.map.get(&key) else {
+            self.errors.push(format!("{key}: missing"));
+            return Param::from_mapped_value(id, value, mapper);
+        };
+        let dims = value.dims();
+        if h.shape != dims.to_vec() {
+            self.errors.push(format!(
+                "{key}: shape {:?}, the model has {:?}",
+                h.shape, dims
+            ));
+            return Param::from_mapped_value(id, value, mapper);
+        }
+        self.used += 1;
+        let dev = value.device();
+        let dtype = value.dtype();
+        let t = Tensor::<D>::from_data(TensorData::new(h.to_f32(), dims), &dev)
+            .cast(dtype)
+            .require_grad();
+        Param::from_mapped_value(id, t, mapper)
+    }
+}
+
+/// Sets every trainable parameter from `map` (as written by [`trainable_values`]); a missing,
+/// extra or misshapen entry is an error that names it.
+pub fn load_trainable<M: Module>(module: M, map: &TensorMap, what: &str) -> Result<M> {
+    let mut l = Load {
+        path: PathStack::default(),
+        map,
+        used: 0,
+        errors: Vec::new(),
+    };
+    let module = module.map(&mut l);
+    if !l.errors.is_empty() {
+        bail!(
+            "{what}: {} trainable parameter(s) do not match the model, e.g. {}",
+            l.errors.len(),
+            l.errors[0]
+        );
+    }
+    if l.used != map.len() {
+        bail!("{what}: holds {} tensors but the model has {} trainable parameters (a different LoRA or model config?)", map.len(), l.used);
+    }
+    Ok(module)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_matches_optax_shape() {
+        let o = OptimConfig {
+            peak_lr: 1.0,
+            warmup_steps: 10,
+            decay_steps: 110,
+            end_lr: 0.1,
+            ..OptimConfig::default()
+        };
+        assert!((learning_rate(&o, 0) - 1.0 / 11.0).abs() < 1e-12);
+        assert!((learning_rate(&o, 10) - 1.0).abs() < 1e-12);
+        assert!((learning_rate(&o, 60) - 0.55).abs() < 1e-12);
+        assert!((learning_rate(&o, 110) - 0.1).abs() < 1e-12);
+        assert!((learning_rate(&o, 1000) - 0.1).abs() < 1e-12);
+        assert!(learning_rate(&o, 5) < learning_rate(&o, 6));
+    }
+}
