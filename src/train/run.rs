@@ -357,7 +357,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         for m in 0..accum {
             let number = s.step * accum + m;
             let batch = prefetch
-                .next()
+                .recv()
                 .with_context(|| format!("step {}: loading batch {number}", s.step + 1))?;
             let prep = prepare(&s.pre, &batch)?;
             let b = batch.len();
