@@ -43,6 +43,16 @@ if ! sim/.venv/bin/python -c "import robosuite, mujoco, unimem_sim" 2>/dev/null 
   touch sim/.venv/.installed
 fi
 
+# The official openpi-client (the `unimem serve` tests): its own venv, because it needs numpy<2.
+if [[ ! -x .venv-openpi/bin/python ]]; then
+  echo "==> python venv .venv-openpi (openpi-client 0.1.2)"
+  python3 -m venv .venv-openpi
+fi
+if ! .venv-openpi/bin/python -c "import openpi_client" 2>/dev/null || [[ tests/py/openpi-requirements.txt -nt .venv-openpi/.installed ]]; then
+  .venv-openpi/bin/pip install -q --disable-pip-version-check --no-deps -r tests/py/openpi-requirements.txt
+  touch .venv-openpi/.installed
+fi
+
 # A cargo target folder outside the clone is reused when present (cold builds take ~15 min on 2 cores).
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${UNIMEM_TARGET_DIR:-$HOME/.cache/unimem/target}}"
 mkdir -p "$CARGO_TARGET_DIR"

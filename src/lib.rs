@@ -12,3 +12,4 @@ pub mod samples;
 pub mod train;
 pub mod util;
 pub mod verify;
+pub mod wire;

@@ -1,3 +1,4 @@
 //! Robot drivers. Nothing here knows about models or datasets.
 
+pub mod robosuite;
 pub mod xarm;
