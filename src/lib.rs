@@ -8,6 +8,7 @@ pub mod dataset;
 pub mod label;
 pub mod model;
 pub mod robots;
+pub mod runtime;
 pub mod samples;
 pub mod train;
 pub mod util;

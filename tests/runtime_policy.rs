@@ -1,0 +1,129 @@
+//! The policy runtime on a trained tiny bundle: the cached keyframe encoder gives the same
+//! actions and event probabilities as re-encoding the window, events are gated and deduplicated,
+//! the History grows, the keyframe window slides, and reset starts over.
+
+mod runtime_support;
+
+use unimem::runtime::{EncoderPath, Observation, PolicyModel, Session};
+
+fn obs(src: &unimem::runtime::source::ReplaySource, t: usize) -> Observation {
+    Observation {
+        frames: src.frames[t].clone(),
+        state: src.states[t].clone(),
+        prompt: src.task.clone(),
+    }
+}
+
+fn maxdiff(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn cached_equals_uncached_and_the_window_slides() {
+    let model = PolicyModel::load(runtime_support::bundle(), false).unwrap();
+    let src = runtime_support::replay(0);
+    let mut cached = Session::new(model.clone(), EncoderPath::Cached, 7).unwrap();
+    let mut full = Session::new(model.clone(), EncoderPath::Uncached, 7).unwrap();
+    // accept any new argmax event; also capture every 3rd frame (`new_keyframe`), so the
+    // 3-slot window fills and slides
+    cached.memory.threshold = 0.0;
+    full.memory.threshold = 0.0;
+    let mut accepted = 0;
+    for (i, t) in (0..src.len()).step_by(6).take(24).enumerate() {
+        if i % 3 == 2 {
+            cached.add_keyframe(&src.frames[t]).unwrap();
+            full.add_keyframe(&src.frames[t]).unwrap();
+            accepted += 1;
+        }
+        let a = cached.step(&obs(&src, t), None).unwrap();
+        let b = full.step(&obs(&src, t), None).unwrap();
+        assert_eq!(a.history, b.history, "frame {t}");
+        assert!(
+            maxdiff(&a.probs, &b.probs) < 1e-4,
+            "frame {t}: probs differ by {}",
+            maxdiff(&a.probs, &b.probs)
+        );
+        assert!(
+            maxdiff(&a.actions_model, &b.actions_model) < 1e-3,
+            "frame {t}: actions differ by {}",
+            maxdiff(&a.actions_model, &b.actions_model)
+        );
+        assert_eq!(a.decision.accepted, b.decision.accepted);
+        accepted += a.decision.accepted.is_some() as usize;
+        assert_eq!(a.keyframes, accepted.min(3));
+        assert_eq!(
+            a.actions.len(),
+            model.bundle.policy.action_horizon * model.bundle.policy.action_dim
+        );
+    }
+    assert!(
+        accepted > 4,
+        "only {accepted} keyframes: the window never slid twice"
+    );
+    cached.reset().unwrap();
+    assert_eq!(cached.keyframes(), 0);
+    assert_eq!(cached.memory.history_string(), "History: none");
+}
+
+#[test]
+fn events_are_gated_deduplicated_and_grow_the_history() {
+    let model = PolicyModel::load(runtime_support::bundle(), false).unwrap();
+    let src = runtime_support::replay(1);
+    let mut s = Session::new(model.clone(), EncoderPath::Cached, 0).unwrap();
+    let thr = model.bundle.policy.event_threshold;
+    assert_eq!(thr, 0.8);
+    let mut last: Option<i64> = None;
+    let mut phrases = Vec::new();
+    for t in (0..src.len()).step_by(4) {
+        let out = s.step(&obs(&src, t), None).unwrap();
+        // the History sent with call k holds the events up to call k-1
+        assert_eq!(out.history, model.bundle.policy.history.render(&phrases));
+        if let Some(id) = out.decision.accepted {
+            let (best, p) = out.decision.best.unwrap();
+            assert_eq!(best, id);
+            assert!(p > thr, "accepted at p = {p}");
+            assert_ne!(Some(id), last, "the same event twice in a row at frame {t}");
+            last = Some(id);
+            phrases.push(
+                model
+                    .bundle
+                    .policy
+                    .events
+                    .iter()
+                    .find(|e| e.id == id)
+                    .unwrap()
+                    .phrase
+                    .clone(),
+            );
+        } else if let Some((b, p)) = out.decision.best {
+            assert!(
+                p <= thr || Some(b) == last,
+                "frame {t}: event {b} at p = {p} neither gated nor a repeat"
+            );
+        }
+    }
+    assert!(
+        !phrases.is_empty(),
+        "no event was accepted on a training episode"
+    );
+    assert!(s.memory.history_string().starts_with("History: "));
+}
+
+#[test]
+fn bad_observations_are_refused() {
+    let model = PolicyModel::load(runtime_support::bundle(), false).unwrap();
+    let src = runtime_support::replay(0);
+    let mut s = Session::new(model, EncoderPath::Cached, 0).unwrap();
+    let mut o = obs(&src, 0);
+    o.frames.pop();
+    assert!(s.step(&o, None).unwrap_err().to_string().contains("camera"));
+    let mut o = obs(&src, 0);
+    o.state.push(1.0);
+    assert!(s.step(&o, None).unwrap_err().to_string().contains("state"));
+    let mut o = obs(&src, 0);
+    o.state[0] = f32::NAN;
+    assert!(s.step(&o, None).is_err());
+}
