@@ -8,6 +8,7 @@ pub mod image;
 pub mod memory;
 pub mod policy;
 pub mod rtc;
+pub mod serve;
 pub mod source;
 
 pub use image::Frame;

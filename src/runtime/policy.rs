@@ -290,11 +290,51 @@ impl Session {
                 net.prefix(&h, dev)?
             }
         };
+        let (actions_model, probs_v) = self.sample(&prefix, prev)?;
+        let raw = b.pre.unnormalize_actions(&actions_model)?;
+        let t2 = Instant::now();
+        // memory loop
+        let decision = self.memory.observe(&probs_v);
+        if decision.accepted.is_some()
+            && b.policy.mode.uses_keyframes()
+            && self.model.num_frames() > 1
+        {
+            self.capture(&cur)?;
+        }
+        let t3 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(StepOut {
+            actions: raw,
+            actions_model,
+            probs: probs_v,
+            decision,
+            history,
+            keyframes: self.real_keyframes,
+            timing: Timing {
+                preprocess_ms: ms(t0, t1),
+                model_ms: ms(t1, t2),
+                memory_ms: ms(t2, t3),
+                total_ms: ms(t0, t3),
+            },
+        })
+    }
+
+    /// Actions (model space, `H × action_dim`) and event probabilities from a built prefix: one
+    /// prefix pass fills the KV cache and gives z_t; then the Euler steps (guided under RTC).
+    fn sample(
+        &mut self,
+        prefix: &crate::model::pi05::Prefix,
+        prev: Option<&RtcPrev>,
+    ) -> Result<(Vec<f32>, Vec<f32>)> {
+        let m = self.model.clone();
+        let c = &m.bundle.model.pi05;
+        let net = &m.bundle.net;
+        let dev = &m.device;
         let (ah, ad) = (c.action_horizon, c.expert.action_dim);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(hash3(self.seed, self.calls, 0x5eed));
         self.calls += 1;
         let noise = sample_noise(&mut rng, [1, ah, ad], dev);
-        let out = net.pi05.prefix_pass(&prefix, true);
+        let out = net.pi05.prefix_pass(prefix, true);
         let z = gather_z(
             out.prefix
                 .context("prefix pass returned no prefix stream")?,
@@ -337,30 +377,74 @@ impl Session {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let raw = b.pre.unnormalize_actions(&actions_model)?;
-        let t2 = Instant::now();
-        // memory loop
-        let decision = self.memory.observe(&probs_v);
-        if decision.accepted.is_some()
-            && b.policy.mode.uses_keyframes()
-            && self.model.num_frames() > 1
-        {
-            self.capture(&cur)?;
+        Ok((actions_model, probs_v))
+    }
+
+    /// One call with the memory kept by the client (the reference's clients): `slots[t][camera]`
+    /// frames, oldest first and the current last (K of them), and the History string. The
+    /// session's own memory is neither used nor changed.
+    pub fn step_window(
+        &mut self,
+        slots: &[Vec<Frame>],
+        state: &[f32],
+        prompt: &str,
+        history: Option<&str>,
+    ) -> Result<StepOut> {
+        let t0 = Instant::now();
+        let m = self.model.clone();
+        let b = &m.bundle;
+        ensure!(
+            slots.len() == self.model.num_frames(),
+            "{} frames per camera, the policy takes K = {}",
+            slots.len(),
+            self.model.num_frames()
+        );
+        ensure!(
+            state.len() == b.policy.state_dim && state.iter().all(|x| x.is_finite()),
+            "state must be {} finite values",
+            b.policy.state_dim
+        );
+        let s = self.size();
+        let mut rs = Vec::with_capacity(slots.len());
+        for (t, cams) in slots.iter().enumerate() {
+            ensure!(
+                cams.len() == self.ncams(),
+                "slot {t}: {} camera frames, the policy takes {}",
+                cams.len(),
+                self.ncams()
+            );
+            rs.push(
+                cams.iter()
+                    .map(|f| resize_with_pad(f, s))
+                    .collect::<Result<Vec<_>>>()?,
+            );
         }
-        let t3 = Instant::now();
+        let (h, _) = self.inputs(&rs, prompt, history, state)?;
+        let t1 = Instant::now();
+        let prefix = b.net.prefix(&h, &m.device)?;
+        let (actions_model, probs) = self.sample(&prefix, None)?;
+        let actions = b.pre.unnormalize_actions(&actions_model)?;
+        let t2 = Instant::now();
+        let mut probe = Memory::new(
+            b.policy.events.clone(),
+            b.policy.history.clone(),
+            b.policy.event_threshold,
+            b.model.event_head.num_events,
+        );
+        let decision = probe.observe(&probs);
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(StepOut {
-            actions: raw,
+            actions,
             actions_model,
-            probs: probs_v,
+            probs,
             decision,
-            history,
-            keyframes: self.real_keyframes,
+            history: history.unwrap_or("").to_string(),
+            keyframes: 0,
             timing: Timing {
                 preprocess_ms: ms(t0, t1),
                 model_ms: ms(t1, t2),
-                memory_ms: ms(t2, t3),
-                total_ms: ms(t0, t3),
+                memory_ms: 0.0,
+                total_ms: ms(t0, t2),
             },
         })
     }
