@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 
 mod bench;
+mod deploy;
 mod infer;
 mod info;
 mod label;
@@ -49,6 +50,10 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Write the bundle the runtime loads (merged weights, configs, tokenizer, norm stats, manifest).
     Export(train::ExportArgs),
+    /// Serve a bundle to openpi clients over WebSocket (memory kept per connection).
+    Serve(deploy::ServeArgs),
+    /// Run the memory loop on an xArm6 (real-time chunking, safety layer) or the robosuite tasks.
+    Deploy(deploy::DeployArgs),
     /// Run pi0.5 once on stored input tensors (parity checks, latency).
     Infer(infer::InferArgs),
     /// Measure throughput against baselines run in the same process.
@@ -80,6 +85,8 @@ pub fn main() -> ExitCode {
         Command::Label(a) => label::run(a),
         Command::Infer(a) => infer::run(a),
         Command::Train(a) => train::run(a),
+        Command::Serve(a) => deploy::run_serve(a),
+        Command::Deploy(a) => deploy::run_deploy(a),
         Command::Export(a) => train::run_export(a),
         Command::Verify(a) => verify::run(a),
         Command::Samples(a) => samples::run(a),

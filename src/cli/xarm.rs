@@ -153,17 +153,25 @@ pub fn load_actions_file(path: &Path) -> Result<(Vec<ReplayAction>, f64)> {
 }
 
 fn connect(a: &XarmArgs, report: bool) -> Result<std::sync::Arc<XArmClient>> {
-    let mut cfg = ClientConfig::new(&a.host);
-    cfg.port = a.port;
-    let kind = match a.report_port {
+    connect_xarm(&a.host, a.port, report.then_some(a.report_port))
+}
+
+/// Connects to an xArm (or `unimem xarm-sim`) with the report stream on `report_port`.
+pub fn connect_xarm(
+    host: &str,
+    port: u16,
+    report_port: Option<u16>,
+) -> Result<std::sync::Arc<XArmClient>> {
+    let mut cfg = ClientConfig::new(host);
+    cfg.port = port;
+    let kind = match report_port.unwrap_or(30003) {
         30000 => ReportKind::RealTime,
         30001 => ReportKind::Normal,
         30002 => ReportKind::Rich,
         _ => ReportKind::Real,
     };
-    cfg.report = report.then_some((kind, a.report_port));
-    XArmClient::connect(&cfg)
-        .with_context(|| format!("connecting to the xArm at {}:{}", a.host, a.port))
+    cfg.report = report_port.map(|p| (kind, p));
+    XArmClient::connect(&cfg).with_context(|| format!("connecting to the xArm at {host}:{port}"))
 }
 
 pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {

@@ -4,9 +4,11 @@
 //!
 //! Depends on `train` (export bundles), `model`, `samples` and, for robots, `robots` and `wire`.
 
+pub mod deploy;
 pub mod image;
 pub mod memory;
 pub mod policy;
+pub mod robots;
 pub mod rtc;
 pub mod serve;
 pub mod source;

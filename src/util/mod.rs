@@ -49,3 +49,23 @@ pub fn repo_dir(name: &str) -> PathBuf {
 pub fn default_dataset() -> PathBuf {
     data_samples_dir().join("xarm_tapscooppour_v21")
 }
+
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_sigint(_: libc::c_int) {
+    INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// A flag that Ctrl-C (SIGINT) and SIGTERM set, for loops that must stop a robot cleanly.
+pub fn interrupt_flag() -> &'static std::sync::atomic::AtomicBool {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let h = on_sigint as extern "C" fn(libc::c_int) as libc::sighandler_t;
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe {
+            libc::signal(libc::SIGINT, h);
+            libc::signal(libc::SIGTERM, h);
+        }
+    });
+    &INTERRUPTED
+}

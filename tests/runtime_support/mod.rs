@@ -59,3 +59,114 @@ pub fn bundle() -> &'static Path {
 pub fn replay(ep: usize) -> unimem::runtime::source::ReplaySource {
     unimem::runtime::source::ReplaySource::open(xarm(), ep, None).unwrap()
 }
+
+/// `python -m unimem_sim serve-env` on a free port, killed on drop.
+pub struct SimEnvServer {
+    child: std::process::Child,
+    pub addr: String,
+}
+
+impl Drop for SimEnvServer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl SimEnvServer {
+    pub fn start() -> SimEnvServer {
+        use std::io::BufRead;
+        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+        let py = std::env::var_os("UNIMEM_SIM_PYTHON")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| root.join("sim/.venv/bin/python"));
+        assert!(
+            py.exists(),
+            "{} missing: run ./setup.sh (it creates sim/.venv), or set UNIMEM_SIM_PYTHON",
+            py.display()
+        );
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let gl = std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into());
+        let mut child = std::process::Command::new(&py)
+            .args([
+                "-m",
+                "unimem_sim",
+                "serve-env",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                &port.to_string(),
+            ])
+            .current_dir(root.join("sim"))
+            .env("MUJOCO_GL", &gl)
+            .env("PYOPENGL_PLATFORM", &gl)
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .expect("starting python -m unimem_sim serve-env");
+        let out = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in std::io::BufReader::new(out).lines().map_while(Result::ok) {
+                let _ = tx.send(l);
+            }
+        });
+        let mut s = SimEnvServer {
+            child,
+            addr: format!("127.0.0.1:{port}"),
+        };
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(90);
+        loop {
+            match rx.recv_timeout(std::time::Duration::from_millis(200)) {
+                Ok(l) if l.contains("listening on") => return s,
+                Ok(_) => {}
+                Err(_) => {
+                    if let Ok(Some(st)) = s.child.try_wait() {
+                        panic!("serve-env exited early with {st}");
+                    }
+                    assert!(
+                        std::time::Instant::now() < deadline,
+                        "serve-env did not start within 90 s"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// configs/tiny-cpu-updown.yaml for `steps` steps on the labeled Panda sample, exported.
+pub fn updown_bundle(dir: &Path, steps: u64) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("configs/tiny-cpu-updown.yaml")).unwrap();
+    let mut v: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+    let run = dir.join("run_updown");
+    v["run_dir"] = run.display().to_string().into();
+    v["datasets"][0]["path"] = samples_support::panda().display().to_string().into();
+    v["model"]["tokenizer"] = common::fixtures()
+        .join("tokenizers/sentencepiece-bpe-32k.tokenizer.json")
+        .display()
+        .to_string()
+        .into();
+    v["steps"] = steps.into();
+    v["optim"]["decay_steps"] = steps.into();
+    v["eval"]["interval"] = 0.into();
+    v["eval"]["train_episodes"] = 0.into();
+    let text = serde_yaml::to_string(&v).unwrap();
+    let p = dir.join("updown.yaml");
+    std::fs::write(&p, &text).unwrap();
+    let res = unimem::train::TrainConfig::parse(&text, &p).unwrap();
+    unimem::train::train(
+        res,
+        &unimem::train::TrainOptions {
+            quiet: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let bundle = dir.join("bundle_updown");
+    unimem::train::export(&run, &bundle, false).unwrap();
+    bundle
+}
