@@ -12,6 +12,8 @@ pub enum Which {
     Dataset,
     /// `label` (without and with writing) against a bare scan of the signal columns it reads.
     Label,
+    /// Policy-call latency (single frame, cached K, uncached K) and control-loop jitter on a bundle.
+    Runtime,
 }
 
 #[derive(Args, Debug)]
@@ -33,6 +35,12 @@ pub struct BenchArgs {
     /// Task for `bench label`.
     #[arg(long, default_value = "TapScoopPour")]
     pub task: String,
+    /// Bundle for `bench runtime`.
+    #[arg(long, default_value = "out/bundles/tiny-cpu")]
+    pub bundle: std::path::PathBuf,
+    /// Policy calls per variant for `bench runtime`.
+    #[arg(long, default_value_t = 50)]
+    pub calls: usize,
 }
 
 fn best<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
@@ -51,7 +59,129 @@ pub fn run(a: BenchArgs) -> Result<()> {
     match a.which {
         Which::Dataset => run_dataset(a),
         Which::Label => run_label(a),
+        Which::Runtime => run_runtime(a),
     }
+}
+
+/// A robot that only records when set points arrive (the loop's own timing, no I/O).
+struct NullRobot {
+    state: Vec<f32>,
+}
+
+impl crate::runtime::deploy::Robot for NullRobot {
+    fn state(&mut self) -> Result<Vec<f32>> {
+        Ok(self.state.clone())
+    }
+    fn send(&mut self, _: &[f32]) -> Result<()> {
+        Ok(())
+    }
+    fn fault(&self) -> Option<String> {
+        None
+    }
+    fn stop(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
+
+fn run_runtime(a: BenchArgs) -> Result<()> {
+    use crate::runtime::deploy::{self, percentile, DeployOptions};
+    use crate::runtime::source::ReplaySource;
+    use crate::runtime::{EncoderPath, Observation, PolicyModel, Session};
+    let model = PolicyModel::load(&a.bundle, false)?;
+    let p = model.bundle.policy.clone();
+    let root = a.dataset.path();
+    let labeled =
+        std::path::PathBuf::from("out/labeled").join(root.file_name().unwrap_or_default());
+    let src_root = if labeled.is_dir() { labeled } else { root };
+    let src = ReplaySource::open(&src_root, 0, Some(&p.cameras))?;
+    let mut rows = Vec::new();
+    for (name, path) in [
+        ("single-frame", EncoderPath::SingleFrame),
+        ("cached", EncoderPath::Cached),
+        ("uncached", EncoderPath::Uncached),
+    ] {
+        let mut s = Session::new(model.clone(), path, 0)?;
+        // K-1 real keyframes, so cached and uncached both attend to a full window
+        for t in 0..p.num_frames.saturating_sub(1) {
+            if path != EncoderPath::SingleFrame {
+                s.add_keyframe(&src.frames[t * 10 % src.len()])?;
+            }
+        }
+        s.memory.threshold = 2.0; // no event changes the window during the measurement
+        let mut ms = Vec::with_capacity(a.calls);
+        for i in 0..a.calls + 3 {
+            let t = i % src.len();
+            let o = Observation {
+                frames: src.frames[t].clone(),
+                state: src.states[t].clone(),
+                prompt: src.task.clone(),
+            };
+            let t0 = Instant::now();
+            s.step(&o, None)?;
+            if i >= 3 {
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        rows.push((
+            name,
+            percentile(&ms, 0.5),
+            percentile(&ms, 0.9),
+            percentile(&ms, 0.99),
+        ));
+    }
+    // control loop: 20 Hz actions at 40 Hz set points, policy in the loop, no robot I/O
+    let mut robot = NullRobot {
+        state: src.states[0].clone(),
+    };
+    let mut cams = src;
+    let task = cams.task.clone();
+    let opts = DeployOptions {
+        control_hz: p.fps,
+        servo_hz: 2.0 * p.fps,
+        execution_horizon: (p.action_horizon / 2).max(1),
+        max_steps: 200,
+        stall_after_calls: None,
+        quiet: true,
+        rerun: None,
+    };
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let r = deploy::run(
+        Session::new(model.clone(), EncoderPath::Cached, 0)?,
+        &mut robot,
+        &mut cams,
+        &task,
+        &opts,
+        &stop,
+    )?;
+    let single = rows[0].1;
+    if a.json {
+        let v: Vec<serde_json::Value> = rows.iter().map(|(n, p50, p90, p99)| serde_json::json!({"variant": n, "p50_ms": p50, "p90_ms": p90, "p99_ms": p99, "vs_single_frame": p50 / single})).collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"bundle": a.bundle, "calls": a.calls, "threads": rayon::current_num_threads(), "latency": v,
+            "jitter_p50_us": percentile(&r.jitter_us, 0.5), "jitter_p99_us": percentile(&r.jitter_us, 0.99), "jitter_max_us": percentile(&r.jitter_us, 1.0), "starved_steps": r.starved_steps})
+            )?
+        );
+    } else {
+        println!(
+            "policy call latency, {} calls each, bundle {} (K = {}, image {}, H = {}):",
+            a.calls,
+            a.bundle.display(),
+            p.num_frames,
+            p.image_size,
+            p.action_horizon
+        );
+        for (n, p50, p90, p99) in &rows {
+            println!("  {n:<13} p50 {p50:7.2} ms  p90 {p90:7.2} ms  p99 {p99:7.2} ms  ({:.2}x single-frame)", p50 / single);
+        }
+        println!("  uncached / cached = {:.2}x", rows[2].1 / rows[1].1);
+        println!(
+            "control loop ({} Hz set points, {} steps, policy in the loop): jitter p50 {:.0} us, p99 {:.0} us, max {:.0} us; {} starved steps",
+            opts.servo_hz, r.steps, percentile(&r.jitter_us, 0.5), percentile(&r.jitter_us, 0.99), percentile(&r.jitter_us, 1.0), r.starved_steps
+        );
+    }
+    Ok(())
 }
 
 fn run_label(a: BenchArgs) -> Result<()> {

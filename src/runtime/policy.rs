@@ -67,6 +67,8 @@ pub enum EncoderPath {
     Cached,
     /// Re-encode `[keyframes…, current]` every call (the reference's behaviour; benchmarks).
     Uncached,
+    /// The current frame only, no keyframes (pi0.5 without memory; the latency baseline).
+    SingleFrame,
 }
 
 /// One observation: frames in the bundle's camera order, the raw state, the task prompt.
@@ -284,7 +286,11 @@ impl Session {
                 prefix_from_tower(&net.pi05, enc.tower, &inp)?
             }
             None => {
-                let mut slots: Vec<Vec<Vec<u8>>> = self.window.iter().cloned().collect();
+                let mut slots: Vec<Vec<Vec<u8>>> = if self.path == EncoderPath::SingleFrame {
+                    Vec::new()
+                } else {
+                    self.window.iter().cloned().collect()
+                };
                 slots.push(cur.clone());
                 let (h, _) = self.inputs(&slots, &obs.prompt, hist_opt, &obs.state)?;
                 net.prefix(&h, dev)?

@@ -1,0 +1,48 @@
+# Mid-size pi0.5 + UniMem (4 layers, 56 px, 1/8 widths) on the xArm sample: for CPU benchmarks of training steps and policy latency (20 steps only).
+# Same structure as the full model (SigLIP -> Gemma prefix, action expert, event head, keyframe
+# video encoder, LoRA on both experts), tiny widths. Keys: docs/training.md.
+# Label the data first: unimem label --task TapScoopPour --overwrite
+run_dir: out/train/mid-cpu
+seed: 0
+task: TapScoopPour
+datasets:
+  - {path: out/labeled/xarm_tapscooppour_v21, weight: 1.0}
+samples:
+  from: configs/samples/TapScoopPour.yaml   # K = 4, keyframe window 40, decisive scoop range x4
+  image_size: [56, 56]
+  action_horizon: 10
+model:
+  preset: mid
+  max_token_len: 96
+  action_horizon: 10
+  vocab_from_tokenizer: true
+  tokenizer: ../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json
+  base_checkpoint: null       # random init (no hub here); point at a pi0.5 safetensors for real runs
+  init_seed: 0
+  video: {temporal_layers: [1, 3], pe: relative_kv, attn: delta}
+  event_head: {hidden: 128, dropout: 0.1}
+lora:
+  gemma: {rank: 4, alpha: 4.0, targets: [q, kv, o, gate, up, down]}
+  expert: {rank: 4, alpha: 4.0, targets: [q, kv, o, gate, up, down]}
+  init: openpi
+  init_std: 0.01
+  seed: 0
+  train_vision: true
+  train_action_projections: true
+loss: {lambda: 0.1, event_weight: 1.0, null_weight: 0.02, reduction: batch_mean}
+optim:
+  peak_lr: 3.0e-3             # tiny random model: far above the reference's 2.5e-5
+  warmup_steps: 5
+  decay_steps: 20
+  end_lr: 3.0e-4
+  b1: 0.9
+  b2: 0.95
+  eps: 1.0e-8
+  weight_decay: 1.0e-10
+  clip_norm: 1.0
+  head_lr_multiplier: 1.0
+batch_size: 8
+grad_accum: 1
+steps: 20
+checkpoint: {interval: 20, keep: 2, keep_every: 0}
+eval: {interval: 0, holdout_episodes: [6], stride: 4, train_episodes: 2, batch_size: 16}
