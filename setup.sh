@@ -75,5 +75,8 @@ done
 echo "==> train the tiny model on the labeled xArm sample (about a minute on 2 cores), export its bundle"
 "$bin" train --config configs/tiny-cpu.yaml --overwrite -q
 "$bin" export --checkpoint out/train/tiny-cpu --out out/bundles/tiny-cpu --overwrite
+"$bin" train --config configs/tiny-cpu-updown.yaml --overwrite -q
+"$bin" export --checkpoint out/train/tiny-cpu-updown --out out/bundles/tiny-cpu-updown --overwrite
 echo "==> labeled datasets are in out/labeled/; stats in out/stats/; Rerun recordings of the labels in out/verify/;"
-echo "    the training run (metrics.jsonl, curves.png, eval/, checkpoints/) in out/train/tiny-cpu/; its bundle in out/bundles/tiny-cpu/"
+echo "    training runs (metrics.jsonl, curves.png, eval/, checkpoints/) in out/train/; bundles in out/bundles/"
+echo "    (serve one: $bin serve --bundle out/bundles/tiny-cpu; deploy: docs/deploy.md)"

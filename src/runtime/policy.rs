@@ -175,15 +175,21 @@ impl Session {
         self.window = (0..k.saturating_sub(1))
             .map(|_| vec![black.clone(); self.ncams()])
             .collect();
-        if self.cache.is_some() {
-            let pad = self.frame_tensor(&vec![black; self.ncams()])?;
-            let siglip = &self.model.bundle.net.pi05.siglip;
-            let cache = self.cache.as_mut().expect("checked");
-            cache.reset();
-            for _ in 0..k - 1 {
-                let e = cache.encode(siglip, pad.clone())?;
-                cache.add_keyframe(&e)?;
-            }
+        if let Some(mut cache) = self.cache.take() {
+            let model = self.model.clone();
+            let siglip = &model.bundle.net.pi05.siglip;
+            let filled = self
+                .frame_tensor(&vec![black; self.ncams()])
+                .and_then(|pad| {
+                    cache.reset();
+                    for _ in 0..k - 1 {
+                        let e = cache.encode(siglip, pad.clone())?;
+                        cache.add_keyframe(&e)?;
+                    }
+                    Ok(())
+                });
+            self.cache = Some(cache);
+            filled?;
         }
         Ok(())
     }
@@ -276,7 +282,12 @@ impl Session {
         // prefix: cached current frame, or the full window
         let prefix = match &self.cache {
             Some(cache) => {
-                let (h, _) = self.inputs(&[cur.clone()], &obs.prompt, hist_opt, &obs.state)?;
+                let (h, _) = self.inputs(
+                    std::slice::from_ref(&cur),
+                    &obs.prompt,
+                    hist_opt,
+                    &obs.state,
+                )?;
                 let frame = Tensor::<4>::from_data(
                     TensorData::new(h.frames.clone(), [c.num_cameras, 3, s, s]),
                     dev,
@@ -483,16 +494,19 @@ impl Session {
             self.window.pop_front();
         }
         self.window.push_back(cur.to_vec());
-        if self.cache.is_some() {
-            let frame = self.frame_tensor(cur)?;
-            let siglip = &self.model.bundle.net.pi05.siglip;
-            let cache = self.cache.as_mut().expect("checked");
-            if cache.len() == cache.capacity {
-                cache.drop_oldest(siglip)?;
-            }
-            // encoded against the slid cache: its states depend on the frames before it
-            let e = cache.encode(siglip, frame)?;
-            cache.add_keyframe(&e)?;
+        if let Some(mut cache) = self.cache.take() {
+            let model = self.model.clone();
+            let siglip = &model.bundle.net.pi05.siglip;
+            let done = self.frame_tensor(cur).and_then(|frame| {
+                if cache.len() == cache.capacity {
+                    cache.drop_oldest(siglip)?;
+                }
+                // encoded against the slid cache: its states depend on the frames before it
+                let e = cache.encode(siglip, frame)?;
+                cache.add_keyframe(&e)
+            });
+            self.cache = Some(cache);
+            done?;
         }
         self.real_keyframes = (self.real_keyframes + 1).min(k1);
         Ok(())
