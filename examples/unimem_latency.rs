@@ -2,7 +2,7 @@
 //! vs the cached keyframe encoder vs the uncached re-encode of all K frames, each followed by the
 //! same prefix pass and Euler steps. Random weights, batch 1, flex backend (CPU).
 //!
-//!   cargo run --example unimem_latency -- [--iters N] [--full] [--siglip-depth D]
+//!   cargo run --example unimem_latency -- [--iters N] [--full] [--siglip-depth D] [--device cpu|cuda:N]
 //!
 //! Default: the `mid` preset with an 8-layer SigLIP (temporal blocks at 3 and 7); `--full` uses
 //! pi05_base sizes (27 SigLIP layers, blocks 3..23), meant for a GPU build.
@@ -44,7 +44,13 @@ fn main() -> Result<()> {
     };
     let iters = get("--iters").unwrap_or(5);
     let full = args.iter().any(|a| a == "--full");
-    let d = Device::flex();
+    let dev = args
+        .iter()
+        .position(|a| a == "--device")
+        .and_then(|i| args.get(i + 1))
+        .cloned()
+        .unwrap_or_else(|| "cpu".into());
+    let d: Device = unimem::model::device::parse(&dev)?;
     let mut base = if full {
         Pi05Config::pi05_base()
     } else {

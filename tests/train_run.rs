@@ -373,7 +373,7 @@ fn every_shipped_training_config_parses() {
     }
     assert_eq!(
         n,
-        1 + 9 + 5,
-        "tiny-cpu, nine pi05-lora configs, five ablation arms"
+        4 + 9 + 5,
+        "tiny-cpu, tiny-cpu-updown, mid-cpu, gpu-bench, nine pi05-lora configs, five ablation arms"
     );
 }

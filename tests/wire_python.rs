@@ -5,14 +5,15 @@
 //! else `<crate>/.venv-openpi/bin/python` (openpi-client requires numpy<2, which pip cannot
 //! resolve beside rerun-sdk's numpy==2.2.6 in `.venv`; pins in tests/py/openpi-requirements.txt).
 
-use std::io::{BufRead, BufReader};
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+mod runtime_support;
 
 use unimem::robots::robosuite::SimEnvClient;
 use unimem::wire::{accept, decode, encode, Accepted, Limits, Message, NdArray, Value, WebSocket};
@@ -309,75 +310,10 @@ fn c_openpi_client_against_rust_server() {
 
 // ---------------------------------------------------------------- the Python env server
 
-struct Killer(Child);
-
-impl Drop for Killer {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 #[test]
 fn b_sim_env_client_against_python_env_server() {
-    let py = sim_python();
-    let port = free_port();
-    let mut child = Command::new(&py)
-        .args([
-            "-m",
-            "unimem_sim",
-            "serve-env",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            &port.to_string(),
-        ])
-        .current_dir(sim_dir(&py))
-        .env(
-            "MUJOCO_GL",
-            std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
-        )
-        .env(
-            "PYOPENGL_PLATFORM",
-            std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
-        )
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("starting python -m unimem_sim serve-env");
-    let stdout = child.stdout.take().unwrap();
-    let mut child = Killer(child);
-    let (tx, rx) = std::sync::mpsc::channel();
-    thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        match rx.recv_timeout(Duration::from_millis(200)) {
-            Ok(l) if l.contains("listening on") => break,
-            Ok(_) => {}
-            Err(_) => {
-                if let Ok(Some(st)) = child.0.try_wait() {
-                    panic!("serve-env exited early with {st}");
-                }
-                assert!(
-                    Instant::now() < deadline,
-                    "serve-env did not start listening within 60 s"
-                );
-            }
-        }
-    }
-    let addr = format!("127.0.0.1:{port}");
+    let env = runtime_support::SimEnvServer::start();
+    let addr = env.addr.clone();
 
     // An error reply (step before reset) arrives as a text frame and becomes an error.
     let mut bad = SimEnvClient::connect(&addr).unwrap();

@@ -41,6 +41,9 @@ pub struct BenchArgs {
     /// Policy calls per variant for `bench runtime`.
     #[arg(long, default_value_t = 50)]
     pub calls: usize,
+    /// Device for `bench runtime`: `cpu`, or `cuda:N` in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 fn best<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
@@ -87,7 +90,7 @@ fn run_runtime(a: BenchArgs) -> Result<()> {
     use crate::runtime::deploy::{self, percentile, DeployOptions};
     use crate::runtime::source::ReplaySource;
     use crate::runtime::{EncoderPath, Observation, PolicyModel, Session};
-    let model = PolicyModel::load(&a.bundle, false)?;
+    let model = PolicyModel::load_on(&a.bundle, false, &a.device)?;
     let p = model.bundle.policy.clone();
     let root = a.dataset.path();
     let labeled =

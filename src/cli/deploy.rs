@@ -42,10 +42,13 @@ pub struct ServeArgs {
     pub uncached: bool,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// `cpu`, or `cuda:N` in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
 }
 
 pub fn run_serve(a: ServeArgs) -> Result<()> {
-    let model = PolicyModel::load(&a.bundle, false)?;
+    let model = PolicyModel::load_on(&a.bundle, false, &a.device)?;
     let cfg = ServeConfig {
         addr: format!("{}:{}", a.host, a.port),
         limits: crate::wire::Limits {
@@ -162,6 +165,9 @@ pub struct DeployArgs {
     /// Write the report (JSON) here.
     #[arg(long, value_name = "FILE")]
     pub report: Option<PathBuf>,
+    /// `cpu`, or `cuda:N` in a build with `--features cuda`.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -179,7 +185,7 @@ fn replay_source(spec: &str, cameras: &[String]) -> Result<ReplaySource> {
 }
 
 pub fn run_deploy(a: DeployArgs) -> Result<()> {
-    let model = PolicyModel::load(&a.bundle, a.rtc)?;
+    let model = PolicyModel::load_on(&a.bundle, a.rtc, &a.device)?;
     let report_json = match a.robot {
         RobotKind::Robosuite => {
             let task = a

@@ -33,7 +33,8 @@ pub struct TrainArgs {
     /// Start over in a run folder that already has checkpoints (they are deleted).
     #[arg(long)]
     pub overwrite: bool,
-    /// Devices to train on. This build has Burn's CPU backend only: `cpu`.
+    /// Device to train on: `cpu`, or `cuda:N` in a build with `--features cuda`. Several devices
+    /// (data-parallel) are not implemented.
     #[arg(long, value_delimiter = ',', default_value = "cpu")]
     pub devices: Vec<String>,
     /// Redraw RUN/curves.png and rescore the newest checkpoint of run folder RUN, then exit.
@@ -45,13 +46,11 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
-    if a.devices.iter().any(|d| d != "cpu") || a.devices.len() > 1 {
-        bail!(
-            "--devices {}: this build trains on one CPU device only (Burn's flex backend). GPU and data-parallel training need \
-             Burn's cuda backend, which is not compiled in; see docs/training.md (\"Scale\")",
-            a.devices.join(",")
-        );
+    if a.devices.len() > 1 {
+        bail!("--devices {}: data-parallel training over several devices is not implemented; train on one (docs/training.md, \"Scale\")", a.devices.join(","));
     }
+    let device = a.devices.first().cloned().unwrap_or_else(|| "cpu".into());
+    crate::model::device::parse(&device)?;
     if let Some(r) = &a.report {
         let png = report::write_curves(r)?;
         eprintln!("wrote {}", png.display());
@@ -78,6 +77,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         stop_after: a.stop_after,
         overwrite: a.overwrite,
         quiet: a.quiet,
+        device: Some(device),
     };
     eprintln!(
         "training {} on {} dataset(s): model {} ({} frames/camera, mode {}), {} steps of batch {} x {}",
@@ -101,6 +101,12 @@ pub fn run(a: TrainArgs) -> Result<()> {
         s.samples_per_s,
         s.checkpoint.display()
     );
+    if let Some(b) = s.peak_device_bytes {
+        eprintln!(
+            "peak device memory held by the allocator: {:.2} GiB",
+            b as f64 / (1u64 << 30) as f64
+        );
+    }
     for e in &s.evals {
         run::print_eval(e);
     }

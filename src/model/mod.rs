@@ -2,6 +2,7 @@
 //! See docs/model.md.
 
 pub mod checkpoint;
+pub mod device;
 pub mod expert;
 pub mod flow;
 pub mod gemma;

@@ -38,11 +38,13 @@ impl PolicyModel {
     /// Loads and verifies a bundle. `autodiff` puts it on an autodiff device with frozen
     /// parameters, which guided real-time chunking needs (one VJP per denoising step).
     pub fn load(dir: &Path, autodiff: bool) -> Result<Arc<PolicyModel>> {
-        let device = if autodiff {
-            Device::flex().autodiff()
-        } else {
-            Device::flex()
-        };
+        Self::load_on(dir, autodiff, "cpu")
+    }
+
+    /// [`Self::load`] on a named device (`cpu`, or `cuda:N` in CUDA builds).
+    pub fn load_on(dir: &Path, autodiff: bool, device: &str) -> Result<Arc<PolicyModel>> {
+        let base = crate::model::device::parse(device)?;
+        let device = if autodiff { base.autodiff() } else { base };
         let mut bundle = Bundle::load(dir, &device)?;
         if autodiff {
             bundle.net = bundle.net.no_grad();

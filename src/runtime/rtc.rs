@@ -161,6 +161,7 @@ mod tests {
         let e = prefix_weights(2, 6, 10, Schedule::Exp);
         assert!(e[2] < 0.8 && e[2] > 0.0 && e[0] == 1.0);
         assert_eq!(guidance_weight(1.0, 5.0), 5.0);
-        assert!(guidance_weight(0.1, 100.0) < 1.0);
+        assert!((guidance_weight(0.5, 100.0) - 2.0).abs() < 1e-9);
+        assert!((guidance_weight(0.1, 100.0) - 0.82 / 0.09).abs() < 1e-9);
     }
 }

@@ -39,6 +39,8 @@ pub struct TrainOptions {
     /// Start over in a run folder that already has checkpoints.
     pub overwrite: bool,
     pub quiet: bool,
+    /// `cpu` (default) or `cuda:N`.
+    pub device: Option<String>,
 }
 
 #[derive(Debug, Clone)]
@@ -50,6 +52,8 @@ pub struct Summary {
     pub evals: Vec<EventEval>,
     pub checkpoint: PathBuf,
     pub samples_per_s: f64,
+    /// Peak bytes the device allocator held (GPU backends only).
+    pub peak_device_bytes: Option<u64>,
 }
 
 pub fn scalar(t: Tensor<1>) -> f64 {
@@ -61,7 +65,17 @@ pub fn scalar(t: Tensor<1>) -> f64 {
         .unwrap_or(f32::NAN) as f64
 }
 
-/// The training device: Burn's CPU backend with autodiff (the only backend in this build).
+/// The training device (`cpu`, or `cuda:N` in CUDA builds) with autodiff.
+pub fn train_device_on(spec: &str, gradient_checkpointing: bool) -> Result<Device> {
+    let d = crate::model::device::parse(spec)?.autodiff();
+    Ok(if gradient_checkpointing {
+        d.gradient_checkpointing()
+    } else {
+        d
+    })
+}
+
+/// The CPU training device.
 pub fn train_device(gradient_checkpointing: bool) -> Device {
     let d = Device::flex().autodiff();
     if gradient_checkpointing {
@@ -81,6 +95,8 @@ pub struct Setup {
     pub step: u64,
     pub classes: Vec<String>,
     pub state: State,
+    /// The device the network lives on (with autodiff while training).
+    pub device: Device,
 }
 
 fn preprocess(res: &Resolved, norm: Norm) -> Result<Preprocess> {
@@ -181,6 +197,7 @@ pub fn setup(res: Resolved, resume: Option<&checkpoint::Loaded>, device: &Device
         step,
         classes,
         state,
+        device: device.clone(),
     })
 }
 
@@ -213,7 +230,7 @@ fn episodes_for_eval(mix: &Mixture, held_out: bool, train_n: usize) -> Vec<(usiz
 pub fn run_evals(s: &Setup) -> Result<Vec<EventEval>> {
     let e = &s.res.cfg.eval;
     let net = s.net.valid();
-    let device = Device::flex();
+    let device = s.device.clone().inner();
     let mut out = Vec::new();
     for (split, held) in [("held_out", true), ("train", false)] {
         let eps = episodes_for_eval(&s.mix, held, e.train_episodes);
@@ -287,7 +304,10 @@ pub fn print_eval(e: &EventEval) {
 }
 
 pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
-    let device = train_device(res.cfg.gradient_checkpointing);
+    let device = train_device_on(
+        opts.device.as_deref().unwrap_or("cpu"),
+        res.cfg.gradient_checkpointing,
+    )?;
     let loaded = match &opts.resume {
         Some(p) => Some(checkpoint::load(&checkpoint::resolve(p)?)?),
         None => None,
@@ -347,6 +367,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
     let mut warned_divergence = 0u64;
     let mut evals = Vec::new();
     let mut last_ckpt = PathBuf::new();
+    let mut peak: Option<u64> = None;
     let (horizon, adim) = (s.res.model.action_horizon, s.res.model.expert.action_dim);
     let shape = move |b: usize| [b, horizon, adim];
     while s.step < end {
@@ -440,6 +461,9 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         }
         let (net, info) = s.opt.step(s.net, &acc, HEAD_PATH);
         s.net = net;
+        if let Some(b) = crate::model::device::reserved_bytes(&device) {
+            peak = Some(peak.unwrap_or(0).max(b));
+        }
         s.step += 1;
         let n = accum as f64;
         let (loss, flow, event) = (loss_sum / n, flow_sum / n, event_sum / n);
@@ -515,6 +539,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         evals,
         checkpoint: last_ckpt,
         samples_per_s: sps,
+        peak_device_bytes: peak,
     })
 }
 

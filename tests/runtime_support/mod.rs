@@ -16,40 +16,46 @@ struct Trained {
     bundle: PathBuf,
 }
 
-/// Trains configs/tiny-cpu.yaml for 400 steps and exports it (once per test binary).
+/// Trains `configs/<config>` on `dataset` for `steps` steps in `dir` and exports the bundle.
+pub fn train_bundle(config: &str, dataset: &Path, dir: &Path, steps: u64) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(root.join("configs").join(config)).unwrap();
+    let mut v: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+    let run = dir.join(format!("run_{config}"));
+    v["run_dir"] = run.display().to_string().into();
+    v["datasets"][0]["path"] = dataset.display().to_string().into();
+    v["model"]["tokenizer"] = common::fixtures()
+        .join("tokenizers/sentencepiece-bpe-32k.tokenizer.json")
+        .display()
+        .to_string()
+        .into();
+    v["steps"] = steps.into();
+    v["optim"]["decay_steps"] = steps.into();
+    v["eval"]["interval"] = 0.into();
+    v["eval"]["train_episodes"] = 0.into();
+    let text = serde_yaml::to_string(&v).unwrap();
+    let p = dir.join(config);
+    std::fs::write(&p, &text).unwrap();
+    let res = unimem::train::TrainConfig::parse(&text, &p).unwrap();
+    unimem::train::train(
+        res,
+        &unimem::train::TrainOptions {
+            quiet: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let bundle = dir.join(format!("bundle_{config}"));
+    unimem::train::export(&run, &bundle, false).unwrap();
+    bundle
+}
+
+/// configs/tiny-cpu.yaml trained 400 steps on the labeled xArm sample (once per test binary).
 pub fn bundle() -> &'static Path {
     static B: OnceLock<Trained> = OnceLock::new();
     &B.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
-        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-        let text = std::fs::read_to_string(root.join("configs/tiny-cpu.yaml")).unwrap();
-        let mut v: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
-        let run = dir.path().join("run");
-        v["run_dir"] = run.display().to_string().into();
-        v["datasets"][0]["path"] = xarm().display().to_string().into();
-        v["model"]["tokenizer"] = common::fixtures()
-            .join("tokenizers/sentencepiece-bpe-32k.tokenizer.json")
-            .display()
-            .to_string()
-            .into();
-        v["steps"] = 400.into();
-        v["optim"]["decay_steps"] = 400.into();
-        v["eval"]["interval"] = 0.into();
-        v["eval"]["train_episodes"] = 0.into();
-        let text = serde_yaml::to_string(&v).unwrap();
-        let p = dir.path().join("tiny.yaml");
-        std::fs::write(&p, &text).unwrap();
-        let res = unimem::train::TrainConfig::parse(&text, &p).unwrap();
-        unimem::train::train(
-            res,
-            &unimem::train::TrainOptions {
-                quiet: true,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        let bundle = dir.path().join("bundle");
-        unimem::train::export(&run, &bundle, false).unwrap();
+        let bundle = train_bundle("tiny-cpu.yaml", xarm(), dir.path(), 400);
         Trained { _dir: dir, bundle }
     })
     .bundle
@@ -139,34 +145,5 @@ impl SimEnvServer {
 
 /// configs/tiny-cpu-updown.yaml for `steps` steps on the labeled Panda sample, exported.
 pub fn updown_bundle(dir: &Path, steps: u64) -> PathBuf {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let text = std::fs::read_to_string(root.join("configs/tiny-cpu-updown.yaml")).unwrap();
-    let mut v: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
-    let run = dir.join("run_updown");
-    v["run_dir"] = run.display().to_string().into();
-    v["datasets"][0]["path"] = samples_support::panda().display().to_string().into();
-    v["model"]["tokenizer"] = common::fixtures()
-        .join("tokenizers/sentencepiece-bpe-32k.tokenizer.json")
-        .display()
-        .to_string()
-        .into();
-    v["steps"] = steps.into();
-    v["optim"]["decay_steps"] = steps.into();
-    v["eval"]["interval"] = 0.into();
-    v["eval"]["train_episodes"] = 0.into();
-    let text = serde_yaml::to_string(&v).unwrap();
-    let p = dir.join("updown.yaml");
-    std::fs::write(&p, &text).unwrap();
-    let res = unimem::train::TrainConfig::parse(&text, &p).unwrap();
-    unimem::train::train(
-        res,
-        &unimem::train::TrainOptions {
-            quiet: true,
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    let bundle = dir.join("bundle_updown");
-    unimem::train::export(&run, &bundle, false).unwrap();
-    bundle
+    train_bundle("tiny-cpu-updown.yaml", samples_support::panda(), dir, steps)
 }
