@@ -11,7 +11,7 @@ EXPECTED = {
     "UpDown": ["grabbed box", "retracted", "placed box"],
     "UpDown3Times": ["grabbed box", "retracted", "placed box"] * 3,
     "UpDownSpatial": ["grabbed box", "retracted", "placed box"],
-    "PlateRecall": ["grabbed box", "placed box", "tapped plate"],
+    "PlateRecall": ["got butter", "placed box", "tapped plate"],
     "OccludedTap": ["grabbed box", "dropped {s}", "retracted", "tapped {s} basket"],
 }
 
@@ -36,7 +36,7 @@ def test_demo_succeeds_with_true_event_frames(task):
     assert frames == sorted(frames) and len(set(frames)) == len(frames)
     grip, dz = ep.actions[:, 6], ep.actions[:, 2]
     closes, opens = flips(grip, True), flips(grip, False)
-    grabs = [e["frame"] for e in ep.true_events if e["event"] == "grabbed box"]
+    grabs = [e["frame"] for e in ep.true_events if e["event"] in ("grabbed box", "got butter")]
     releases = [e["frame"] for e in ep.true_events if e["event"] in ("placed box",) or e["event"].startswith("dropped")]
     assert grabs == closes, "grab = the frame the gripper command flips to close"
     assert releases == opens, "place/drop = the frame the command flips to open"

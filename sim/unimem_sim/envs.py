@@ -59,6 +59,20 @@ EVENT_VOCAB = {
 }
 EVENT_IDS = {v: k for k, v in EVENT_VOCAB.items()}
 
+# The pick event's name per task: PlateRecall's box plays the reference's butter (kitchen6 labels
+# the first gripper close "got butter", id 9; tasks/PlateRecall.yaml).
+GRAB_EVENT = {"PlateRecall": "got butter"}
+
+# The events each task's labeler detects (the phrases of tasks/<task>.yaml): what true_events.json
+# holds, so `unimem label --truth` scores exactly these.
+LABELED_EVENTS = {
+    "UpDown": ("grabbed box", "retracted", "placed box"),
+    "UpDown3Times": ("grabbed box", "retracted", "placed box"),
+    "OccludedTap": ("grabbed box", "dropped left", "dropped right", "retracted", "tapped left basket", "tapped right basket"),
+    "UpDownSpatial": ("grabbed box", "retracted", "placed box"),
+    "PlateRecall": ("got butter", "tapped plate"),
+}
+
 PLATE_COLORS = [
     (0.85, 0.2, 0.2, 1),
     (0.2, 0.7, 0.25, 1),
@@ -268,7 +282,7 @@ class Progress:
             if height > self.LIFT_ON and np.linalg.norm(box - eef) < 0.05:
                 self.lifted = True
                 self.lift_count += 1
-                self.add("grabbed box", self.liftoff_frame if self.liftoff_frame is not None else frame)
+                self.add(GRAB_EVENT.get(env.TASK, "grabbed box"), self.liftoff_frame if self.liftoff_frame is not None else frame)
                 self.apex_z, self.apex_frame, self.apex_done = box[2], frame, False
         else:
             if box[2] > self.apex_z:

@@ -201,7 +201,7 @@ def build_plan(d: ScriptedDemo):
     elif task == "PlateRecall":
         xy = np.array(box[:2])
         carry_z = rest_z + float(rng.uniform(0.1, 0.14))
-        _pick(d, [xy[0], xy[1], rest_z], carry_z)
+        _pick(d, [xy[0], xy[1], rest_z], carry_z, grab_event="got butter")
         aside = np.array(lay["aside_xy"])
         d.move([aside[0], aside[1], carry_z], "flat", tol=0.01)
         table_rest = TABLE_TOP + BOX_HALF

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .envs import CAMERAS, make_env
+from .envs import CAMERAS, LABELED_EVENTS, make_env
 from .expert import run_demo
 from .harness import episode_seed
 
@@ -107,7 +107,8 @@ def record(
                 {names["state"]: ep.states, names["action"]: ep.actions},
                 {names["image"]: ep.images[CAMERAS[0]], names["wrist"]: ep.images[CAMERAS[1]]},
             )
-            truth[str(idx)] = ep.true_events
+            keep = LABELED_EVENTS.get(task)
+            truth[str(idx)] = [e for e in ep.true_events if keep is None or e["event"] in keep]
             sims.append(
                 {
                     "episode_index": idx,
