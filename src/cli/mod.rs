@@ -23,7 +23,7 @@ pub mod xarm;
     about = "Memory for vision-language-action policies: label LeRobot data, check it, train, deploy",
     long_about = "unimem runs the UniMem pipeline on LeRobot datasets (v2.1 and v3.0).\n\n\
 Every command takes the dataset as --dataset DIR and defaults to the bundled data-samples.\n\n\
-Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem verify           a Rerun recording of the labels to check them"
+Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem verify           a Rerun recording of the labels to check them\n  unimem train --config configs/tiny-cpu.yaml   fine-tune (LoRA) with the event head and keyframe memory\n  unimem export / serve / deploy                bundle the model, serve openpi clients, run a robot"
 )]
 pub struct Cli {
     #[command(subcommand)]
