@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint::{hash_file, FileHash};
 use super::net::Net;
 use super::preprocess::{Norm, Preprocess};
-use super::run::{from_checkpoint, EVENT_THRESHOLD};
+use super::run::{trained_from_checkpoint, EVENT_THRESHOLD};
 use crate::model::checkpoint::{
     read_weights_from_bytes, weights_to_bytes, KeyLayout, LoadOptions, StoreDtype,
 };
@@ -108,7 +108,7 @@ pub fn export(ckpt: &Path, out: &Path, overwrite: bool) -> Result<PathBuf> {
     let ckpt = super::checkpoint::resolve(ckpt)?;
     crate::dataset::atomic::check_output(out, overwrite)?;
     let device = Device::flex();
-    let s = from_checkpoint(&ckpt, &device.clone().autodiff())?;
+    let s = trained_from_checkpoint(&ckpt, &device.clone().autodiff())?;
     let net = s.net.valid();
     let pi05 = merge(net.pi05);
     let mut w = pi05.export();
@@ -126,7 +126,7 @@ pub fn export(ckpt: &Path, out: &Path, overwrite: bool) -> Result<PathBuf> {
             })
             .collect(),
         history: HistoryFormat::default(),
-        norm: s.pre.norm.clone(),
+        norm: s.state.norm.clone(),
         cameras: s.state.cameras.clone(),
         image_size: s.res.model.siglip.image_size,
         num_frames: s.res.samples.frames_per_camera(),

@@ -201,6 +201,48 @@ pub fn setup(res: Resolved, resume: Option<&checkpoint::Loaded>, device: &Device
     })
 }
 
+/// A checkpoint's network and state without opening its datasets (export needs nothing else).
+pub struct Trained {
+    pub res: Resolved,
+    pub net: Net,
+    pub state: State,
+    pub step: u64,
+}
+
+/// Rebuilds the network of checkpoint `dir` from its stored config and trainable values.
+pub fn trained_from_checkpoint(dir: &Path, device: &Device) -> Result<Trained> {
+    let l = checkpoint::load(dir)?;
+    let res = TrainConfig::parse(&l.state.config_text, Path::new(&l.state.config_path))
+        .with_context(|| format!("{}: the stored training config", dir.display()))?;
+    let c = &res.cfg;
+    let base = c
+        .model
+        .base_checkpoint
+        .as_ref()
+        .map(|p| super::config::resolve_path(p));
+    let net = Net::build(
+        &res.model,
+        base.as_deref(),
+        c.model.init_seed,
+        c.lora.as_ref(),
+        &res.head,
+        hash3(c.seed, 0, 0x4ead),
+        res.video.clone(),
+        device,
+    )?;
+    let net = load_trainable(
+        net,
+        &l.trainable,
+        &l.dir.join(checkpoint::TRAINABLE).display().to_string(),
+    )?;
+    Ok(Trained {
+        res,
+        net,
+        step: l.state.step,
+        state: l.state,
+    })
+}
+
 /// Loads a checkpoint and the config it was trained with (the text stored in it).
 pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Setup> {
     let l = checkpoint::load(dir)?;
