@@ -6,6 +6,8 @@
 # 2. Policy latency on the exported full-size bundle: single-frame, cached K = 4, uncached K = 4
 #    (the paper's anchor: ~90 ms with memory on an RTX 4090; goal <= 50 ms on an H100).
 # 3. The UniMem latency sweep of issue 7 at full size (2 and 4 cameras, K = 4 / 16).
+# The CUDA build (`--features cuda`) downloads the tracel LLVM bundle in a build script
+# (cubecl-llvm), so it needs network access or a provisioned ~/.local/share/tracel/ (docs/training.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-out/gpu}
