@@ -224,6 +224,7 @@ pub fn run(
         let mut in_flight: Option<usize> = None;
         let mut delay_est = 0usize;
         let t0 = Instant::now();
+        let mut last_status = Instant::now();
         let mut k = 0u64; // set-point counter
         for step in 0..opts.max_steps {
             if stop.load(Ordering::Relaxed) {
@@ -351,6 +352,16 @@ pub fn run(
                 }
             }
             report.steps = step + 1;
+            if !opts.quiet && last_status.elapsed() >= Duration::from_secs(1) {
+                last_status = Instant::now();
+                let lat = report.latency_ms.last().copied().unwrap_or(f64::NAN);
+                let hist = if report.history.is_empty() {
+                    "History: none"
+                } else {
+                    report.history.as_str()
+                };
+                eprintln!("step {:>5}  calls {:>4}  latency {lat:6.1} ms  delay d {delay_est}  starved {}  {hist}", step + 1, report.calls, report.starved_steps);
+            }
         }
         Ok(())
     });
