@@ -27,7 +27,7 @@ fn cuda(s: &str) -> Result<Device> {
 
 #[cfg(not(feature = "cuda"))]
 fn cuda(s: &str) -> Result<Device> {
-    bail!("device {s:?}: this binary was built without CUDA; rebuild with `cargo build --release --features cuda` (docs/training.md, \"Scale\")")
+    bail!("device {s:?}: this binary was built without CUDA; a `--features cuda` build is needed, and its first build downloads an LLVM bundle (docs/training.md, \"Scale\")")
 }
 
 /// Bytes the device's allocator holds now (`None` on CPU).
@@ -47,6 +47,6 @@ mod tests {
         assert!(parse("cuda:0")
             .unwrap_err()
             .to_string()
-            .contains("--features cuda"));
+            .contains("features cuda"));
     }
 }
