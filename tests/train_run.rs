@@ -377,3 +377,51 @@ fn every_shipped_training_config_parses() {
         "tiny-cpu, tiny-cpu-updown, mid-cpu, gpu-bench, nine pi05-lora configs, five ablation arms"
     );
 }
+
+#[test]
+fn data_parallel_workers_give_the_single_device_steps() {
+    // two CPU workers, each taking one of the two micro-batches of every step, must reproduce one
+    // device accumulating both, bit for bit (gradients merge in micro-batch order)
+    let dir = tempfile::tempdir().unwrap();
+    let edit = |v: &mut serde_yaml::Value| {
+        set(v, &["steps"], 6);
+        set(v, &["grad_accum"], 2);
+        set(v, &["batch_size"], 4);
+        set(v, &["checkpoint", "interval"], 0);
+        set(v, &["eval", "interval"], 0);
+        set(v, &["eval", "train_episodes"], 0);
+    };
+    let one = dir.path().join("one");
+    unimem::train::train(tiny(&one, edit), &quiet()).unwrap();
+    let two = dir.path().join("two");
+    let opts = TrainOptions {
+        device: Some("cpu,cpu".into()),
+        quiet: true,
+        ..Default::default()
+    };
+    let s2 = unimem::train::train(tiny(&two, edit), &opts).unwrap();
+    assert_eq!(s2.workers, 2);
+    let (a, b) = (train_lines(&one), train_lines(&two));
+    assert_eq!(a.len(), 6);
+    for (x, y) in a.iter().zip(&b) {
+        for k in ["loss", "flow", "event", "grad_norm"] {
+            assert_eq!(x[k], y[k], "{k} at step {}", x["step"]);
+        }
+    }
+    let wa = std::fs::read(one.join("checkpoints/step_00000006/trainable.safetensors")).unwrap();
+    let wb = std::fs::read(two.join("checkpoints/step_00000006/trainable.safetensors")).unwrap();
+    assert!(
+        wa == wb,
+        "data-parallel weights differ from the single-device run"
+    );
+    let e = unimem::train::train(
+        tiny(&dir.path().join("bad"), edit),
+        &TrainOptions {
+            device: Some("cpu,tpu".into()),
+            quiet: true,
+            ..Default::default()
+        },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("tpu"), "{e}");
+}

@@ -33,8 +33,9 @@ pub struct TrainArgs {
     /// Start over in a run folder that already has checkpoints (they are deleted).
     #[arg(long)]
     pub overwrite: bool,
-    /// Device to train on: `cpu`, or `cuda:N` in a build with `--features cuda`. Several devices
-    /// (data-parallel) are not implemented.
+    /// Devices to train on: `cpu`, or `cuda:N` in a build with `--features cuda`. Several
+    /// (`cuda:0,cuda:1`) train data-parallel: micro-batches of a step are spread over the devices
+    /// and their gradients merged on the first in a fixed order.
     #[arg(long, value_delimiter = ',', default_value = "cpu")]
     pub devices: Vec<String>,
     /// Redraw RUN/curves.png and rescore the newest checkpoint of run folder RUN, then exit.
@@ -46,11 +47,11 @@ pub struct TrainArgs {
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
-    if a.devices.len() > 1 {
-        bail!("--devices {}: data-parallel training over several devices is not implemented; train on one (docs/training.md, \"Scale\")", a.devices.join(","));
+    for d in &a.devices {
+        crate::model::device::parse(d)?;
     }
-    let device = a.devices.first().cloned().unwrap_or_else(|| "cpu".into());
-    crate::model::device::parse(&device)?;
+    // several devices: data-parallel (a replica per device, gradients merged on the first)
+    let device = a.devices.join(",");
     if let Some(r) = &a.report {
         let png = report::write_curves(r)?;
         eprintln!("wrote {}", png.display());

@@ -100,6 +100,19 @@ impl GradAccum {
         self.micro += 1;
     }
 
+    /// Adds another accumulator's sums (moved to `device`), e.g. from a replica on another device.
+    pub fn merge(&mut self, other: GradAccum, device: &burn::tensor::Device) {
+        for (k, g) in other.grads {
+            let g = g.to_device(&device.clone().inner());
+            let sum = match self.grads.remove(&k) {
+                Some(acc) => acc + g,
+                None => g,
+            };
+            self.grads.insert(k, sum);
+        }
+        self.micro += other.micro;
+    }
+
     /// `sqrt(Σ g²)` of the averaged gradient.
     pub fn global_norm(&self) -> f64 {
         let scale = 1.0 / self.micro.max(1) as f64;

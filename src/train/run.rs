@@ -54,6 +54,8 @@ pub struct Summary {
     pub samples_per_s: f64,
     /// Peak bytes the device allocator held (GPU backends only).
     pub peak_device_bytes: Option<u64>,
+    /// Data-parallel workers (devices).
+    pub workers: usize,
 }
 
 pub fn scalar(t: Tensor<1>) -> f64 {
@@ -243,6 +245,112 @@ pub fn trained_from_checkpoint(dir: &Path, device: &Device) -> Result<Trained> {
     })
 }
 
+/// One micro-batch's results (gradients kept apart so they merge in a fixed order).
+struct Micro {
+    loss: f64,
+    flow: f64,
+    event: f64,
+    correct: usize,
+    seen: usize,
+    truncated: usize,
+    samples: usize,
+    grads: Option<GradAccum>,
+    bad: Option<String>,
+}
+
+fn micro_step(
+    s: &Setup,
+    batch: &super::data::MixedBatch,
+    number: u64,
+    device: &Device,
+    shape: &dyn Fn(usize) -> [usize; 3],
+) -> Result<Micro> {
+    micro_step_on(s, &s.net, batch, number, device, shape)
+}
+
+/// Forward + backward of batch `number` on `net` (which lives on `device`).
+fn micro_step_on(
+    s: &Setup,
+    net: &Net,
+    batch: &super::data::MixedBatch,
+    number: u64,
+    device: &Device,
+    shape: &dyn Fn(usize) -> [usize; 3],
+) -> Result<Micro> {
+    let c = &s.res.cfg;
+    let prep = prepare(&s.pre, batch)?;
+    let b = batch.len();
+    let mut rng = ChaCha8Rng::seed_from_u64(hash3(c.seed, number, 0x7e57));
+    let t = s.res.model.flow.sample_time(&mut rng, b);
+    let noise = sample_noise(&mut rng, shape(b), device);
+    let actions = Tensor::<3>::from_data(TensorData::new(prep.actions.clone(), shape(b)), device);
+    let prefix = net.prefix(&prep.inputs, device)?;
+    let out = joint_loss(
+        &net.pi05,
+        &net.head,
+        &prefix,
+        actions,
+        noise,
+        &t,
+        &prep.labels,
+        &c.loss,
+        Some(&mut rng),
+    )?;
+    let (l, f, e) = (
+        scalar(out.total.clone()),
+        scalar(out.flow.clone()),
+        scalar(out.event.clone()),
+    );
+    // event accuracy of this micro-batch (argmax over all classes)
+    let logits = out
+        .logits
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .unwrap_or_default();
+    let nc = s.classes.len();
+    let mut correct = 0;
+    for (i, &lab) in prep.labels.iter().enumerate() {
+        let row = &logits[i * nc..(i + 1) * nc];
+        let pred = (0..nc)
+            .max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)))
+            .unwrap_or(0);
+        let truth = if lab < 0 { nc - 1 } else { lab as usize };
+        correct += (pred == truth) as usize;
+    }
+    let mut m = Micro {
+        loss: l,
+        flow: f,
+        event: e,
+        correct,
+        seen: b,
+        truncated: prep.prompt.truncated,
+        samples: b,
+        grads: None,
+        bad: None,
+    };
+    if !l.is_finite() {
+        let where_: Vec<String> = (0..b)
+            .map(|i| {
+                let (src, p) = batch.plan(i);
+                format!("{}:ep{}@{}", s.mix.sources[src].name, p.episode, p.t)
+            })
+            .collect();
+        m.bad = Some(format!(
+            "step {}: loss is {l} (flow {f}, event {e}) on batch {number} [{}]",
+            number / c.grad_accum as u64 + 1,
+            where_.join(", ")
+        ));
+        return Ok(m);
+    }
+    let grads = out.total.backward();
+    let mut acc = GradAccum::default();
+    acc.add(net, &grads);
+    m.grads = Some(acc);
+    Ok(m)
+}
+
 /// Loads a checkpoint and the config it was trained with (the text stored in it).
 pub fn from_checkpoint(dir: &Path, device: &Device) -> Result<Setup> {
     let l = checkpoint::load(dir)?;
@@ -346,10 +454,25 @@ pub fn print_eval(e: &EventEval) {
 }
 
 pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
-    let device = train_device_on(
-        opts.device.as_deref().unwrap_or("cpu"),
-        res.cfg.gradient_checkpointing,
-    )?;
+    let names: Vec<String> = match &opts.device {
+        Some(d) => d
+            .split(',')
+            .map(|x| x.trim().to_string())
+            .filter(|x| !x.is_empty())
+            .collect(),
+        None => vec!["cpu".into()],
+    };
+    ensure!(!names.is_empty(), "no training device named");
+    let device = train_device_on(&names[0], res.cfg.gradient_checkpointing)?;
+    // data-parallel workers: device 0 holds the model and the optimizer, the others get replicas
+    let workers: Vec<Device> = names
+        .iter()
+        .map(|n| train_device_on(n, res.cfg.gradient_checkpointing))
+        .collect::<Result<_>>()?;
+    let workers_n = workers.len();
+    if workers_n > 1 && res.cfg.grad_accum % workers_n != 0 && !opts.quiet {
+        eprintln!("note: grad_accum {} is not a multiple of the {workers_n} devices; some devices idle part of each step", res.cfg.grad_accum);
+    }
     let loaded = match &opts.resume {
         Some(p) => Some(checkpoint::load(&checkpoint::resolve(p)?)?),
         None => None,
@@ -417,74 +540,87 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         let (mut loss_sum, mut flow_sum, mut event_sum) = (0.0, 0.0, 0.0);
         let (mut correct, mut seen, mut truncated) = (0usize, 0usize, 0usize);
         let mut bad: Option<String> = None;
+        // this step's micro-batches, then one worker per device (replicas forked from device 0)
+        let mut batches = Vec::with_capacity(accum as usize);
         for m in 0..accum {
             let number = s.step * accum + m;
             let batch = prefetch
                 .recv()
                 .with_context(|| format!("step {}: loading batch {number}", s.step + 1))?;
-            let prep = prepare(&s.pre, &batch)?;
-            let b = batch.len();
-            truncated += prep.prompt.truncated;
-            let mut rng = ChaCha8Rng::seed_from_u64(hash3(c.seed, number, 0x7e57));
-            let t = s.res.model.flow.sample_time(&mut rng, b);
-            let noise = sample_noise(&mut rng, shape(b), &device);
-            let actions =
-                Tensor::<3>::from_data(TensorData::new(prep.actions.clone(), shape(b)), &device);
-            let prefix = s.net.prefix(&prep.inputs, &device)?;
-            let out = joint_loss(
-                &s.net.pi05,
-                &s.net.head,
-                &prefix,
-                actions,
-                noise,
-                &t,
-                &prep.labels,
-                &c.loss,
-                Some(&mut rng),
-            )?;
-            let (l, f, e) = (
-                scalar(out.total.clone()),
-                scalar(out.flow.clone()),
-                scalar(out.event.clone()),
-            );
-            // event accuracy of this micro-batch (argmax over all classes)
-            let logits = out
-                .logits
-                .clone()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .unwrap_or_default();
-            let nc = s.classes.len();
-            for (i, &lab) in prep.labels.iter().enumerate() {
-                let row = &logits[i * nc..(i + 1) * nc];
-                let pred = (0..nc)
-                    .max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)))
-                    .unwrap_or(0);
-                let truth = if lab < 0 { nc - 1 } else { lab as usize };
-                correct += (pred == truth) as usize;
-                seen += 1;
+            batches.push((number, batch));
+        }
+        let outs: Vec<Micro> = if workers.len() == 1 {
+            let mut v = Vec::with_capacity(batches.len());
+            for (number, batch) in &batches {
+                let o = micro_step(&s, batch, *number, &device, &shape)?;
+                let stop = o.bad.is_some();
+                v.push(o);
+                if stop {
+                    break;
+                }
             }
-            if !l.is_finite() {
-                let where_: Vec<String> = (0..b)
-                    .map(|i| {
-                        let (src, p) = batch.plan(i);
-                        format!("{}:ep{}@{}", s.mix.sources[src].name, p.episode, p.t)
+            v
+        } else {
+            let replicas: Vec<Net> = workers.iter().map(|d| s.net.clone().fork(d)).collect();
+            let sref = &s;
+            let results: Vec<Result<Vec<(usize, Micro)>>> = std::thread::scope(|scope| {
+                let handles: Vec<_> = replicas
+                    .iter()
+                    .zip(&workers)
+                    .enumerate()
+                    .map(|(w, (net, dev))| {
+                        let batches = &batches;
+                        let shape = &shape;
+                        scope.spawn(move || -> Result<Vec<(usize, Micro)>> {
+                            let mut v = Vec::new();
+                            for (m, (number, batch)) in
+                                batches.iter().enumerate().skip(w).step_by(workers_n)
+                            {
+                                v.push((m, micro_step_on(sref, net, batch, *number, dev, shape)?));
+                            }
+                            Ok(v)
+                        })
                     })
                     .collect();
-                bad = Some(format!(
-                    "step {}: loss is {l} (flow {f}, event {e}) on batch {number} [{}]",
-                    s.step + 1,
-                    where_.join(", ")
-                ));
+                handles
+                    .into_iter()
+                    .map(|h| {
+                        h.join()
+                            .unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked")))
+                    })
+                    .collect()
+            });
+            let mut all = Vec::new();
+            for r in results {
+                all.extend(r?);
+            }
+            all.sort_by_key(|(m, _)| *m);
+            let mut v: Vec<Micro> = Vec::new();
+            for (_, o) in all {
+                let stop = o.bad.is_some();
+                v.push(o);
+                if stop {
+                    break;
+                }
+            }
+            v
+        };
+        // merge in micro-batch order: the same float operations as one device with accumulation
+        for o in outs {
+            if let Some(msg) = o.bad {
+                bad = Some(msg);
                 break;
             }
-            let grads = out.total.backward();
-            acc.add(&s.net, &grads);
-            loss_sum += l;
-            flow_sum += f;
-            event_sum += e;
-            samples += b;
+            if let Some(g) = o.grads {
+                acc.merge(g, &device);
+            }
+            loss_sum += o.loss;
+            flow_sum += o.flow;
+            event_sum += o.event;
+            correct += o.correct;
+            seen += o.seen;
+            truncated += o.truncated;
+            samples += o.samples;
         }
         if let Some(msg) = bad {
             pb.suspend(|| eprintln!("warning: {msg}"));
@@ -582,6 +718,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         checkpoint: last_ckpt,
         samples_per_s: sps,
         peak_device_bytes: peak,
+        workers: workers_n,
     })
 }
 
