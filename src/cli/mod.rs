@@ -11,6 +11,7 @@ mod infer;
 mod info;
 mod label;
 pub mod samples;
+mod sim;
 mod stats;
 mod train;
 mod verify;
@@ -54,6 +55,8 @@ pub enum Command {
     Serve(deploy::ServeArgs),
     /// Run the memory loop on an xArm6 (real-time chunking, safety layer) or the robosuite tasks.
     Deploy(deploy::DeployArgs),
+    /// The robosuite tasks (sim/): scripted demos, rollouts against a policy server, scoring, the env server.
+    Sim(sim::SimArgs),
     /// Run pi0.5 once on stored input tensors (parity checks, latency).
     Infer(infer::InferArgs),
     /// Measure throughput against baselines run in the same process.
@@ -86,6 +89,7 @@ pub fn main() -> ExitCode {
         Command::Infer(a) => infer::run(a),
         Command::Train(a) => train::run(a),
         Command::Serve(a) => deploy::run_serve(a),
+        Command::Sim(a) => sim::run(a),
         Command::Deploy(a) => deploy::run_deploy(a),
         Command::Export(a) => train::run_export(a),
         Command::Verify(a) => verify::run(a),
