@@ -427,3 +427,55 @@ fn connect_streams_to_a_running_viewer_server_and_fails_cleanly_without_one() {
     assert_eq!(rep.episodes, 1);
     assert!(rep.events > 0, "detections streamed");
 }
+
+#[test]
+fn sample_builder_keyframes_are_marked() {
+    use unimem::samples::{plan_at, SampleIndex, SamplesConfig, Slot};
+    let tmp = tempfile::tempdir().unwrap();
+    let root = labeled(tmp.path(), "xarm_tapscooppour_v21", "TapScoopPour");
+    let cfg = SamplesConfig::load(&repo().join("configs/samples/TapScoopPour.yaml")).unwrap();
+    let rrd = tmp.path().join("k.rrd");
+    let t = 500;
+    let o = VerifyOptions {
+        episodes: Some(vec![1]),
+        diagnostics: false,
+        sample_keyframes: Some((cfg.clone(), t)),
+        ..opts()
+    };
+    verify::record(&root, &Sink::File(rrd.clone()), &o, &|| {}).unwrap();
+    rrd_verify(&rrd);
+    let d = dump(&rrd);
+    let ds = Dataset::open(&root).unwrap();
+    let idx = SampleIndex::load(&ds, &cfg).unwrap();
+    let plan = plan_at(&idx, &cfg, 1, t, 0);
+    let p = format!("/episode_{:06}", ds.meta.episodes[1].index);
+    let got = texts(&d, &format!("{p}/log/sample"));
+    assert_eq!(got.len(), 1, "{got:?}");
+    assert_eq!(got[0].0, Some(t as i64));
+    let mut kf = 0;
+    for (ci, cam) in idx.cameras.iter().enumerate() {
+        for s in &plan.slots[ci] {
+            if let Slot::Keyframe { frame, event } = s {
+                kf += 1;
+                let want = format!("{}@{frame}", idx.event_name(*event));
+                assert!(got[0].1.contains(&want), "{} lacks {want}", got[0].1);
+            }
+        }
+        assert!(got[0].1.contains(&format!("current@{t}")));
+        if kf > 0 {
+            assert!(
+                has_component(
+                    &d,
+                    &format!("{p}/cameras/{cam}/sample_keyframe"),
+                    "Boxes2D:half_sizes"
+                ),
+                "{cam}: no keyframe outline"
+            );
+        }
+    }
+    assert!(
+        kf > 0,
+        "frame {t} of episode 1 should have past events in memory: {:?}",
+        plan.slots
+    );
+}

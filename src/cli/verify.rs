@@ -57,6 +57,13 @@ pub struct VerifyArgs {
     #[arg(long, value_name = "DIR")]
     pub labelers_dir: Option<PathBuf>,
     /// No progress bar.
+    /// Also mark the keyframes the sample builder takes for this frame of each episode (settings
+    /// from configs/samples/<TASK>.yaml, or --samples-config; dropout off).
+    #[arg(long, value_name = "FRAME")]
+    pub keyframes_at: Option<usize>,
+    /// Sample settings for --keyframes-at (default configs/samples/<TASK>.yaml).
+    #[arg(long, value_name = "FILE", requires = "keyframes_at")]
+    pub samples_config: Option<PathBuf>,
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -108,6 +115,17 @@ pub fn run(a: VerifyArgs) -> Result<()> {
         history_column: a.history_column.clone(),
         ..VerifyOptions::default()
     };
+    if let Some(t) = a.keyframes_at {
+        if a.task.is_none() && a.samples_config.is_none() {
+            bail!("--keyframes-at needs the sample settings: --task NAME (configs/samples/NAME.yaml) or --samples-config FILE");
+        }
+        let cfg = super::samples::resolve_config(
+            a.task.as_deref(),
+            a.samples_config.as_deref(),
+            a.tasks_dir.as_deref(),
+        )?;
+        opts.sample_keyframes = Some((cfg, t));
+    }
     if let Some(d) = &a.tasks_dir {
         opts.tasks_dir = d.clone();
     }

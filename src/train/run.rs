@@ -470,7 +470,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         .map(|n| train_device_on(n, res.cfg.gradient_checkpointing))
         .collect::<Result<_>>()?;
     let workers_n = workers.len();
-    if workers_n > 1 && res.cfg.grad_accum % workers_n != 0 && !opts.quiet {
+    if workers_n > 1 && !res.cfg.grad_accum.is_multiple_of(workers_n) && !opts.quiet {
         eprintln!("note: grad_accum {} is not a multiple of the {workers_n} devices; some devices idle part of each step", res.cfg.grad_accum);
     }
     let loaded = match &opts.resume {

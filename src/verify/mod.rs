@@ -51,6 +51,9 @@ pub struct VerifyOptions {
     pub decode_frames: bool,
     pub label_column: String,
     pub history_column: String,
+    /// Mark the keyframes the sample builder takes for this frame of every episode (the sample
+    /// settings, e.g. configs/samples/<task>.yaml, with dropout off).
+    pub sample_keyframes: Option<(crate::samples::SamplesConfig, usize)>,
 }
 
 impl Default for VerifyOptions {
@@ -64,6 +67,7 @@ impl Default for VerifyOptions {
             unlabeled: false,
             diagnostics: true,
             decode_frames: false,
+            sample_keyframes: None,
             label_column: "labels".into(),
             history_column: "phase_history".into(),
         }
@@ -250,6 +254,17 @@ pub fn record(
         }
     };
 
+    let sample_index = match &opts.sample_keyframes {
+        Some((cfg, _)) => Some(
+            crate::samples::SampleIndex::load(&ds, cfg).with_context(|| {
+                format!(
+                    "{}: the sample builder's view (--keyframes-at)",
+                    root.display()
+                )
+            })?,
+        ),
+        None => None,
+    };
     let mut ctx = streams::Context::new(&ds, &rec);
     let mut layouts = Vec::new();
     for &i in &which {
@@ -387,6 +402,14 @@ pub fn record(
             streams::log_events(&ctx, &prefix, &view, &times)?;
             streams::log_history(&ctx, &prefix, &view, &times)?;
             streams::log_keyframes(&ctx, &view, &cams, &times)?;
+        }
+        if let (Some(idx), Some((cfg, t))) = (&sample_index, &opts.sample_keyframes) {
+            let mut cfg = cfg.clone();
+            cfg.text_dropout = 0.0;
+            cfg.keyframe_dropout = 0.0;
+            let t = (*t).min(times.len().saturating_sub(1));
+            let plan = crate::samples::plan_at(idx, &cfg, i, t, 0);
+            streams::log_sample_keyframes(&ctx, &prefix, &cams, idx, &plan, &times)?;
         }
         if let Some(d) = &view.diagnostics {
             streams::log_diagnostics(&ctx, &prefix, d, &times)?;

@@ -699,6 +699,78 @@ fn log_decoded(
     Ok(size)
 }
 
+/// What the sample builder takes for frame `plan.t`: per camera, an outline at each keyframe's
+/// frame (cleared on the next frame), and one text entry at t listing the slots.
+pub fn log_sample_keyframes(
+    ctx: &Context,
+    prefix: &EntityPath,
+    cams: &[Camera],
+    index: &crate::samples::SampleIndex,
+    plan: &crate::samples::SamplePlan,
+    times: &Times,
+) -> Result<()> {
+    use crate::samples::Slot;
+    let index_cameras = &index.cameras;
+    let n = times.len();
+    let mut parts = Vec::new();
+    for (ci, key) in index_cameras.iter().enumerate() {
+        let Some(slots) = plan.slots.get(ci) else {
+            continue;
+        };
+        let cam = cams
+            .iter()
+            .find(|c| &c.key == key && c.width > 0 && c.height > 0);
+        let mut desc = Vec::new();
+        for s in slots {
+            match *s {
+                Slot::Keyframe { frame, event } => {
+                    desc.push(format!("{}@{frame}", index.event_name(event)));
+                    if let (Some(c), true) = (cam, frame < n) {
+                        let p = child(&c.entity, &["sample_keyframe"]);
+                        times.set(ctx.rec, frame);
+                        let b = rerun::Boxes2D::from_mins_and_sizes(
+                            [(2.0f32, 2.0f32)],
+                            [(c.width as f32 - 4.0, c.height as f32 - 4.0)],
+                        )
+                        .with_labels([format!(
+                            "keyframe of t={} ({})",
+                            plan.t,
+                            index.event_name(event)
+                        )])
+                        .with_colors([rerun::Color::from_rgb(0, 200, 255)]);
+                        ctx.rec.log(p.clone(), &b)?;
+                        if frame + 1 < n {
+                            times.set(ctx.rec, frame + 1);
+                            ctx.rec.log(p, &rerun::Clear::flat())?;
+                        }
+                    }
+                }
+                Slot::Pad | Slot::Dropped { .. } => desc.push("pad".into()),
+                Slot::Initial => desc.push("initial@0".into()),
+                Slot::Stride { frame } => desc.push(format!("stride@{frame}")),
+                Slot::Current { frame } => desc.push(format!("current@{frame}")),
+            }
+        }
+        parts.push(format!("{key}: [{}]", desc.join(", ")));
+    }
+    if plan.t < n {
+        times.set(ctx.rec, plan.t);
+        let text = format!(
+            "sample at t={}: {}; {}",
+            plan.t,
+            parts.join("; "),
+            plan.history
+                .clone()
+                .unwrap_or_else(|| "(no History)".into())
+        );
+        ctx.rec.log(
+            child(prefix, &["log", "sample"]),
+            &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::INFO),
+        )?;
+    }
+    Ok(())
+}
+
 /// Keyframes: at each detection frame, an outline with the event name over every camera,
 /// cleared on the next frame.
 pub fn log_keyframes(
