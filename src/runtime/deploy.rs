@@ -248,11 +248,7 @@ pub fn run(
                 delay_est = d;
                 if let Some(id) = out.decision.accepted {
                     let (_, p) = out.decision.best.unwrap_or((id, 0.0));
-                    let name = pol
-                        .events
-                        .iter()
-                        .find(|e| e.id == id)
-                        .map_or(String::new(), |e| e.name.clone());
+                    let name = pol.event_name(id).to_string();
                     if !opts.quiet {
                         eprintln!(
                             "step {step}: event {name} (p {p:.2}) -> {}",

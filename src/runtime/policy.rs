@@ -22,7 +22,6 @@ use crate::model::cache::{KeyframeCache, SlideMode};
 use crate::model::event_head::gather_z;
 use crate::model::flow::{euler_times, sample_noise};
 use crate::model::video::prefix_from_tower;
-use crate::model::Pi05Inputs;
 use crate::samples::rng::hash3;
 use crate::train::net::HostInputs;
 use crate::train::preprocess::SampleIn;
@@ -295,7 +294,8 @@ impl Session {
                     dev,
                 );
                 let enc = cache.encode(&net.pi05.siglip, frame.clone())?;
-                let inp = pi05_inputs(&h, frame, dev);
+                let [nc, c3, hh, ww] = frame.dims();
+                let inp = h.pi05_inputs(frame.reshape([1, nc, c3, hh, ww]), dev);
                 prefix_from_tower(&net.pi05, enc.tower, &inp)?
             }
             None => {
@@ -512,21 +512,5 @@ impl Session {
         }
         self.real_keyframes = (self.real_keyframes + 1).min(k1);
         Ok(())
-    }
-}
-
-fn pi05_inputs(h: &HostInputs, current: Tensor<4>, dev: &Device) -> Pi05Inputs {
-    let l = h.tokens.first().map_or(0, |r| r.len());
-    let ids: Vec<i64> = h
-        .tokens
-        .iter()
-        .flat_map(|r| r.iter().map(|&x| x as i64))
-        .collect();
-    let [nc, c, hh, w] = current.dims();
-    Pi05Inputs {
-        images: current.reshape([1, nc, c, hh, w]),
-        image_masks: h.image_masks.clone(),
-        tokens: Tensor::from_data(TensorData::new(ids, [1, l]), dev),
-        token_masks: h.token_masks.clone(),
     }
 }

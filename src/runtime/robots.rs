@@ -180,11 +180,7 @@ pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result
             calls += 1;
             ms += res.timing.total_ms;
             if let Some(id) = res.decision.accepted {
-                let name = p
-                    .events
-                    .iter()
-                    .find(|e| e.id == id)
-                    .map_or(String::new(), |e| e.name.clone());
+                let name = p.event_name(id).to_string();
                 if !opts.quiet {
                     eprintln!(
                         "episode {ep} step {step}: event {name} -> {}",

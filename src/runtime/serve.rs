@@ -228,15 +228,7 @@ fn reply(
     let event = match out.decision.best {
         Some((id, prob)) => Value::map([
             ("id", Value::Int(id)),
-            (
-                "name",
-                Value::from(
-                    p.events
-                        .iter()
-                        .find(|e| e.id == id)
-                        .map_or("", |e| e.name.as_str()),
-                ),
-            ),
+            ("name", Value::from(p.event_name(id))),
             ("p", Value::F64(prob as f64)),
             ("accepted", Value::from(out.decision.accepted.is_some())),
         ]),

@@ -41,6 +41,11 @@ pub struct EventEval {
     pub gated_false_alarms: usize,
 }
 
+/// Index of the largest value (the first one on ties); `None` for an empty slice.
+pub fn argmax(v: &[f32]) -> Option<usize> {
+    (0..v.len()).max_by(|&a, &b| v[a].total_cmp(&v[b]).then(b.cmp(&a)))
+}
+
 pub fn score(
     split: &str,
     classes: Vec<String>,
@@ -55,11 +60,9 @@ pub fn score(
     let mut event_frames = 0usize;
     let mut false_alarms = 0usize;
     for (t, p) in truth.iter().zip(probs) {
-        let pred = (0..c)
-            .max_by(|&a, &b| p[a].total_cmp(&p[b]).then(b.cmp(&a)))
-            .unwrap_or(null);
+        let pred = argmax(&p[..c]).unwrap_or(null);
         confusion[*t][pred] += 1;
-        let best = (0..null).max_by(|&a, &b| p[a].total_cmp(&p[b]).then(b.cmp(&a)));
+        let best = argmax(&p[..null]);
         let gated = best.filter(|&k| p[k] > threshold);
         if *t != null {
             event_frames += 1;

@@ -94,6 +94,16 @@ pub struct PolicyFile {
     pub fps: f64,
 }
 
+impl PolicyFile {
+    /// The name of event `id` (empty for an id outside the vocabulary).
+    pub fn event_name(&self, id: i64) -> &str {
+        self.events
+            .iter()
+            .find(|e| e.id == id)
+            .map_or("", |e| e.name.as_str())
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 pub struct Manifest {
     pub format: String,

@@ -7,7 +7,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::model::checkpoint::{load_pi05, LoadOptions};
 use crate::model::event_head::{gather_z, EventHead, EventHeadConfig};
-use crate::model::pi05::{inputs_from_host, Prefix};
+use crate::model::pi05::Prefix;
 use crate::model::video::{video_prefix, VideoConfig};
 use crate::model::{Pi05, Pi05Config, Pi05Inputs};
 
@@ -32,6 +32,24 @@ pub struct HostInputs {
     pub image_masks: Vec<Vec<bool>>,
     pub tokens: Vec<Vec<u32>>,
     pub token_masks: Vec<Vec<bool>>,
+}
+
+impl HostInputs {
+    /// Tokens and masks as `Pi05Inputs`, with `current` (`[B, cameras, 3, S, S]`) as the images.
+    pub fn pi05_inputs(&self, current: Tensor<5>, device: &Device) -> Pi05Inputs {
+        let l = self.tokens.first().map_or(0, |r| r.len());
+        let ids: Vec<i64> = self
+            .tokens
+            .iter()
+            .flat_map(|r| r.iter().map(|&x| x as i64))
+            .collect();
+        Pi05Inputs {
+            images: current,
+            image_masks: self.image_masks.clone(),
+            tokens: Tensor::from_data(TensorData::new(ids, [self.tokens.len(), l]), device),
+            token_masks: self.token_masks.clone(),
+        }
+    }
 }
 
 impl Net {
@@ -91,18 +109,7 @@ impl Net {
             device,
         );
         let current = frames.clone().narrow(2, t - 1, 1).reshape([b, nc, 3, s, s]);
-        let ids: Vec<i64> = h
-            .tokens
-            .iter()
-            .flat_map(|r| r.iter().map(|&x| x as i64))
-            .collect();
-        let l = h.tokens.first().map_or(0, |r| r.len());
-        let inp = Pi05Inputs {
-            images: current,
-            image_masks: h.image_masks.clone(),
-            tokens: Tensor::from_data(TensorData::new(ids, [b, l]), device),
-            token_masks: h.token_masks.clone(),
-        };
+        let inp = h.pi05_inputs(current, device);
         match &self.video {
             Some(v) => video_prefix(&self.pi05, v, frames, &inp),
             None => self.pi05.embed_prefix(&inp),
@@ -137,18 +144,4 @@ impl Net {
         )?;
         Ok(self.head.probs(z))
     }
-}
-
-/// Builds single-frame inputs through the same host path (used by checks and tools).
-pub fn to_pi05_inputs(h: &HostInputs, cfg: &Pi05Config, device: &Device) -> Result<Pi05Inputs> {
-    ensure!(h.slots == 1, "single-frame inputs need one slot per camera");
-    let s = cfg.siglip.image_size;
-    inputs_from_host(
-        h.frames.clone(),
-        [h.batch, cfg.num_cameras, 3, s, s],
-        h.image_masks.clone(),
-        &h.tokens,
-        h.token_masks.clone(),
-        device,
-    )
 }

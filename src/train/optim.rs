@@ -113,13 +113,18 @@ impl GradAccum {
         self.micro += other.micro;
     }
 
-    /// `sqrt(Σ g²)` of the averaged gradient.
+    /// `sqrt(Σ g²)` of the averaged gradient (one device-to-host read for all parameters).
     pub fn global_norm(&self) -> f64 {
         let scale = 1.0 / self.micro.max(1) as f64;
-        let mut s = 0.0f64;
-        for g in self.grads.values() {
-            s += host(g.clone().powi_scalar(2).sum())[0] as f64;
+        if self.grads.is_empty() {
+            return 0.0;
         }
+        let sums: Vec<Tensor<1>> = self
+            .grads
+            .values()
+            .map(|g| g.clone().powi_scalar(2).sum())
+            .collect();
+        let s: f64 = host(Tensor::cat(sums, 0)).iter().map(|&x| x as f64).sum();
         s.sqrt() * scale
     }
 }

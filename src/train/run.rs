@@ -113,6 +113,35 @@ fn preprocess(res: &Resolved, norm: Norm) -> Result<Preprocess> {
     })
 }
 
+/// The network a config describes (base weights, LoRA, fresh head), with a checkpoint's
+/// trainable values when given.
+fn build_net(res: &Resolved, trained: Option<&checkpoint::Loaded>, device: &Device) -> Result<Net> {
+    let c = &res.cfg;
+    let base = c
+        .model
+        .base_checkpoint
+        .as_ref()
+        .map(|p| super::config::resolve_path(p));
+    let net = Net::build(
+        &res.model,
+        base.as_deref(),
+        c.model.init_seed,
+        c.lora.as_ref(),
+        &res.head,
+        hash3(c.seed, 0, 0x4ead),
+        res.video.clone(),
+        device,
+    )?;
+    match trained {
+        Some(l) => load_trainable(
+            net,
+            &l.trainable,
+            &l.dir.join(checkpoint::TRAINABLE).display().to_string(),
+        ),
+        None => Ok(net),
+    }
+}
+
 pub fn setup(res: Resolved, resume: Option<&checkpoint::Loaded>, device: &Device) -> Result<Setup> {
     let mix = Arc::new(Mixture::open(&res)?);
     ensure!(
@@ -135,29 +164,10 @@ pub fn setup(res: Resolved, resume: Option<&checkpoint::Loaded>, device: &Device
     };
     let pre = preprocess(&res, norm.clone())?;
     let c = &res.cfg;
-    let base = c
-        .model
-        .base_checkpoint
-        .as_ref()
-        .map(|p| super::config::resolve_path(p));
-    let mut net = Net::build(
-        &res.model,
-        base.as_deref(),
-        c.model.init_seed,
-        c.lora.as_ref(),
-        &res.head,
-        hash3(c.seed, 0, 0x4ead),
-        res.video.clone(),
-        device,
-    )?;
+    let net = build_net(&res, resume, device)?;
     let mut opt = AdamW::new(c.optim.clone());
     let mut step = 0;
     if let Some(l) = resume {
-        net = load_trainable(
-            net,
-            &l.trainable,
-            &l.dir.join(checkpoint::TRAINABLE).display().to_string(),
-        )?;
         opt.load_state(&l.optimizer, l.state.step)
             .with_context(|| format!("{}", l.dir.join(checkpoint::OPTIMIZER).display()))?;
         step = l.state.step;
@@ -216,27 +226,7 @@ pub fn trained_from_checkpoint(dir: &Path, device: &Device) -> Result<Trained> {
     let l = checkpoint::load(dir)?;
     let res = TrainConfig::parse(&l.state.config_text, Path::new(&l.state.config_path))
         .with_context(|| format!("{}: the stored training config", dir.display()))?;
-    let c = &res.cfg;
-    let base = c
-        .model
-        .base_checkpoint
-        .as_ref()
-        .map(|p| super::config::resolve_path(p));
-    let net = Net::build(
-        &res.model,
-        base.as_deref(),
-        c.model.init_seed,
-        c.lora.as_ref(),
-        &res.head,
-        hash3(c.seed, 0, 0x4ead),
-        res.video.clone(),
-        device,
-    )?;
-    let net = load_trainable(
-        net,
-        &l.trainable,
-        &l.dir.join(checkpoint::TRAINABLE).display().to_string(),
-    )?;
+    let net = build_net(&res, Some(&l), device)?;
     Ok(Trained {
         res,
         net,
@@ -256,16 +246,6 @@ struct Micro {
     samples: usize,
     grads: Option<GradAccum>,
     bad: Option<String>,
-}
-
-fn micro_step(
-    s: &Setup,
-    batch: &super::data::MixedBatch,
-    number: u64,
-    device: &Device,
-    shape: &dyn Fn(usize) -> [usize; 3],
-) -> Result<Micro> {
-    micro_step_on(s, &s.net, batch, number, device, shape)
 }
 
 /// Forward + backward of batch `number` on `net` (which lives on `device`).
@@ -313,9 +293,7 @@ fn micro_step_on(
     let mut correct = 0;
     for (i, &lab) in prep.labels.iter().enumerate() {
         let row = &logits[i * nc..(i + 1) * nc];
-        let pred = (0..nc)
-            .max_by(|&a, &b| row[a].total_cmp(&row[b]).then(b.cmp(&a)))
-            .unwrap_or(0);
+        let pred = super::eval::argmax(row).unwrap_or(0);
         let truth = if lab < 0 { nc - 1 } else { lab as usize };
         correct += (pred == truth) as usize;
     }
@@ -552,7 +530,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         let outs: Vec<Micro> = if workers.len() == 1 {
             let mut v = Vec::with_capacity(batches.len());
             for (number, batch) in &batches {
-                let o = micro_step(&s, batch, *number, &device, &shape)?;
+                let o = micro_step_on(&s, &s.net, batch, *number, &device, &shape)?;
                 let stop = o.bad.is_some();
                 v.push(o);
                 if stop {
