@@ -479,3 +479,86 @@ fn sample_builder_keyframes_are_marked() {
         plan.slots
     );
 }
+
+/// Same input, same recording: row and chunk ids, blueprint ids and every message are equal.
+/// Only rerun's trailing chunk index (footer) may differ in order, since rerun 0.36.3 builds it
+/// from hash maps; its size is equal.
+#[test]
+fn recordings_of_the_same_input_are_identical() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = labeled(tmp.path(), "xarm_tapscooppour_v21", "TapScoopPour");
+    let mut o = opts();
+    o.episodes = Some(vec![0, 2]);
+    let files: Vec<_> = (0..2)
+        .map(|k| {
+            let f = tmp.path().join(format!("r{k}.rrd"));
+            let rep = verify::record(&root, &Sink::File(f.clone()), &o, &|| {}).unwrap();
+            assert_eq!(rep.file_bytes, Some(std::fs::metadata(&f).unwrap().len()));
+            f
+        })
+        .collect();
+    let print = |f: &Path| {
+        let out = Command::new(rerun_cli())
+            .args(["rrd", "print", "-vvv"])
+            .arg(f)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let (a, b) = (print(&files[0]), print(&files[1]));
+    assert!(
+        a.contains("row_") && a.contains("/view/"),
+        "the dump shows ids"
+    );
+    assert_eq!(a, b, "every message, id and value is equal");
+    let (x, y) = (
+        std::fs::read(&files[0]).unwrap(),
+        std::fs::read(&files[1]).unwrap(),
+    );
+    assert_eq!(x.len(), y.len());
+    let first_diff = x
+        .iter()
+        .zip(&y)
+        .position(|(p, q)| p != q)
+        .unwrap_or(x.len());
+    let total = x.len() as u64;
+    assert!(
+        first_diff as u64 > total * 3 / 5,
+        "bytes differ at {first_diff} of {total}: only the footer may"
+    );
+    // No temporary file is left beside the output.
+    let left: Vec<_> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".partial"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
+
+#[test]
+fn a_failed_recording_leaves_no_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = labeled(tmp.path(), "xarm_tapscooppour_v21", "TapScoopPour");
+    // Episode 1's data is cut short: the error comes after episode 0 was recorded.
+    let data = root.join("data/chunk-000/episode_000001.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() / 2]).unwrap();
+    let mut o = opts();
+    o.episodes = Some(vec![0, 1]);
+    let f = tmp.path().join("bad.rrd");
+    let err = verify::record(&root, &Sink::File(f.clone()), &o, &|| {}).unwrap_err();
+    assert!(
+        format!("{err:#}").contains("episode_000001.parquet"),
+        "{err:#}"
+    );
+    assert!(!f.exists());
+    assert!(std::fs::read_dir(tmp.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .all(|e| !e.file_name().to_string_lossy().ends_with(".partial")));
+}

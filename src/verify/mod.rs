@@ -8,6 +8,7 @@
 //! out. See docs/verify.md.
 
 pub mod blueprint;
+pub mod rrd;
 pub mod streams;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
@@ -21,6 +22,9 @@ use crate::label::{self, Diagnostics, LabelOptions, Labeler, Task};
 
 /// The rerun-sdk version the recording format matches; the viewer must be the same version.
 pub const RERUN_VERSION: &str = "0.36.3";
+
+/// The recording's application id.
+pub const APP_ID: &str = "unimem_verify";
 
 /// Where the recording goes.
 #[derive(Clone, Debug)]
@@ -88,6 +92,8 @@ pub struct VerifyReport {
     pub image_streams: usize,
     /// bytes of mp4 data put into the recording
     pub video_bytes: u64,
+    /// size of the .rrd written (file sink only)
+    pub file_bytes: Option<u64>,
     /// every warning, also logged into the recording
     pub warnings: Vec<String>,
     /// informational notes (task inferred, labels source, …)
@@ -228,17 +234,19 @@ pub fn record(
         .file_name()
         .map(|n| n.to_string_lossy().to_string())
         .unwrap_or_else(|| "dataset".into());
-    let builder = rerun::RecordingStreamBuilder::new("unimem_verify")
-        .recording_id(format!("unimem-verify-{name}"));
+    let builder =
+        rerun::RecordingStreamBuilder::new(APP_ID).recording_id(format!("unimem-verify-{name}"));
+    let mut file = None;
     let rec = match sink {
         Sink::File(p) => {
             if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
                 std::fs::create_dir_all(dir)
                     .with_context(|| format!("creating {}", dir.display()))?;
             }
-            builder
-                .save(p)
-                .with_context(|| format!("creating {}", p.display()))?
+            let (rec, f) =
+                rrd::RrdFile::create(builder, APP_ID, &format!("unimem-verify-{name}"), p)?;
+            file = Some(f);
+            rec
         }
         Sink::Spawn => {
             if find_on_path("rerun").is_none() {
@@ -433,6 +441,9 @@ pub fn record(
             has_labels: labeled || live.is_some(),
             has_rules: view.diagnostics.is_some(),
         });
+        if let Some(f) = file.as_mut() {
+            f.drain(&rec)?;
+        }
         progress();
     }
     report.video_bytes = ctx.video_bytes;
@@ -440,8 +451,12 @@ pub fn record(
         rerun_log_global_warning(&rec, w)?;
     }
     blueprint::send(&rec, &layouts)?;
-    rec.flush_blocking()
-        .map_err(|e| anyhow!("flushing the recording: {e}"))?;
+    match file {
+        Some(f) => report.file_bytes = Some(f.finish(&rec)?),
+        None => rec
+            .flush_blocking()
+            .map_err(|e| anyhow!("flushing the recording: {e}"))?,
+    }
     drop(ctx);
     drop(rec);
     Ok(report)

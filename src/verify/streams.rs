@@ -107,21 +107,31 @@ fn send_series(
     ctx: &Context,
     path: &EntityPath,
     times: &Times,
+    rows: &[usize],
     dim: usize,
     values: &[f64],
     names: Vec<String>,
 ) -> Result<()> {
     ctx.rec
         .log_static(path.clone(), &rerun::SeriesLines::new().with_names(names))?;
-    let n = times.len();
     ctx.rec.send_columns(
         path.clone(),
-        times.columns(),
+        times.columns_at(rows),
         rerun::Scalars::update_fields()
             .with_scalars(values.iter().copied())
-            .columns(std::iter::repeat_n(dim, n))?,
+            .columns(std::iter::repeat_n(dim, rows.len()))?,
     )?;
     Ok(())
+}
+
+/// The frames a piecewise-constant series needs so that the viewer's straight lines between
+/// points redraw it exactly: the ends, and both sides of every change (NaN runs stay gaps).
+pub fn knots(cols: &[&[f64]], n: usize) -> Vec<usize> {
+    let same = |a: f64, b: f64| a.to_bits() == b.to_bits() || a == b;
+    let changes = |f: usize| cols.iter().any(|c| !same(c[f], c[f - 1]));
+    (0..n)
+        .filter(|&f| f == 0 || f + 1 == n || changes(f) || changes(f + 1))
+        .collect()
 }
 
 /// Raw state/action: every numeric feature but the index columns, one line per dimension named
@@ -164,7 +174,8 @@ pub fn log_raw(
 }
 
 /// Several same-length series as one multi-line entity: one row id and time per frame instead of
-/// one per series, which keeps the .rrd close to the payload.
+/// one per series, which keeps the .rrd close to the payload. Only the [`knots`] are sent, so
+/// flat stretches (flags, constants, limits) cost two points, not one per frame.
 fn send_group(
     ctx: &Context,
     path: &EntityPath,
@@ -176,14 +187,16 @@ fn send_group(
     if cols.is_empty() {
         return Ok(());
     }
-    let mut flat = Vec::with_capacity(n * cols.len());
-    for f in 0..n {
+    let rows = knots(&cols.iter().map(|(_, v)| *v).collect::<Vec<_>>(), n);
+    let mut flat = Vec::with_capacity(rows.len() * cols.len());
+    for &f in &rows {
         flat.extend(cols.iter().map(|(_, v)| v[f]));
     }
     send_series(
         ctx,
         path,
         times,
+        &rows,
         cols.len(),
         &flat,
         cols.iter().map(|(name, _)| name.clone()).collect(),
@@ -218,8 +231,9 @@ pub fn log_labels(
     times: &Times,
 ) -> Result<()> {
     let n = times.len().min(view.labels.len());
-    let rows: Vec<usize> = (0..n).collect();
-    let ids: Vec<f64> = view.labels[..n].iter().map(|&v| v as f64).collect();
+    let all: Vec<f64> = view.labels[..n].iter().map(|&v| v as f64).collect();
+    let rows = knots(&[&all], n);
+    let ids: Vec<f64> = rows.iter().map(|&f| all[f]).collect();
     let p = child(prefix, &["labels", "event_id"]);
     ctx.rec.log_static(
         p.clone(),
@@ -798,4 +812,40 @@ pub fn log_keyframes(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::knots;
+
+    /// Straight lines between the knots redraw every frame of a piecewise-constant series.
+    #[test]
+    fn knots_redraw_steps_exactly() {
+        let nan = f64::NAN;
+        let a = [nan, nan, 1.0, 1.0, 1.0, nan, 2.0, 2.0, 2.0, 2.0, -1.0];
+        let b = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3.0, 3.0, 3.0, 3.0];
+        let k = knots(&[&a, &b], a.len());
+        assert!(k.len() < a.len());
+        for col in [&a[..], &b[..]] {
+            for f in 0..col.len() {
+                let j = k.partition_point(|&x| x <= f) - 1;
+                let (l, r) = (k[j], k[(j + 1).min(k.len() - 1)]);
+                let v = if l == f || l == r {
+                    col[l]
+                } else {
+                    let t = (f - l) as f64 / (r - l) as f64;
+                    col[l] + t * (col[r] - col[l])
+                };
+                assert!(
+                    v == col[f] || (v.is_nan() && col[f].is_nan()),
+                    "frame {f}: {v} vs {}",
+                    col[f]
+                );
+            }
+        }
+        let ramp: Vec<f64> = (0..6).map(|x| x as f64).collect();
+        assert_eq!(knots(&[&ramp], 6), (0..6).collect::<Vec<_>>());
+        assert_eq!(knots(&[&[5.0; 4]], 4), vec![0, 3]);
+        assert!(knots(&[], 0).is_empty());
+    }
 }
