@@ -262,6 +262,9 @@ pub fn record(
         }
     };
 
+    // Shown in the viewer's list of recordings (else "<unknown>").
+    rec.send_recording_name(name.clone())
+        .context("naming the recording")?;
     let sample_index = match &opts.sample_keyframes {
         Some((cfg, _)) => Some(
             crate::samples::SampleIndex::load(&ds, cfg).with_context(|| {
