@@ -1,19 +1,23 @@
 # OccludedTap (sim, code id mem3). Follows the reference labeler `kitchen3` in
 # examples/libero/label_dataset_libero.py: 0 -> 1|2 -> 3 -> 4|5.
-# The sides are per-dataset settings, as the reference's --drop-side / --tap-side:
-#   unimem label --task OccludedTap --set drop_side=right --set tap_side=right
+# The reference takes the sides per run (--drop-side / --tap-side) because its datasets were
+# recorded one side per run. Here the side of each drop and tap is read from the eef's y at that
+# frame (left = +y, the robot's left), so datasets with both sides label per episode. To force
+# one side for a whole run, as the reference does:
+#   unimem label --task OccludedTap --set left_min_y=-1e9     # every drop/tap is "left"
+#   unimem label --task OccludedTap --set left_min_y=1e9      # every drop/tap is "right"
 task: OccludedTap
 description: Pick the box, place it in a bin, retract so the bins are hidden, tap the bin that holds the box.
 reference: unimem-reference.md §1.5 kitchen3
 signals:
   grip_cmd: cmd
   x: any
+  y: any
 params:
   tb: 25
   tf: 15
   history_delay: 8
-  drop_side: left
-  tap_side: left
+  left_min_y: 0                         # y (signal units) above which a drop/tap is on the left
   tap_from_end: 20
 events:
   - {id: 0, name: grab, phrase: grabbed box}
@@ -35,11 +39,21 @@ steps:
     argmin: {signal: x, from: drop + 1}
   tap:
     from_end: {frames: tap_from_end}
-emit:
+  drop_left:                            # the drop, when the eef is on the left then
+    first_where: {from: drop, to: drop + 1, where: [{signal: y, gt: left_min_y}]}
+  drop_right:
+    first_where: {from: drop, to: drop + 1, where: [{signal: y, le: left_min_y}]}
+  tap_left:
+    first_where: {from: tap, to: tap + 1, where: [{signal: y, gt: left_min_y}]}
+  tap_right:
+    first_where: {from: tap, to: tap + 1, where: [{signal: y, le: left_min_y}]}
+emit:                                   # one of each side pair is found
   - {event: grab, at: grab}
-  - {event: "drop_{drop_side}", at: drop}
+  - {event: drop_left, at: drop_left, optional: true}
+  - {event: drop_right, at: drop_right, optional: true}
   - {event: retract, at: retract}
-  - {event: "tap_{tap_side}", at: tap}
+  - {event: tap_left, at: tap_left, optional: true}
+  - {event: tap_right, at: tap_right, optional: true}
 expected_order: [{at: grab}, {at: drop}, {at: retract}, {at: tap}]
 windows:
   default: {back: tb, forward: tf}

@@ -308,13 +308,14 @@ fn updown3times() {
 }
 
 /// OccludedTap at 10 fps, 200 frames: close at 40, open (drop) at 100; x falls to its minimum
-/// at 150 after the drop (retract); tap fixed at n - 20 = 180.
+/// at 150 after the drop (retract); tap fixed at n - 20 = 180. The side of each comes from y.
 #[test]
-fn occludedtap_both_sides() {
+fn occludedtap_sides_per_episode() {
     let n = 200;
     let mut e = Panda::new(n);
     e.grip_cmd = steps(n, -1.0, &[(40, 1.0), (100, -1.0)]);
     e.x = ramp(n, &[(0, 0.3), (100, 0.6), (150, 0.2), (200, 0.4)]);
+    e.y = steps(n, 0.0, &[(60, 0.16), (160, -0.16)]); // drop over the left bin, tap the right one
     let t = task("OccludedTap");
     let r = label_episode(&t, &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
     assert_within(
@@ -323,18 +324,21 @@ fn occludedtap_both_sides() {
             ("grab", &[40]),
             ("drop_left", &[100]),
             ("retract", &[150]),
-            ("tap_left", &[180]),
+            ("tap_right", &[180]),
         ],
     );
+    assert!(r.warnings.is_empty(), "{:?}", r.warnings);
     assert_eq!(r.events[3].window, Some([155, 180])); // [t-25, t]
+    let ids: Vec<i64> = r.events.iter().map(|e| e.id).collect();
+    assert_eq!(ids, vec![0, 1, 3, 5]);
+
+    e.y = steps(n, 0.0, &[(60, -0.16), (160, 0.16)]);
+    let r = label_episode(&t, &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
+    assert_within(&r, &[("drop_right", &[100]), ("tap_left", &[180])]);
+
+    // The reference's one-side-per-run setting.
     let t = t
-        .configure(
-            None,
-            &[
-                ("drop_side".into(), "right".into()),
-                ("tap_side".into(), "right".into()),
-            ],
-        )
+        .configure(None, &[("left_min_y".into(), "1e9".into())])
         .unwrap();
     let r = label_episode(&t, &labeler("panda_samples"), &e.episode(0), &opts()).unwrap();
     assert_within(&r, &[("drop_right", &[100]), ("tap_right", &[180])]);

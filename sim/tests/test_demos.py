@@ -57,7 +57,7 @@ def test_demo_succeeds_with_true_event_frames(task):
         assert tail <= tap and abs(tail + int(np.argmin(z[tail:])) - tap) <= 2
     if task == "OccludedTap":
         drop, ret, tap = frames[1], frames[2], frames[3]
-        assert abs(x[ret] - x[drop:tap].min()) < 0.005, "retracted = the most -x point after the drop"
+        assert ret == drop + 1 + int(np.argmin(x[drop + 1:])), "retracted = the most -x point after the drop"
         assert z[tap] - z[ret:].min() < 0.005
     # the env's own physical tracking agrees in order and lags the commands by a few frames at most
     env_names = [e["event"] for e in ep.env_events]

@@ -7,7 +7,8 @@ the reference labeler's signals put it:
 - "grabbed box": the frame the gripper command flips to close (+1);
 - "placed box" / "dropped <side>": the frame the command flips to open (-1);
 - "retracted" (UpDown family): the first frame with dz < 0 after the lift (the lift apex);
-- "retracted" (OccludedTap): the first frame at the most -x point after the drop;
+- "retracted" (OccludedTap): the first frame at the most -x point of the recorded eef x after the
+  drop (set after the episode, from the states);
 - "tapped ...": the first frame at the lowest point of the tap.
 Moves are sign-constrained in z ("lift": dz > 0, "descend": dz < 0, "flat": dz >= 0) so that the
 dz-based rules see exactly one apex per lift and no zero-dz frame during a descent.
@@ -269,6 +270,19 @@ class Episode:
 TAIL_AFTER_TAP = 20
 
 
+def _retract_at_measured_min(events: list, states: list) -> None:
+    """OccludedTap's "retracted" is the first frame at the most -x point after the drop, where the
+    arm is (recorded state), not where the plan's hold starts: the OSC controller keeps the eef
+    moving for a few frames after the commands stop."""
+    drop = next((e["frame"] for e in events if e["event"].startswith("dropped")), None)
+    if drop is None or drop + 1 >= len(states):
+        return
+    x = np.array([s[0] for s in states[drop + 1:]])
+    for e in events:
+        if e["event"] == "retracted":
+            e["frame"] = drop + 1 + int(np.argmin(x))
+
+
 def run_demo(env, seed: int, max_steps: int = 700, record_images: bool = True) -> Episode:
     """One seeded scripted episode. Frame t pairs the observation before action t with action t."""
     from .envs import CAMERAS, camera_frame, state8
@@ -296,6 +310,8 @@ def run_demo(env, seed: int, max_steps: int = 700, record_images: bool = True) -
             images[c].append(camera_frame(obs, c))
         obs, _, _, _ = env.step(a)
         t += 1
+    if env.TASK == "OccludedTap":
+        _retract_at_measured_min(events, states)
     return Episode(
         seed=seed,
         task=env.TASK,
