@@ -1,13 +1,17 @@
-//! Numerical parity of the tiny config against the independent numpy reference
-//! (tools/pi05_reference.py). The checkpoint, inputs and reference outputs are committed under
-//! tests/fixtures/pi05_tiny; regenerate with
+//! Numerical parity of the tiny config against two independent references: the float64 numpy
+//! model (tools/pi05_reference.py -> reference.safetensors) and lerobot 0.6.1's PyTorch pi0.5
+//! (tools/pi05_torch_parity.py -> reference_torch.safetensors). The checkpoint, inputs and
+//! reference outputs are committed under tests/fixtures/pi05_tiny; regenerate with
 //!   cargo test --test model_parity -- --ignored make_parity_fixture
 //!   python tools/pi05_reference.py --config configs/pi05_tiny.json \
 //!     --ckpt tests/fixtures/pi05_tiny/ckpt_f32.safetensors \
 //!     --inputs tests/fixtures/pi05_tiny/inputs.safetensors \
 //!     --out tests/fixtures/pi05_tiny/reference.safetensors
+//! and the same arguments to tools/pi05_torch_parity.py with --out .../reference_torch.safetensors
+//! (Python 3.12 with tools/parity-requirements.txt).
 //! Other sizes (not committed): PI05_PARITY_PRESET=mid PI05_PARITY_DIR=/tmp/pi05_mid with
-//! `make_parity_fixture`, the script with configs written there, then `compare_parity_dir`.
+//! `make_parity_fixture`, a script with the config written there, then `compare_parity_dir`
+//! (PI05_PARITY_REF picks the reference file, default reference.safetensors).
 
 use std::path::{Path, PathBuf};
 
@@ -118,8 +122,8 @@ fn make_parity_fixture() {
     write_tensors(&dir.join("inputs.safetensors"), &map).unwrap();
 }
 
-/// `(name, max |rust - ref|, max(1, max |ref|))` for every reference tensor.
-fn compare(cfg: &Pi05Config, dir: &Path) -> Vec<(String, f32, f32)> {
+/// `(name, max |rust - ref|, max(1, max |ref|))` for every tensor of `dir/reference`.
+fn compare(cfg: &Pi05Config, dir: &Path, reference: &str) -> Vec<(String, f32, f32)> {
     let d = Device::flex();
     let (m, _) = load_pi05(
         &dir.join("ckpt_f32.safetensors"),
@@ -130,7 +134,7 @@ fn compare(cfg: &Pi05Config, dir: &Path) -> Vec<(String, f32, f32)> {
     .unwrap();
     let inputs = read_tensors(&dir.join("inputs.safetensors")).unwrap();
     let got = infer_map(&m, &inputs, "inputs.safetensors", true, &d).unwrap();
-    let want = read_tensors(&dir.join("reference.safetensors")).unwrap();
+    let want = read_tensors(&dir.join(reference)).unwrap();
     let mut out = Vec::new();
     for (name, w) in &want {
         let g = got
@@ -144,7 +148,7 @@ fn compare(cfg: &Pi05Config, dir: &Path) -> Vec<(String, f32, f32)> {
             .zip(&wv)
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
-        eprintln!("{name}: max|diff| {err:.2e} (max|ref| {scale:.2})");
+        eprintln!("{reference} {name}: max|diff| {err:.2e} (max|ref| {scale:.2})");
         out.push((name.clone(), err, scale));
     }
     for k in ["actions", "v_t", "loss", "vision", "prefix_out"] {
@@ -173,33 +177,44 @@ fn config_files_equal_presets() {
     assert!(Pi05Config::load("no_such_preset_or_file").is_err());
 }
 
-#[test]
-fn tiny_matches_numpy_reference() {
+/// Every tensor of `dir/reference` within 1e-4 x max(1, max |ref|).
+fn assert_matches(cfg: &Pi05Config, dir: &Path, reference: &str) {
+    for (name, err, scale) in compare(cfg, dir, reference) {
+        assert!(
+            err <= 1e-4 * scale,
+            "{reference} {name}: max abs diff {err} > 1e-4 x {scale}"
+        );
+    }
+}
+
+fn tiny_cfg() -> Pi05Config {
     let cfg = Pi05Config::load(root().join("configs/pi05_tiny.json").to_str().unwrap()).unwrap();
     assert_eq!(
         cfg,
         Pi05Config::tiny(),
         "configs/pi05_tiny.json drifted from Pi05Config::tiny()"
     );
-    for (name, err, scale) in compare(&cfg, &tiny_dir()) {
-        assert!(
-            err <= 1e-4 * scale,
-            "{name}: max abs diff {err} > 1e-4 x {scale}"
-        );
-    }
+    cfg
 }
 
 #[test]
-#[ignore = "needs a fixture made with PI05_PARITY_PRESET/PI05_PARITY_DIR and the numpy script"]
+fn tiny_matches_numpy_reference() {
+    assert_matches(&tiny_cfg(), &tiny_dir(), "reference.safetensors");
+}
+
+/// lerobot 0.6.1's PyTorch pi0.5 (tools/pi05_torch_parity.py) on the same checkpoint and inputs.
+#[test]
+fn tiny_matches_torch_reference() {
+    assert_matches(&tiny_cfg(), &tiny_dir(), "reference_torch.safetensors");
+}
+
+#[test]
+#[ignore = "needs a fixture made with PI05_PARITY_PRESET/PI05_PARITY_DIR and a reference script"]
 fn compare_parity_dir() {
     let (preset, dir) = env_target();
-    let cfg = Pi05Config::load(&preset).unwrap();
-    for (name, err, scale) in compare(&cfg, &dir) {
-        assert!(
-            err <= 1e-4 * scale,
-            "{name}: max abs diff {err} > 1e-4 x {scale}"
-        );
-    }
+    let reference =
+        std::env::var("PI05_PARITY_REF").unwrap_or_else(|_| "reference.safetensors".into());
+    assert_matches(&Pi05Config::load(&preset).unwrap(), &dir, &reference);
 }
 
 #[test]
