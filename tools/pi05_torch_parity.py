@@ -46,7 +46,8 @@ def patch_lerobot(cfg):
         return mp.GemmaConfig(width=c["width"], depth=c["depth"], mlp_dim=c["mlp_dim"],
                               num_heads=c["heads"], num_kv_heads=c["kv_heads"], head_dim=c["head_dim"])
 
-    real = mp.PaliGemmaForConditionalGenerationWithPiGemma
+    real = getattr(mp, "_unpatched_paligemma", mp.PaliGemmaForConditionalGenerationWithPiGemma)
+    mp._unpatched_paligemma = real
 
     def paligemma(config):
         # Runs after lerobot has filled in its hard-coded pi0.5 sizes: put ours back.
