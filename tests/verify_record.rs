@@ -4,6 +4,7 @@
 mod verify_support;
 
 use std::path::Path;
+use std::os::unix::process::CommandExt;
 use std::process::Command;
 
 use arrow::array::{Array, AsArray};
@@ -401,10 +402,12 @@ fn connect_streams_to_a_running_viewer_server_and_fails_cleanly_without_one() {
     assert!(format!("{err:#}").contains("unable to connect"), "{err:#}");
 
     let port = free_port();
+    // Own process group: the pip `rerun` is a Python wrapper whose viewer child outlives a kill.
     let mut server = Command::new(rerun_cli())
         .args(["--serve-grpc", "--port", &port.to_string()])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
+        .process_group(0)
         .spawn()
         .unwrap();
     let t0 = std::time::Instant::now();
@@ -421,7 +424,10 @@ fn connect_streams_to_a_running_viewer_server_and_fails_cleanly_without_one() {
         &o,
         &|| {},
     );
-    server.kill().ok();
+    Command::new("kill")
+        .args(["-KILL", "--", &format!("-{}", server.id())])
+        .status()
+        .ok();
     server.wait().ok();
     let rep = res.unwrap();
     assert_eq!(rep.episodes, 1);
