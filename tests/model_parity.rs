@@ -123,8 +123,16 @@ fn make_parity_fixture() {
 }
 
 /// `(name, max |rust - ref|, max(1, max |ref|))` for every tensor of `dir/reference`.
+/// `UNIMEM_TEST_DEVICE` (default `cpu`): e.g. `tch` in a `--features tch` build.
+fn test_device() -> Device {
+    unimem::model::device::parse(
+        &std::env::var("UNIMEM_TEST_DEVICE").unwrap_or_else(|_| "cpu".into()),
+    )
+    .unwrap()
+}
+
 fn compare(cfg: &Pi05Config, dir: &Path, reference: &str) -> Vec<(String, f32, f32)> {
-    let d = Device::flex();
+    let d = test_device();
     let (m, _) = load_pi05(
         &dir.join("ckpt_f32.safetensors"),
         cfg,
