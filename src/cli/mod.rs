@@ -7,6 +7,7 @@ use clap::{Args, Parser, Subcommand};
 
 mod bench;
 mod deploy;
+mod import;
 mod infer;
 mod info;
 mod label;
@@ -24,7 +25,7 @@ pub mod xarm;
     about = "Memory for vision-language-action policies: label LeRobot data, check it, train, deploy",
     long_about = "unimem runs the UniMem pipeline on LeRobot datasets (v2.1 and v3.0).\n\n\
 Every command takes the dataset as --dataset DIR and defaults to the bundled data-samples.\n\n\
-Start with:\n  unimem info             what is in a dataset\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem verify           a Rerun recording of the labels to check them\n  unimem train --config configs/tiny-cpu.yaml   fine-tune (LoRA) with the event head and keyframe memory\n  unimem export / serve / deploy                bundle the model, serve openpi clients, run a robot"
+Start with:\n  unimem info             what is in a dataset\n  unimem import           a new dataset from raw episodes (what the sim recorder writes)\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem verify           a Rerun recording of the labels to check them\n  unimem train --config configs/tiny-cpu.yaml   fine-tune (LoRA) with the event head and keyframe memory\n  unimem export / serve / deploy                bundle the model, serve openpi clients, run a robot"
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -33,6 +34,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Write a new LeRobot dataset from a raw episode folder (manifest.json + safetensors per episode).
+    Import(import::ImportArgs),
     /// Print a dataset's version, fps, episodes, frames, features, cameras and tasks.
     Info(info::InfoArgs),
     /// Compute min/max/mean/std/count and q01..q99 for every numeric feature (parquet only).
@@ -83,6 +86,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match cli.command {
         Command::Info(a) => info::run(a),
+        Command::Import(a) => import::run(a),
         Command::Stats(a) => stats::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Label(a) => label::run(a),

@@ -235,6 +235,11 @@ impl ParquetSink {
         Ok(())
     }
 
+    /// Bytes of the file so far (header and finished row groups), as lerobot's rotation measures it.
+    pub fn bytes_written(&self) -> usize {
+        self.writer.bytes_written()
+    }
+
     pub fn finish(self) -> Result<()> {
         self.writer
             .close()

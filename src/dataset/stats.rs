@@ -154,6 +154,65 @@ fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
     }
 }
 
+/// Stats of row-major values with `dim` values a row (the one path for in-memory columns).
+pub fn of_values(dim: usize, values: &[f64]) -> FeatureStats {
+    finish(dim, &Moments::of(dim, values), values)
+}
+
+/// Per-channel stats of 8-bit pixels from their value counts (`counts[c][v]` = pixels of channel
+/// `c` with value `v`), every value divided by `scale` (255 for lerobot's camera stats). Equal to
+/// [`of_values`] on the pixel values (exact quantiles), without sorting millions of values;
+/// `count` is set to `samples` (lerobot counts sampled frames, not pixels).
+pub fn u8_counts_stats(counts: &[[u64; 256]], samples: usize, scale: f64) -> FeatureStats {
+    let dim = counts.len();
+    let mut s = FeatureStats {
+        dim,
+        count: samples,
+        min: vec![0.0; dim],
+        max: vec![0.0; dim],
+        mean: vec![0.0; dim],
+        std: vec![0.0; dim],
+        quantiles: vec![vec![0.0; dim]; QUANTILES.len()],
+    };
+    for (c, h) in counts.iter().enumerate() {
+        let n: u64 = h.iter().sum();
+        if n == 0 {
+            continue;
+        }
+        // value at sorted rank k
+        let at = |k: u64| -> f64 {
+            let mut seen = 0u64;
+            for (v, &cnt) in h.iter().enumerate() {
+                seen += cnt;
+                if k < seen {
+                    return v as f64;
+                }
+            }
+            255.0
+        };
+        let sum: u64 = h.iter().enumerate().map(|(v, &cnt)| v as u64 * cnt).sum();
+        let mean = sum as f64 / n as f64;
+        let m2: f64 = h
+            .iter()
+            .enumerate()
+            .map(|(v, &cnt)| cnt as f64 * (v as f64 - mean) * (v as f64 - mean))
+            .sum();
+        s.min[c] = at(0) / scale;
+        s.max[c] = at(n - 1) / scale;
+        s.mean[c] = mean / scale;
+        s.std[c] = (m2 / n as f64).sqrt() / scale;
+        for (qi, (_, q)) in QUANTILES.iter().enumerate() {
+            // quantile_sorted's arithmetic on the implicit sorted array
+            let pos = q * (n - 1) as f64;
+            let lo = pos.floor() as u64;
+            let hi = (lo + 1).min(n - 1);
+            let (a, b) = (at(lo), at(hi));
+            s.quantiles[qi][c] = (a + (b - a) * (pos - lo as f64)) / scale;
+        }
+    }
+    s
+}
+
 /// Stats of the given numeric columns of one episode.
 pub fn episode_stats(ep: &Episode, features: &[String]) -> Result<BTreeMap<String, FeatureStats>> {
     let mut out = BTreeMap::new();
@@ -235,6 +294,23 @@ impl FeatureStats {
         Value::Object(m)
     }
 
+    /// lerobot's per-feature dict for a camera: per-channel values shaped (C, 1, 1).
+    pub fn to_lerobot_camera(&self, with_quantiles: bool) -> Value {
+        let nest = |v: &[f64]| -> Value { Value::Array(v.iter().map(|x| json!([[x]])).collect()) };
+        let mut m = Map::new();
+        m.insert("min".into(), nest(&self.min));
+        m.insert("max".into(), nest(&self.max));
+        m.insert("mean".into(), nest(&self.mean));
+        m.insert("std".into(), nest(&self.std));
+        m.insert("count".into(), json!([self.count]));
+        if with_quantiles {
+            for (qi, (name, _)) in QUANTILES.iter().enumerate() {
+                m.insert((*name).into(), nest(&self.quantiles[qi]));
+            }
+        }
+        Value::Object(m)
+    }
+
     /// openpi's NormStats: mean, std, q01, q99.
     pub fn to_openpi(&self) -> Value {
         json!({"mean": self.mean, "std": self.std, "q01": self.quantiles[0], "q99": self.quantiles[4]})
@@ -277,4 +353,38 @@ pub fn write_json_pretty(path: &Path, v: &Value) -> Result<()> {
     let mut ser = serde_json::Serializer::with_formatter(&mut buf, fmt);
     serde::Serialize::serialize(v, &mut ser)?;
     super::atomic::write_file(path, &buf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn u8_counts_stats_equal_the_value_path() {
+        let mut counts = vec![[0u64; 256]; 3];
+        let mut values = Vec::new();
+        let mut x = 7u64;
+        for _ in 0..5000 {
+            for (c, h) in counts.iter_mut().enumerate() {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let v = ((x >> 33) % (60 + 90 * c as u64)) as usize;
+                h[v] += 1;
+                values.push(v as f64);
+            }
+        }
+        let a = u8_counts_stats(&counts, 12, 255.0);
+        let b = of_values(3, &values);
+        assert_eq!(a.count, 12);
+        for c in 0..3 {
+            assert_eq!(a.min[c], b.min[c] / 255.0);
+            assert_eq!(a.max[c], b.max[c] / 255.0);
+            assert_eq!(a.mean[c], b.mean[c] / 255.0);
+            assert!((a.std[c] - b.std[c] / 255.0).abs() < 1e-12);
+            for q in 0..QUANTILES.len() {
+                assert_eq!(a.quantiles[q][c], b.quantiles[q][c] / 255.0, "q{q} c{c}");
+            }
+        }
+    }
 }

@@ -9,9 +9,10 @@ use std::sync::Arc;
 
 use anyhow::{anyhow, bail, Context, Result};
 use arrow::array::{
-    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Float64Builder, Int64Array,
-    Int64Builder, ListBuilder, RecordBatch, StringArray,
+    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray,
+    RecordBatch, StringArray,
 };
+use arrow::buffer::OffsetBuffer;
 use arrow::datatypes::{DataType, Field, Schema};
 use rayon::prelude::*;
 use serde_json::{json, Map, Value};
@@ -34,29 +35,73 @@ pub enum ColumnData {
         dim: usize,
         values: Vec<f32>,
     },
+    /// Row-major, `values.len() == rows * dim`.
+    F64List {
+        dim: usize,
+        values: Vec<f64>,
+    },
+    /// Row-major, `values.len() == rows * dim`.
+    I64List {
+        dim: usize,
+        values: Vec<i64>,
+    },
 }
 
 impl ColumnData {
-    fn rows(&self) -> usize {
+    /// Rows (frames); a list whose length is not a multiple of `dim` rounds down.
+    pub fn rows(&self) -> usize {
         match self {
             ColumnData::I64(v) => v.len(),
             ColumnData::F32(v) => v.len(),
             ColumnData::F64(v) => v.len(),
             ColumnData::Str(v) => v.len(),
             ColumnData::F32List { dim, values } => values.len() / (*dim).max(1),
+            ColumnData::F64List { dim, values } => values.len() / (*dim).max(1),
+            ColumnData::I64List { dim, values } => values.len() / (*dim).max(1),
         }
     }
-    fn dtype_shape(&self) -> (&'static str, usize) {
+    /// Number of values, all rows together.
+    pub fn len_values(&self) -> usize {
+        match self {
+            ColumnData::I64(v) | ColumnData::I64List { values: v, .. } => v.len(),
+            ColumnData::F32(v) | ColumnData::F32List { values: v, .. } => v.len(),
+            ColumnData::F64(v) | ColumnData::F64List { values: v, .. } => v.len(),
+            ColumnData::Str(v) => v.len(),
+        }
+    }
+    pub fn dtype_shape(&self) -> (&'static str, usize) {
         match self {
             ColumnData::I64(_) => ("int64", 1),
             ColumnData::F32(_) => ("float32", 1),
             ColumnData::F64(_) => ("float64", 1),
             ColumnData::Str(_) => ("string", 1),
             ColumnData::F32List { dim, .. } => ("float32", *dim),
+            ColumnData::F64List { dim, .. } => ("float64", *dim),
+            ColumnData::I64List { dim, .. } => ("int64", *dim),
+        }
+    }
+    /// The values as one flat Arrow array (row-major, no list wrapping).
+    pub fn flat_arrow(&self) -> ArrayRef {
+        match self {
+            ColumnData::I64(v) | ColumnData::I64List { values: v, .. } => {
+                Arc::new(Int64Array::from(v.clone()))
+            }
+            ColumnData::F32(v) | ColumnData::F32List { values: v, .. } => {
+                Arc::new(Float32Array::from(v.clone()))
+            }
+            ColumnData::F64(v) | ColumnData::F64List { values: v, .. } => {
+                Arc::new(Float64Array::from(v.clone()))
+            }
+            ColumnData::Str(v) => Arc::new(StringArray::from(v.clone())),
         }
     }
     fn to_arrow(&self) -> ArrayRef {
         match self {
+            ColumnData::F64List { dim, .. } | ColumnData::I64List { dim, .. } => {
+                let flat = self.flat_arrow();
+                let field = Arc::new(Field::new("element", flat.data_type().clone(), true));
+                Arc::new(FixedSizeListArray::new(field, *dim as i32, flat, None))
+            }
             ColumnData::I64(v) => Arc::new(Int64Array::from(v.clone())),
             ColumnData::F32(v) => Arc::new(Float32Array::from(v.clone())),
             ColumnData::F64(v) => Arc::new(Float64Array::from(v.clone())),
@@ -593,58 +638,11 @@ fn write_episodes_v30(
                 .collect::<BTreeSet<_>>()
                 .into_iter()
                 .collect();
-            for name in &names {
-                let keys: Vec<&str> = ["min", "max", "mean", "std", "count"]
-                    .into_iter()
-                    .chain(QUANTILES.iter().map(|q| q.0))
-                    .collect();
-                for key in keys {
-                    if key == "count" {
-                        let mut lb = ListBuilder::new(Int64Builder::new())
-                            .with_field(Arc::new(Field::new("element", DataType::Int64, true)));
-                        for &e in &idx {
-                            let s = ep_stats.get(e as usize).and_then(|m| m.get(name));
-                            lb.values()
-                                .append_value(s.map(|s| s.count as i64).unwrap_or(0));
-                            lb.append(true);
-                        }
-                        let a = lb.finish();
-                        fields.push(Arc::new(Field::new(
-                            format!("stats/{name}/count"),
-                            a.data_type().clone(),
-                            true,
-                        )));
-                        arrays.push(Arc::new(a));
-                    } else {
-                        let mut lb = ListBuilder::new(Float64Builder::new())
-                            .with_field(Arc::new(Field::new("element", DataType::Float64, true)));
-                        for &e in &idx {
-                            let s = ep_stats.get(e as usize).and_then(|m| m.get(name));
-                            let v: Vec<f64> = match (s, key) {
-                                (Some(s), "min") => s.min.clone(),
-                                (Some(s), "max") => s.max.clone(),
-                                (Some(s), "mean") => s.mean.clone(),
-                                (Some(s), "std") => s.std.clone(),
-                                (Some(s), q) => s.quantiles
-                                    [QUANTILES.iter().position(|x| x.0 == q).unwrap()]
-                                .clone(),
-                                (None, _) => vec![],
-                            };
-                            for x in v {
-                                lb.values().append_value(x);
-                            }
-                            lb.append(true);
-                        }
-                        let a = lb.finish();
-                        fields.push(Arc::new(Field::new(
-                            format!("stats/{name}/{key}"),
-                            a.data_type().clone(),
-                            true,
-                        )));
-                        arrays.push(Arc::new(a));
-                    }
-                }
-            }
+            let rows: Vec<Option<&BTreeMap<String, FeatureStats>>> =
+                idx.iter().map(|&e| ep_stats.get(e as usize)).collect();
+            let (f, a) = stats_columns(&names, &BTreeSet::new(), &rows);
+            fields.extend(f);
+            arrays.extend(a);
             let nb = RecordBatch::try_new(
                 Arc::new(Schema::new(fields).with_metadata(schema.metadata().clone())),
                 arrays,
@@ -659,6 +657,73 @@ fn write_episodes_v30(
         }
     }
     Ok(())
+}
+
+/// A list column with `lens[i]` values in row `i`, lerobot's "element" item naming.
+fn list_of(values: ArrayRef, lens: &[usize]) -> ArrayRef {
+    let field = Arc::new(Field::new("element", values.data_type().clone(), true));
+    let offsets = OffsetBuffer::<i32>::from_lengths(lens.iter().copied());
+    Arc::new(ListArray::new(field, offsets, values, None))
+}
+
+/// The `stats/<feature>/<stat>` columns of a v3.0 episodes parquet, one row per entry of `rows`
+/// (a missing feature gives an empty list and count 0). Cameras' per-channel values are shaped
+/// (C, 1, 1) as lerobot stores them.
+pub(crate) fn stats_columns(
+    names: &[String],
+    cameras: &BTreeSet<String>,
+    rows: &[Option<&BTreeMap<String, FeatureStats>>],
+) -> (Vec<Arc<Field>>, Vec<ArrayRef>) {
+    let mut fields = Vec::new();
+    let mut arrays = Vec::new();
+    let keys: Vec<&str> = ["min", "max", "mean", "std", "count"]
+        .into_iter()
+        .chain(QUANTILES.iter().map(|q| q.0))
+        .collect();
+    for name in names {
+        let camera = cameras.contains(name);
+        for &key in &keys {
+            let per_row: Vec<Option<&FeatureStats>> =
+                rows.iter().map(|r| r.and_then(|m| m.get(name))).collect();
+            let a = if key == "count" {
+                let v: Vec<i64> = per_row
+                    .iter()
+                    .map(|s| s.map(|s| s.count as i64).unwrap_or(0))
+                    .collect();
+                list_of(Arc::new(Int64Array::from(v)), &vec![1; rows.len()])
+            } else {
+                let mut flat = Vec::new();
+                let mut lens = Vec::with_capacity(rows.len());
+                for s in &per_row {
+                    let v: &[f64] = match (s, key) {
+                        (Some(s), "min") => &s.min,
+                        (Some(s), "max") => &s.max,
+                        (Some(s), "mean") => &s.mean,
+                        (Some(s), "std") => &s.std,
+                        (Some(s), q) => {
+                            &s.quantiles[QUANTILES.iter().position(|x| x.0 == q).unwrap()]
+                        }
+                        (None, _) => &[],
+                    };
+                    lens.push(v.len());
+                    flat.extend_from_slice(v);
+                }
+                let mut values: ArrayRef = Arc::new(Float64Array::from(flat));
+                if camera {
+                    let ones = vec![1; values.len()];
+                    values = list_of(list_of(values, &ones), &ones);
+                }
+                list_of(values, &lens)
+            };
+            fields.push(Arc::new(Field::new(
+                format!("stats/{name}/{key}"),
+                a.data_type().clone(),
+                true,
+            )));
+            arrays.push(a);
+        }
+    }
+    (fields, arrays)
 }
 
 fn update_stats_json(

@@ -82,7 +82,19 @@ pub fn write_tensors(path: &Path, map: &TensorMap) -> Result<()> {
 }
 
 pub fn read_tensors(path: &Path) -> Result<TensorMap> {
+    Ok(read_tensors_with_metadata(path)?.0)
+}
+
+/// The tensors and the file's `__metadata__` string map (empty when absent).
+pub fn read_tensors_with_metadata(path: &Path) -> Result<(TensorMap, BTreeMap<String, String>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("parsing {}", path.display()))?;
+    let meta: BTreeMap<String, String> = header
+        .metadata()
+        .clone()
+        .map(|m| m.into_iter().collect())
+        .unwrap_or_default();
     let st =
         SafeTensors::deserialize(&bytes).with_context(|| format!("parsing {}", path.display()))?;
     let mut map = TensorMap::new();
@@ -133,7 +145,7 @@ pub fn read_tensors(path: &Path) -> Result<TensorMap> {
             },
         );
     }
-    Ok(map)
+    Ok((map, meta))
 }
 
 /// Looks a tensor up by name, with the file in the error.
