@@ -1,6 +1,6 @@
-"""Record scripted demos into a LeRobot dataset through unimem's one writer (lerobot_writer.py).
+"""Record scripted demos into a LeRobot dataset through unimem's one writer (`unimem import`, unimem_writer.py).
 
-Beside the dataset root it writes:
+Into the dataset root, with the dataset (atomically), it writes:
 - true_events.json: {"task": ..., "episodes": {"<episode_index>": [{"event": name, "frame": N}, ...]}},
   the format `unimem label --truth` reads;
 - sim_episodes.jsonl: per episode its seed, layout, env-tracked events and score (for re-scoring).
@@ -36,16 +36,20 @@ LAYOUTS = {
 
 
 def _writer_class():
-    from .lerobot_writer import LeRobotWriter
+    from .unimem_writer import UnimemWriter
 
-    return LeRobotWriter
+    return UnimemWriter
+
+
+def true_events_text(task: str, truth: dict) -> str:
+    """{"task": ..., "episodes": {"0": [{"event": ..., "frame": N}, ...]}}, one episode per line."""
+    lines = [f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in truth.items()]
+    return '{"task": ' + json.dumps(task) + ', "episodes": {\n' + ",\n".join(lines) + "\n}}\n"
 
 
 def write_true_events(path: Path, task: str, truth: dict):
-    """{"task": ..., "episodes": {"0": [{"event": ..., "frame": N}, ...]}}, one episode per line."""
-    lines = [f"  {json.dumps(k)}: {json.dumps(v)}" for k, v in truth.items()]
     with open(path, "w") as f:
-        f.write('{"task": ' + json.dumps(task) + ', "episodes": {\n' + ",\n".join(lines) + "\n}}\n")
+        f.write(true_events_text(task, truth))
 
 
 def features(layout: str, camera_size: int, video: bool = True) -> dict:
@@ -120,17 +124,15 @@ def record(
                 }
             )
             log(f"{task}: episode {idx} seed {s} frames {len(ep.actions)} ok")
+        writer.add_extra_file("true_events.json", true_events_text(task, truth).encode())
+        writer.add_extra_file("sim_episodes.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in sims).encode())
         writer.finalize()
     except BaseException:
-        writer.abort()  # the writer's temp folder goes; `out` is never half-written
+        writer.abort()  # the raw episodes go; `out` is never half-written
         raise
     finally:
         env.close()
     elapsed = time.perf_counter() - t0
-    write_true_events(root / "true_events.json", task, truth)
-    with open(root / "sim_episodes.jsonl", "w") as f:
-        for rec in sims:
-            f.write(json.dumps(rec, sort_keys=True) + "\n")
     return {
         "task": task,
         "episodes": episodes,

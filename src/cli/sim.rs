@@ -39,12 +39,19 @@ pub fn run(a: SimArgs) -> Result<()> {
     }
     let gl = std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into());
     // the package is installed (editable) in its venv, so relative paths stay the caller's
-    let status = Command::new(&py)
-        .arg("-m")
+    let mut cmd = Command::new(&py);
+    cmd.arg("-m")
         .arg("unimem_sim")
         .args(&args)
         .env("MUJOCO_GL", &gl)
-        .env("PYOPENGL_PLATFORM", &gl)
+        .env("PYOPENGL_PLATFORM", &gl);
+    // the recorder writes datasets through this binary's `unimem import`
+    if std::env::var_os("UNIMEM_BIN").is_none() {
+        if let Ok(exe) = std::env::current_exe() {
+            cmd.env("UNIMEM_BIN", exe);
+        }
+    }
+    let status = cmd
         .status()
         .with_context(|| format!("running {} -m unimem_sim", py.display()))?;
     if !status.success() {
