@@ -622,3 +622,61 @@ fn python_check(root: &Path) {
         root.display()
     );
 }
+
+#[test]
+fn import_follow_streams_episodes_and_abandons_without_done() {
+    use std::io::Write;
+    let tmp = tempfile::tempdir().unwrap();
+    let raw = tmp.path().join("raw");
+    write_raw(&raw, 3, None);
+    let out = tmp.path().join("out");
+    let mut child = unimem()
+        .args(["import", "-q", "--follow", "--raw"])
+        .arg(&raw)
+        .arg("--out")
+        .arg(&out)
+        .stdin(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    for e in 0..3 {
+        writeln!(stdin, "episode_{e:06}.safetensors").unwrap();
+    }
+    writeln!(stdin, "done").unwrap();
+    drop(stdin);
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ds = Dataset::open(&out).unwrap();
+    check_values(&ds);
+    assert_eq!(common::json(&out.join("true_events.json"))["task"], "t");
+    // each raw episode is deleted once it is in the dataset
+    assert!(!raw.join("episode_000000.safetensors").exists());
+
+    // the producer goes away after one episode: nothing is written, the error says so
+    let raw2 = tmp.path().join("raw2");
+    write_raw(&raw2, 2, None);
+    let out2 = tmp.path().join("out2");
+    let mut child = unimem()
+        .args(["import", "-q", "--follow", "--raw"])
+        .arg(&raw2)
+        .arg("--out")
+        .arg(&out2)
+        .stdin(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    writeln!(stdin, "episode_000000.safetensors").unwrap();
+    drop(stdin);
+    let o = child.wait_with_output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("ended without \"done\" after 1 episodes"),
+        "{e}"
+    );
+    assert!(!out2.exists());
+    let mut names = leftovers(tmp.path());
+    names.sort();
+    assert_eq!(names, vec!["out", "raw", "raw2"]);
+}
