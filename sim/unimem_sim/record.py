@@ -87,8 +87,12 @@ def record(
     names = LAYOUTS[layout]
     root = Path(out)
     kwargs = {} if video_codec is None else {"video_codec": video_codec}
-    writer = Writer(str(root), version, 10, "panda", features(layout, camera_size), **kwargs)
     env = make_env(task, seed=seed, camera_size=camera_size)
+    try:
+        writer = Writer(str(root), version, 10, "panda", features(layout, camera_size), **kwargs)
+    except BaseException:
+        env.close()
+        raise
     truth, sims = {}, []
     attempt, failures = 0, 0
     t0 = time.perf_counter()
