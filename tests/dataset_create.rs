@@ -54,7 +54,7 @@ fn state(e: usize, f: usize) -> [f32; 4] {
         e as f32 + f as f32 * 0.25,
         -(f as f32) / 8.0,
         1.5,
-        if f % 3 == 0 { 1.0 } else { 0.0 },
+        if f.is_multiple_of(3) { 1.0 } else { 0.0 },
     ]
 }
 

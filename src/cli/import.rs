@@ -39,6 +39,7 @@ pub fn run(a: ImportArgs) -> Result<()> {
         let pb = crate::util::progress(0, "import", a.quiet);
         let stdin = std::io::stdin().lock();
         let s = import::import_follow(&a.raw, &a.out, a.overwrite, stdin, &|n| {
+            pb.set_length(n as u64);
             pb.set_position(n as u64)
         });
         pb.finish_and_clear();

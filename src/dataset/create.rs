@@ -457,7 +457,7 @@ impl DatasetWriter {
                     _ => 1,
                 };
                 let c = &columns[&s.name];
-                if c.len_values() % dim != 0 {
+                if !c.len_values().is_multiple_of(dim) {
                     bail!(
                         "feature {:?}: {} values is not a whole number of frames of {dim}",
                         s.name,

@@ -239,15 +239,15 @@ fn to_frames(name: &str, t: HostTensor) -> Result<Frames> {
     })
 }
 
-/// Reads one raw episode: task, numeric columns and camera frames, named as the features.
-pub fn read_raw_episode(
-    path: &Path,
-    features: &Map<String, Value>,
-) -> Result<(
+/// One raw episode: its task, numeric columns and camera frames, by feature name.
+pub type RawEpisode = (
     String,
     BTreeMap<String, ColumnData>,
     BTreeMap<String, Frames>,
-)> {
+);
+
+/// Reads one raw episode file.
+pub fn read_raw_episode(path: &Path, features: &Map<String, Value>) -> Result<RawEpisode> {
     let (mut tensors, meta) = read_tensors_with_metadata(path)?;
     let task = meta
         .get("task")
