@@ -69,7 +69,7 @@ def fixture_frame(h, w, frame_index, episode_index, cam):
     return img
 
 
-def remake_v21(root):
+def remake_v21(root, writer=None):
     H, W = 64, 80
     task = "tap a cup, scoop beans into it, place the spoon back"
     he = {0: [30], 1: [15, 30], 2: [50]}
@@ -83,7 +83,7 @@ def remake_v21(root):
     }
     st = lambda e, f: [400.0 + 10 * e + 2 * f, -20.0 + 0.5 * f, 250.0 - f, 180.0 - 0.25 * f, 0.125 * f, -90.0 + 0.5 * f]
     gr = lambda f: min(f, 64) / 128.0
-    w = LeRobotWriter(root, "v2.1", 20, "xarm6", feats)
+    w = (writer or LeRobotWriter)(root, "v2.1", 20, "xarm6", feats)
     for e, n in enumerate([60, 45, 80]):
         nx = [min(f + 1, n - 1) for f in range(n)]
         w.add_episode(task, {
@@ -96,7 +96,7 @@ def remake_v21(root):
     return w.finalize()
 
 
-def remake_v30(root, mode, codec="libsvtav1"):
+def remake_v30(root, mode, codec="libsvtav1", writer=None):
     H = W = 64
     ta, tb = "pick up the box and put it back down", "pick up the box and put it back down three times"
     eps = [(50, ta), (40, tb), (70, ta)] if mode == "video" else [(20, ta)]
@@ -108,7 +108,7 @@ def remake_v30(root, mode, codec="libsvtav1"):
         "observation.images.agentview": {"dtype": mode, "shape": (H, W, 3), "names": ["height", "width", "channels"]},
         "observation.images.eye_in_hand": {"dtype": mode, "shape": (H, W, 3), "names": ["height", "width", "channels"]},
     }
-    w = LeRobotWriter(root, "v3.0", 10, "panda", feats, video_codec=codec)
+    w = (writer or LeRobotWriter)(root, "v3.0", 10, "panda", feats, video_codec=codec)
     for e, (n, t) in enumerate(eps):
         q = lambda f: 0.03125 - f / 4096.0
         w.add_episode(t, {
@@ -137,11 +137,15 @@ def same_json(a, b, path="", rel=0.0):
         assert a == b, f"{path}: {a!r} vs {b!r}"
 
 
-def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0):
+def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0, stats=True):
+    """stats=False: layout, types, metadata and values only (unimem's writer computes exact stats)."""
     for rel in ["meta/info.json", "meta/episodes.jsonl", "meta/tasks.jsonl", "meta/episodes_stats.jsonl"]:
-        if (fx / rel).exists():
+        if (fx / rel).exists() and (stats or "stats" not in rel):
             assert (fx / rel).read_bytes() == (mine / rel).read_bytes(), f"{rel} differs from lerobot's"
-    if (fx / "meta/stats.json").exists():
+    if not stats:
+        for rel in ["meta/episodes_stats.jsonl", "meta/stats.json"]:
+            assert (fx / rel).exists() == (mine / rel).exists(), rel
+    if stats and (fx / "meta/stats.json").exists():
         same_json(json.loads((fx / "meta/stats.json").read_text()), json.loads((mine / "meta/stats.json").read_text()),
                   "stats.json", stats_rel)
     for p in sorted(fx.rglob("*.parquet")):
@@ -166,6 +170,9 @@ def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0):
                 assert [x["path"] for x in ta[c].to_pylist()] == [x["path"] for x in tb[c].to_pylist()], f"{rel}: {c} paths"
                 continue
             if c.startswith("stats/"):
+                if not stats:
+                    assert ta[c].type == tb[c].type, f"{rel}: {c} type {ta[c].type} vs {tb[c].type}"
+                    continue
                 same_json(ta[c].to_pylist(), tb[c].to_pylist(), f"{rel}:{c}", stats_rel)
             else:
                 assert ta[c].to_pylist() == tb[c].to_pylist(), f"{rel}: column {c} differs"
@@ -190,6 +197,24 @@ def test_writer_v30_images_matches_lerobot_fixture():
     mine = remake_v30(TMP / "v30i", "image")
     compare_with_fixture(FX / "v30_images", mine)
     assert (FX / "v30_images/meta/stats.json").read_bytes() == (mine / "meta/stats.json").read_bytes()
+    rc, out = check(mine, "--pattern", "fixture")
+    assert rc == 0, out
+
+
+def test_unimem_writer_matches_lerobot_fixture_layout():
+    """The Rust writer (unimem import, through UnimemWriter) against the lerobot-written fixtures."""
+    from unimem_sim.unimem_writer import UnimemWriter
+
+    mine = remake_v21(TMP / "u21", writer=UnimemWriter)
+    compare_with_fixture(FX / "v21_xarm", mine, stats=False)
+    rc, out = check(mine, "--pattern", "fixture")
+    assert rc == 0 and "370 video frames checked (pattern: fixture)" in out, out
+    mine = remake_v30(TMP / "u30v", "video", writer=UnimemWriter)
+    compare_with_fixture(FX / "v30_panda", mine, stats=False)
+    rc, out = check(mine, "--pattern", "fixture")
+    assert rc == 0 and "320 video frames checked (pattern: fixture)" in out, out
+    mine = remake_v30(TMP / "u30i", "image", writer=UnimemWriter)
+    compare_with_fixture(FX / "v30_images", mine, stats=False)
     rc, out = check(mine, "--pattern", "fixture")
     assert rc == 0, out
 
