@@ -160,9 +160,13 @@ class UnimemWriter:
         extra = [k for k in columns if k not in self.cols] + [k for k in images if k not in self.cams]
         if missing or extra:
             raise UnimemWriterError(f"episode {ep}: missing {missing}, undeclared {extra}")
-        tensors = {}
+        tensors, meta, strings = {}, {"task": task}, {}
         for k in self.cols:
             ft = self.features[k]
+            if ft["dtype"] == "string":  # not a tensor: a JSON list in the metadata
+                strings[k] = [str(x) for x in np.asarray(columns[k]).reshape(-1)]
+                meta[f"string:{k}"] = json.dumps(strings[k], ensure_ascii=False)
+                continue
             if ft["dtype"] == "float32":
                 arr = np.asarray(columns[k], dtype=np.float32)
             elif ft["dtype"] in ("int64", "int32"):
@@ -180,13 +184,13 @@ class UnimemWriter:
             if im.dtype != np.uint8 or im.ndim != 4 or im.shape[1:] != (h, w, c):
                 raise UnimemWriterError(f"episode {ep}: camera {k!r} must be uint8 (T,{h},{w},{c}), got {im.dtype} {im.shape}")
             tensors[k] = im
-        lengths = {k: len(v) for k, v in tensors.items()}
+        lengths = {k: len(v) for k, v in {**tensors, **strings}.items()}
         if len(set(lengths.values())) > 1:
             raise UnimemWriterError(f"episode {ep}: frame counts differ: {lengths}")
         if self._proc is not None:
             self._wait_pending(ep)
         name = f"episode_{ep:06d}.safetensors"
-        write_safetensors(self.raw / name, tensors, {"task": task})
+        write_safetensors(self.raw / name, tensors, meta)
         self.episodes += 1
         if self._proc is not None:
             self._announce(name)

@@ -5,7 +5,8 @@
 //! RAW/manifest.json                 {"format": "unimem-raw/1", "codebase_version", "fps", "robot_type",
 //!                                    "features" (lerobot style, index columns left out), "options"}
 //! RAW/episode_000000.safetensors    one tensor per feature ([T, D] f32/i64, cameras [T, H, W, 3] u8),
-//!                                   the task in the metadata ("task")
+//!                                   the task in the metadata ("task"), string features there too
+//!                                   ("string:<feature>": a JSON list of T strings)
 //! RAW/extra/…                       copied into the dataset root (e.g. true_events.json)
 //! ```
 
@@ -257,6 +258,18 @@ pub fn read_raw_episode(path: &Path, features: &Map<String, Value>) -> Result<Ra
     let mut cams = BTreeMap::new();
     for (name, f) in features {
         let dtype = f.get("dtype").and_then(Value::as_str).unwrap_or_default();
+        if dtype == "string" {
+            // strings are not tensors: a JSON list of T strings in the metadata
+            let key = format!("string:{name}");
+            let text = meta
+                .get(&key)
+                .ok_or_else(|| anyhow!("missing string feature {name:?} (metadata key {key:?})"))?;
+            let v: Vec<String> = serde_json::from_str(text).with_context(|| {
+                format!("string feature {name:?}: metadata {key:?} must be a JSON list of strings")
+            })?;
+            cols.insert(name.clone(), ColumnData::Str(v));
+            continue;
+        }
         let Some(t) = tensors.remove(name) else {
             bail!(
                 "missing feature {name:?} (tensors: {})",
@@ -266,9 +279,6 @@ pub fn read_raw_episode(path: &Path, features: &Map<String, Value>) -> Result<Ra
         match dtype {
             "video" | "image" => {
                 cams.insert(name.clone(), to_frames(name, t)?);
-            }
-            "string" => {
-                bail!("feature {name:?}: string features are not supported by unimem import yet")
             }
             _ => {
                 let dim = f

@@ -249,8 +249,10 @@ def test_writer_string_and_int_columns():
     feats = {"s": {"dtype": "float32", "shape": [2], "names": ["a", "b"]},
              "labels": {"dtype": "int64", "shape": [1], "names": None},
              "phase_history": {"dtype": "string", "shape": [1], "names": None}}
-    for ver in ("v2.1", "v3.0"):
-        w = LeRobotWriter(TMP / f"str_{ver}", ver, 10, None, feats)
+    from unimem_sim.unimem_writer import UnimemWriter
+
+    for ver, cls in (("v2.1", LeRobotWriter), ("v3.0", LeRobotWriter), ("v2.1", UnimemWriter), ("v3.0", UnimemWriter)):
+        w = cls(TMP / f"str_{ver}_{cls.__name__}", ver, 10, None, feats)
         for e in range(2):
             n = 4
             w.add_episode("t", {"s": np.zeros((n, 2)), "labels": np.array([-1, 0, 0, -1]),
