@@ -636,6 +636,7 @@ fn import_follow_streams_episodes_and_abandons_without_done() {
         .arg("--out")
         .arg(&out)
         .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -647,6 +648,7 @@ fn import_follow_streams_episodes_and_abandons_without_done() {
     drop(stdin);
     let o = child.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).starts_with("ready\n3 episodes"));
     let ds = Dataset::open(&out).unwrap();
     check_values(&ds);
     assert_eq!(common::json(&out.join("true_events.json"))["task"], "t");

@@ -59,3 +59,14 @@ def test_bad_episode_fails_and_leaves_nothing(tmp_path):
     root.mkdir()
     with pytest.raises(UnimemWriterError, match="already exists"):
         UnimemWriter(root, "v3.0", 10, None, FEATS)
+
+
+def test_bad_declarations_fail_at_construction(tmp_path):
+    tiny = {"c": {"dtype": "video", "shape": [40, 64, 3], "names": None}}
+    for kw, why in ((dict(version="v2.0"), "codebase_version"), (dict(video_codec="mpeg4"), "video codec"),
+                    (dict(features=tiny), "libsvtav1 needs H, W >= 64")):
+        args = dict(root=tmp_path / "x", version="v3.0", fps=10, robot_type=None, features=FEATS)
+        args.update(kw)
+        with pytest.raises(UnimemWriterError, match=why):
+            UnimemWriter(**args)
+    assert list(tmp_path.iterdir()) == []

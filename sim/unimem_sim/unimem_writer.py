@@ -116,10 +116,15 @@ class UnimemWriter:
             self._log = tempfile.TemporaryFile()
             try:
                 self._proc = subprocess.Popen(self._cmd() + ["--follow"], stdin=subprocess.PIPE,
-                                              stdout=subprocess.DEVNULL, stderr=self._log)
+                                              stdout=subprocess.PIPE, stderr=self._log)
             except OSError as e:
                 self.abort()
                 raise UnimemWriterError(f"cannot run {self.bin}: {e}") from e
+            # the importer checks the manifest (version, features, codec, ffmpeg) before "ready"
+            if self._proc.stdout.readline().strip() != b"ready":
+                err = self._failure()
+                self.abort()
+                raise err
 
     def _cmd(self) -> list[str]:
         cmd = [self.bin, "import", "--raw", str(self.raw), "--out", str(self.root)]

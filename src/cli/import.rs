@@ -22,8 +22,9 @@ pub struct ImportArgs {
     /// Dataset folder to create.
     #[arg(long, value_name = "DATASET")]
     pub out: PathBuf,
-    /// Stream: read episode announcements from stdin (`episode_NNNNNN.safetensors` lines, then
-    /// `done`), deleting each raw episode once written; stdin ending without `done` writes nothing.
+    /// Stream: print `ready` once the manifest is accepted, then read episode announcements from
+    /// stdin (`episode_NNNNNN.safetensors` lines, then `done`), deleting each raw episode once
+    /// written; stdin ending without `done` writes nothing.
     #[arg(long)]
     pub follow: bool,
     /// Replace an existing output folder.
@@ -39,6 +40,11 @@ pub fn run(a: ImportArgs) -> Result<()> {
         let pb = crate::util::progress(0, "import", a.quiet);
         let stdin = std::io::stdin().lock();
         let s = import::import_follow(&a.raw, &a.out, a.overwrite, stdin, &|n| {
+            if n == 0 {
+                // the producer waits for this line before it records anything
+                println!("ready");
+                let _ = std::io::Write::flush(&mut std::io::stdout());
+            }
             pb.set_length(n as u64);
             pb.set_position(n as u64)
         });

@@ -332,7 +332,8 @@ pub fn import_raw(
 /// episode file, and announces it with a line `episode_NNNNNN.safetensors` on `lines`; a line
 /// `done` finishes the dataset. Each episode file is deleted once it is written into the dataset,
 /// so the raw folder never holds more than a few episodes. The end of `lines` without `done`
-/// (the producer died or gave up) abandons the output.
+/// (the producer died or gave up) abandons the output. `progress(n)` after each episode, and
+/// `progress(0)` once the manifest is accepted and the writer created.
 pub fn import_follow(
     raw: &Path,
     out: &Path,
@@ -352,6 +353,7 @@ pub fn import_follow(
         opts,
     )
     .with_context(|| format!("{}: manifest", raw.display()))?;
+    progress(0); // the manifest was accepted
     for line in lines.lines() {
         let line = line.context("reading episode announcements")?;
         let line = line.trim();
