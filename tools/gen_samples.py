@@ -14,7 +14,8 @@ grab / scoop / place (xArm) they are what the reference labeler's rules give on 
 
 Cameras (96x72 xArm, 128x128 Panda) carry the "unimem" frame pattern of
 sim/unimem_sim/frame_pattern.py in rows 0-31 (frame_index, episode_index, camera id) and a simple
-rendered scene below it. Same seed => same bytes (parquet, json and mp4; see REPORT.md).
+rendered scene below it. Same seed => same bytes (parquet, json and mp4; see REPORT.md). Written through
+`unimem import` (sim/unimem_sim/unimem_writer.py), so the unimem binary must be built.
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "sim"))
 
 from unimem_sim.frame_pattern import draw_unimem_bits  # noqa: E402
-from unimem_sim.lerobot_writer import LeRobotWriter  # noqa: E402
+from unimem_sim.unimem_writer import UnimemWriter  # noqa: E402  (unimem import: the crate's one writer)
 
 XARM_TASK = "tap a cup, scoop beans into it, pour them into the cup, place the spoon back"
 PANDA_TASK = "pick up the box and put it back down"
@@ -385,7 +386,7 @@ def build(kind: str, out: Path, episodes: int, frames: int | None, seed: int, vi
         for c in cams:
             feats[c] = {"dtype": "video", "shape": [H, W, 3], "names": CAM_NAMES}
     truth = {"task": meta["task"], "labeler": meta["labeler"], "episodes": {}}
-    w = LeRobotWriter(out, vers, fps, robot, feats, video_codec=codec, overwrite=overwrite)
+    w = UnimemWriter(out, vers, fps, robot, feats, video_codec=codec, overwrite=overwrite)
     with w:
         for ep in range(episodes):
             if kind == "xarm":
@@ -396,10 +397,8 @@ def build(kind: str, out: Path, episodes: int, frames: int | None, seed: int, vi
                 imgs = panda_frames(world, ep, H, W) if video else {}
             w.add_episode(task, cols, imgs)
             truth["episodes"][str(ep)] = [{"event": name, "frame": int(fr)} for name, fr in events]
+        w.add_extra_file("true_events.json", (json.dumps(truth, indent=2) + "\n").encode())
         root = w.finalize()
-    with open(root / "true_events.json", "w", encoding="utf-8") as f:
-        json.dump(truth, f, indent=2)
-        f.write("\n")
     return root
 
 
