@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """`unimem sim demos` throughput: the Rust writer (`unimem import --follow`) vs the legacy Python writer.
 
+    git show c8e2bea:sim/unimem_sim/lerobot_writer.py > /tmp/legacy_lerobot_writer.py   # the old Python writer
     UNIMEM_BIN=target/release/unimem sim/.venv/bin/python benchmarks/sim_writer_bench.py \
-        --task UpDown --episodes 4 --camera-size 128 [--writer rust|python|both]
+        --task UpDown --episodes 4 --camera-size 128 --legacy-writer /tmp/legacy_lerobot_writer.py
 
 Same tasks, seeds and camera size for both; each run records into a temp folder (removed). Prints one
 JSON line per run: episodes/min and frames/s of the whole recording (render + write).
@@ -28,15 +29,15 @@ def main() -> int:
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--camera-size", type=int, default=128)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--writer", default="both", choices=["rust", "python", "both"])
+    ap.add_argument("--legacy-writer", metavar="PY", help="the old Python writer's file (see above) for the baseline")
     ap.add_argument("--synthetic", type=int, metavar="T", help="no sim: T generated frames per episode")
     a = ap.parse_args()
-    writers = ["python", "rust"] if a.writer == "both" else [a.writer]
+    writers = ["python", "rust"] if a.legacy_writer else ["rust"]
     if a.synthetic:
         return synthetic(a, writers)
     for w in writers:
         if w == "python":
-            from unimem_sim.lerobot_writer import LeRobotWriter
+            LeRobotWriter = legacy_writer(a.legacy_writer)
 
             class Legacy(LeRobotWriter):  # the recorder's extra files, as the old recorder wrote them
                 def add_extra_file(self, rel, data):
@@ -64,12 +65,21 @@ def main() -> int:
     return 0
 
 
+def legacy_writer(path: str):
+    """LeRobotWriter from the old module file, loaded inside the unimem_sim package (it imports lerobot_stats)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("unimem_sim._legacy_lerobot_writer", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.LeRobotWriter
+
+
 def synthetic(a, writers) -> int:
     import time
 
     import numpy as np
 
-    from unimem_sim.lerobot_writer import LeRobotWriter
     from unimem_sim.unimem_writer import UnimemWriter
 
     n, s = a.synthetic, a.camera_size
@@ -85,7 +95,7 @@ def synthetic(a, writers) -> int:
                     {"observation.images.image": frames + noise, "observation.images.wrist_image": frames[:, ::-1] + noise}))
     feats = rec.features("lerobot", s)
     for w in writers:
-        cls = LeRobotWriter if w == "python" else UnimemWriter
+        cls = legacy_writer(a.legacy_writer) if w == "python" else UnimemWriter
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             wr = cls(str(Path(tmp) / "ds"), "v3.0", 10, "panda", feats)

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Tests of the Python tools: LeRobotWriter vs the lerobot-written fixtures, check_lerobot.py on good and
+"""Tests of the Python tools: LeRobotWriter (unimem import, the Rust writer) vs the lerobot-written fixtures, check_lerobot.py on good and
 broken datasets, the data-samples' events and determinism, the stats baseline.
 
     tests/py/.venv/bin/python tests/py/test_py_tools.py [-k substring]
@@ -69,7 +69,7 @@ def fixture_frame(h, w, frame_index, episode_index, cam):
     return img
 
 
-def remake_v21(root, writer=None):
+def remake_v21(root):
     H, W = 64, 80
     task = "tap a cup, scoop beans into it, place the spoon back"
     he = {0: [30], 1: [15, 30], 2: [50]}
@@ -83,7 +83,7 @@ def remake_v21(root, writer=None):
     }
     st = lambda e, f: [400.0 + 10 * e + 2 * f, -20.0 + 0.5 * f, 250.0 - f, 180.0 - 0.25 * f, 0.125 * f, -90.0 + 0.5 * f]
     gr = lambda f: min(f, 64) / 128.0
-    w = (writer or LeRobotWriter)(root, "v2.1", 20, "xarm6", feats)
+    w = LeRobotWriter(root, "v2.1", 20, "xarm6", feats)
     for e, n in enumerate([60, 45, 80]):
         nx = [min(f + 1, n - 1) for f in range(n)]
         w.add_episode(task, {
@@ -96,7 +96,7 @@ def remake_v21(root, writer=None):
     return w.finalize()
 
 
-def remake_v30(root, mode, codec="libsvtav1", writer=None):
+def remake_v30(root, mode, codec="libsvtav1"):
     H = W = 64
     ta, tb = "pick up the box and put it back down", "pick up the box and put it back down three times"
     eps = [(50, ta), (40, tb), (70, ta)] if mode == "video" else [(20, ta)]
@@ -108,7 +108,7 @@ def remake_v30(root, mode, codec="libsvtav1", writer=None):
         "observation.images.agentview": {"dtype": mode, "shape": (H, W, 3), "names": ["height", "width", "channels"]},
         "observation.images.eye_in_hand": {"dtype": mode, "shape": (H, W, 3), "names": ["height", "width", "channels"]},
     }
-    w = (writer or LeRobotWriter)(root, "v3.0", 10, "panda", feats, video_codec=codec)
+    w = LeRobotWriter(root, "v3.0", 10, "panda", feats, video_codec=codec)
     for e, (n, t) in enumerate(eps):
         q = lambda f: 0.03125 - f / 4096.0
         w.add_episode(t, {
@@ -137,17 +137,43 @@ def same_json(a, b, path="", rel=0.0):
         assert a == b, f"{path}: {a!r} vs {b!r}"
 
 
-def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0, stats=True):
-    """stats=False: layout, types, metadata and values only (unimem's writer computes exact stats)."""
-    for rel in ["meta/info.json", "meta/episodes.jsonl", "meta/tasks.jsonl", "meta/episodes_stats.jsonl"]:
-        if (fx / rel).exists() and (stats or "stats" not in rel):
+def _drop(v, drop):
+    """Nested dicts (and lists of them) without the keys `drop` selects."""
+    if isinstance(v, dict):
+        return {k: _drop(x, drop) for k, x in v.items() if not drop(k)}
+    if isinstance(v, list) and v and isinstance(v[0], dict):
+        return [_drop(x, drop) for x in v]
+    return v
+
+
+def _is_q(k):
+    return k[:1] == "q" and k[1:].isdigit()
+
+
+def _same_stats(a, b, path, rel):
+    same_json(_drop(a, lambda k: _is_q(k) or k == "std"), _drop(b, lambda k: _is_q(k) or k == "std"), path, rel)
+    # lerobot's float32 E[x^2] - E[x]^2 makes its std the least exact value: 1e-3 relative
+    other = lambda k: _is_q(k) or k in ("min", "max", "mean", "count")  # noqa: E731
+    same_json(_drop(a, other), _drop(b, other), path + " std", max(rel, 1e-3))
+
+
+def compare_with_fixture(fx: Path, mine: Path, stats_rel=1e-6):
+    """Layout, types, metadata and values as lerobot writes them. Stats: same keys and shapes, min/max/
+    mean/std/count within `stats_rel` (unimem sums in float64; lerobot partly in float32); quantiles are
+    exact in unimem (lerobot: 5000-bin histogram), so only their presence and shape are compared."""
+    for rel in ["meta/info.json", "meta/episodes.jsonl", "meta/tasks.jsonl"]:
+        if (fx / rel).exists():
             assert (fx / rel).read_bytes() == (mine / rel).read_bytes(), f"{rel} differs from lerobot's"
-    if not stats:
-        for rel in ["meta/episodes_stats.jsonl", "meta/stats.json"]:
-            assert (fx / rel).exists() == (mine / rel).exists(), rel
-    if stats and (fx / "meta/stats.json").exists():
-        same_json(json.loads((fx / "meta/stats.json").read_text()), json.loads((mine / "meta/stats.json").read_text()),
-                  "stats.json", stats_rel)
+    for rel in ["meta/episodes_stats.jsonl", "meta/stats.json"]:
+        assert (fx / rel).exists() == (mine / rel).exists(), rel
+    if (fx / "meta/episodes_stats.jsonl").exists():
+        la = [json.loads(x) for x in (fx / "meta/episodes_stats.jsonl").read_text().splitlines()]
+        lb = [json.loads(x) for x in (mine / "meta/episodes_stats.jsonl").read_text().splitlines()]
+        _same_stats(la, lb, "episodes_stats.jsonl", stats_rel)
+    if (fx / "meta/stats.json").exists():
+        a, b = json.loads((fx / "meta/stats.json").read_text()), json.loads((mine / "meta/stats.json").read_text())
+        assert {k: sorted(v) for k, v in a.items()} == {k: sorted(v) for k, v in b.items()}, "stats.json keys"
+        _same_stats(a, b, "stats.json", stats_rel)
     for p in sorted(fx.rglob("*.parquet")):
         rel = p.relative_to(fx)
         a, b = pq.ParquetFile(p), pq.ParquetFile(mine / rel)
@@ -170,10 +196,10 @@ def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0, stats=True):
                 assert [x["path"] for x in ta[c].to_pylist()] == [x["path"] for x in tb[c].to_pylist()], f"{rel}: {c} paths"
                 continue
             if c.startswith("stats/"):
-                if not stats:
-                    assert ta[c].type == tb[c].type, f"{rel}: {c} type {ta[c].type} vs {tb[c].type}"
-                    continue
-                same_json(ta[c].to_pylist(), tb[c].to_pylist(), f"{rel}:{c}", stats_rel)
+                assert ta[c].type == tb[c].type, f"{rel}: {c} type {ta[c].type} vs {tb[c].type}"
+                stat = c.rsplit("/", 1)[1]
+                if stat[:1] != "q":
+                    same_json(ta[c].to_pylist(), tb[c].to_pylist(), f"{rel}:{c}", max(stats_rel, 1e-3) if stat == "std" else stats_rel)
             else:
                 assert ta[c].to_pylist() == tb[c].to_pylist(), f"{rel}: column {c} differs"
 
@@ -187,34 +213,15 @@ def test_writer_v21_matches_lerobot_fixture():
 
 def test_writer_v30_video_matches_lerobot_fixture():
     mine = remake_v30(TMP / "v30v", "video")
-    # lerobot sums float32 episode stats in its own order; values agree to the last bits
-    compare_with_fixture(FX / "v30_panda", mine, stats_rel=1e-12)
+    # lerobot >= 0.4 computes E[x^2] - E[x]^2 in float32 (cameras: ~1e-5 relative off the exact std)
+    compare_with_fixture(FX / "v30_panda", mine, stats_rel=1e-4)
     rc, out = check(mine, "--pattern", "fixture")
     assert rc == 0 and "320 video frames checked (pattern: fixture)" in out, out
 
 
 def test_writer_v30_images_matches_lerobot_fixture():
     mine = remake_v30(TMP / "v30i", "image")
-    compare_with_fixture(FX / "v30_images", mine)
-    assert (FX / "v30_images/meta/stats.json").read_bytes() == (mine / "meta/stats.json").read_bytes()
-    rc, out = check(mine, "--pattern", "fixture")
-    assert rc == 0, out
-
-
-def test_unimem_writer_matches_lerobot_fixture_layout():
-    """The Rust writer (unimem import, through UnimemWriter) against the lerobot-written fixtures."""
-    from unimem_sim.unimem_writer import UnimemWriter
-
-    mine = remake_v21(TMP / "u21", writer=UnimemWriter)
-    compare_with_fixture(FX / "v21_xarm", mine, stats=False)
-    rc, out = check(mine, "--pattern", "fixture")
-    assert rc == 0 and "370 video frames checked (pattern: fixture)" in out, out
-    mine = remake_v30(TMP / "u30v", "video", writer=UnimemWriter)
-    compare_with_fixture(FX / "v30_panda", mine, stats=False)
-    rc, out = check(mine, "--pattern", "fixture")
-    assert rc == 0 and "320 video frames checked (pattern: fixture)" in out, out
-    mine = remake_v30(TMP / "u30i", "image", writer=UnimemWriter)
-    compare_with_fixture(FX / "v30_images", mine, stats=False)
+    compare_with_fixture(FX / "v30_images", mine, stats_rel=1e-4)
     rc, out = check(mine, "--pattern", "fixture")
     assert rc == 0, out
 
@@ -249,10 +256,8 @@ def test_writer_string_and_int_columns():
     feats = {"s": {"dtype": "float32", "shape": [2], "names": ["a", "b"]},
              "labels": {"dtype": "int64", "shape": [1], "names": None},
              "phase_history": {"dtype": "string", "shape": [1], "names": None}}
-    from unimem_sim.unimem_writer import UnimemWriter
-
-    for ver, cls in (("v2.1", LeRobotWriter), ("v3.0", LeRobotWriter), ("v2.1", UnimemWriter), ("v3.0", UnimemWriter)):
-        w = cls(TMP / f"str_{ver}_{cls.__name__}", ver, 10, None, feats)
+    for ver in ("v2.1", "v3.0"):
+        w = LeRobotWriter(TMP / f"str_{ver}", ver, 10, None, feats)
         for e in range(2):
             n = 4
             w.add_episode("t", {"s": np.zeros((n, 2)), "labels": np.array([-1, 0, 0, -1]),
