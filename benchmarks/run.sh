@@ -10,7 +10,7 @@ PY=${UNIMEM_PYTHON:-.venv/bin/python}
 D=out/bench
 for v in v2.1 v3.0; do
   name=xarm_1000_${v/./}
-  [[ -f $D/$name/meta/info.json ]] || "$PY" tools/gen_samples.py --only xarm --out $D --name $name \
+  [[ -f $D/$name/meta/info.json ]] || UNIMEM_BIN="$BIN" "$PY" tools/gen_samples.py --only xarm --out $D --name $name \
       --episodes 1000 --frames 1200 --no-video --version $v
 done
 for name in xarm_1000_v21 xarm_1000_v30; do
