@@ -1,5 +1,7 @@
 use std::path::PathBuf;
 
+use std::io::Write;
+
 use anyhow::Result;
 use clap::Args;
 
@@ -42,8 +44,9 @@ pub fn run(a: ImportArgs) -> Result<()> {
         let s = import::import_follow(&a.raw, &a.out, a.overwrite, stdin, &|n| {
             if n == 0 {
                 // the producer waits for this line before it records anything
-                println!("ready");
-                let _ = std::io::Write::flush(&mut std::io::stdout());
+                // a producer that went away shows as the end of stdin, not as a panic here
+                let mut out = std::io::stdout();
+                let _ = writeln!(out, "ready").and_then(|()| out.flush());
             }
             pb.set_length(n as u64);
             pb.set_position(n as u64)
@@ -60,7 +63,9 @@ pub fn run(a: ImportArgs) -> Result<()> {
         s
     };
     let s = s?;
-    println!(
+    // the dataset is in place; a closed stdout must not turn that into a failure
+    let _ = writeln!(
+        std::io::stdout(),
         "{} episodes, {} frames, {} data files, {} video files -> {}",
         s.episodes,
         s.frames,
