@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Tests of the Python tools: LeRobotWriter vs the lerobot-written fixtures, check_lerobot.py on good and
+"""Tests of the Python tools: LeRobotWriter (unimem import, the Rust writer) vs the lerobot-written fixtures, check_lerobot.py on good and
 broken datasets, the data-samples' events and determinism, the stats baseline.
 
     tests/py/.venv/bin/python tests/py/test_py_tools.py [-k substring]
@@ -137,13 +137,43 @@ def same_json(a, b, path="", rel=0.0):
         assert a == b, f"{path}: {a!r} vs {b!r}"
 
 
-def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0):
-    for rel in ["meta/info.json", "meta/episodes.jsonl", "meta/tasks.jsonl", "meta/episodes_stats.jsonl"]:
+def _drop(v, drop):
+    """Nested dicts (and lists of them) without the keys `drop` selects."""
+    if isinstance(v, dict):
+        return {k: _drop(x, drop) for k, x in v.items() if not drop(k)}
+    if isinstance(v, list) and v and isinstance(v[0], dict):
+        return [_drop(x, drop) for x in v]
+    return v
+
+
+def _is_q(k):
+    return k[:1] == "q" and k[1:].isdigit()
+
+
+def _same_stats(a, b, path, rel):
+    same_json(_drop(a, lambda k: _is_q(k) or k == "std"), _drop(b, lambda k: _is_q(k) or k == "std"), path, rel)
+    # lerobot's float32 E[x^2] - E[x]^2 makes its std the least exact value: 1e-3 relative
+    other = lambda k: _is_q(k) or k in ("min", "max", "mean", "count")  # noqa: E731
+    same_json(_drop(a, other), _drop(b, other), path + " std", max(rel, 1e-3))
+
+
+def compare_with_fixture(fx: Path, mine: Path, stats_rel=1e-6):
+    """Layout, types, metadata and values as lerobot writes them. Stats: same keys and shapes, min/max/
+    mean/std/count within `stats_rel` (unimem sums in float64; lerobot partly in float32); quantiles are
+    exact in unimem (lerobot: 5000-bin histogram), so only their presence and shape are compared."""
+    for rel in ["meta/info.json", "meta/episodes.jsonl", "meta/tasks.jsonl"]:
         if (fx / rel).exists():
             assert (fx / rel).read_bytes() == (mine / rel).read_bytes(), f"{rel} differs from lerobot's"
+    for rel in ["meta/episodes_stats.jsonl", "meta/stats.json"]:
+        assert (fx / rel).exists() == (mine / rel).exists(), rel
+    if (fx / "meta/episodes_stats.jsonl").exists():
+        la = [json.loads(x) for x in (fx / "meta/episodes_stats.jsonl").read_text().splitlines()]
+        lb = [json.loads(x) for x in (mine / "meta/episodes_stats.jsonl").read_text().splitlines()]
+        _same_stats(la, lb, "episodes_stats.jsonl", stats_rel)
     if (fx / "meta/stats.json").exists():
-        same_json(json.loads((fx / "meta/stats.json").read_text()), json.loads((mine / "meta/stats.json").read_text()),
-                  "stats.json", stats_rel)
+        a, b = json.loads((fx / "meta/stats.json").read_text()), json.loads((mine / "meta/stats.json").read_text())
+        assert {k: sorted(v) for k, v in a.items()} == {k: sorted(v) for k, v in b.items()}, "stats.json keys"
+        _same_stats(a, b, "stats.json", stats_rel)
     for p in sorted(fx.rglob("*.parquet")):
         rel = p.relative_to(fx)
         a, b = pq.ParquetFile(p), pq.ParquetFile(mine / rel)
@@ -166,7 +196,10 @@ def compare_with_fixture(fx: Path, mine: Path, stats_rel=0.0):
                 assert [x["path"] for x in ta[c].to_pylist()] == [x["path"] for x in tb[c].to_pylist()], f"{rel}: {c} paths"
                 continue
             if c.startswith("stats/"):
-                same_json(ta[c].to_pylist(), tb[c].to_pylist(), f"{rel}:{c}", stats_rel)
+                assert ta[c].type == tb[c].type, f"{rel}: {c} type {ta[c].type} vs {tb[c].type}"
+                stat = c.rsplit("/", 1)[1]
+                if stat[:1] != "q":
+                    same_json(ta[c].to_pylist(), tb[c].to_pylist(), f"{rel}:{c}", max(stats_rel, 1e-3) if stat == "std" else stats_rel)
             else:
                 assert ta[c].to_pylist() == tb[c].to_pylist(), f"{rel}: column {c} differs"
 
@@ -180,16 +213,15 @@ def test_writer_v21_matches_lerobot_fixture():
 
 def test_writer_v30_video_matches_lerobot_fixture():
     mine = remake_v30(TMP / "v30v", "video")
-    # lerobot sums float32 episode stats in its own order; values agree to the last bits
-    compare_with_fixture(FX / "v30_panda", mine, stats_rel=1e-12)
+    # lerobot >= 0.4 computes E[x^2] - E[x]^2 in float32 (cameras: ~1e-5 relative off the exact std)
+    compare_with_fixture(FX / "v30_panda", mine, stats_rel=1e-4)
     rc, out = check(mine, "--pattern", "fixture")
     assert rc == 0 and "320 video frames checked (pattern: fixture)" in out, out
 
 
 def test_writer_v30_images_matches_lerobot_fixture():
     mine = remake_v30(TMP / "v30i", "image")
-    compare_with_fixture(FX / "v30_images", mine)
-    assert (FX / "v30_images/meta/stats.json").read_bytes() == (mine / "meta/stats.json").read_bytes()
+    compare_with_fixture(FX / "v30_images", mine, stats_rel=1e-4)
     rc, out = check(mine, "--pattern", "fixture")
     assert rc == 0, out
 
