@@ -3,8 +3,8 @@
 
 mod verify_support;
 
-use std::path::Path;
 use std::os::unix::process::CommandExt;
+use std::path::Path;
 use std::process::Command;
 
 use arrow::array::{Array, AsArray};
