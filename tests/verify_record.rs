@@ -488,7 +488,7 @@ fn sample_builder_keyframes_are_marked() {
 
 /// Same input, same recording: row and chunk ids, blueprint ids and every message are equal.
 /// Only rerun's trailing chunk index (footer) may differ in order, since rerun 0.36.3 builds it
-/// from hash maps; its size is equal.
+/// from hash maps.
 #[test]
 fn recordings_of_the_same_input_are_identical() {
     let tmp = tempfile::tempdir().unwrap();
@@ -522,19 +522,16 @@ fn recordings_of_the_same_input_are_identical() {
         "the dump shows ids"
     );
     assert_eq!(a, b, "every message, id and value is equal");
+    // The messages come first and are byte-equal; the footer (about an eighth of this file) may
+    // differ in order, and so by a few bytes of padding in size.
     let (x, y) = (
         std::fs::read(&files[0]).unwrap(),
         std::fs::read(&files[1]).unwrap(),
     );
-    assert_eq!(x.len(), y.len());
-    let first_diff = x
-        .iter()
-        .zip(&y)
-        .position(|(p, q)| p != q)
-        .unwrap_or(x.len());
-    let total = x.len() as u64;
+    let total = x.len().min(y.len());
+    let first_diff = x.iter().zip(&y).position(|(p, q)| p != q).unwrap_or(total);
     assert!(
-        first_diff as u64 > total * 3 / 5,
+        first_diff > total * 3 / 4,
         "bytes differ at {first_diff} of {total}: only the footer may"
     );
     // No temporary file is left beside the output.
