@@ -1,3 +1,6 @@
+use std::fmt::Write as _;
+use std::io::Write as _;
+
 use anyhow::Result;
 use clap::Args;
 
@@ -13,30 +16,51 @@ pub struct InfoArgs {
     pub json: bool,
 }
 
+macro_rules! outln {
+    ($o:expr, $($t:tt)*) => {
+        writeln!($o, $($t)*).expect("writing to a String")
+    };
+}
+
 pub fn run(a: InfoArgs) -> Result<()> {
+    let text = render(&a)?;
+    // A closed pipe (`unimem info | head`) ends the output quietly, like other Unix tools.
+    match std::io::stdout().lock().write_all(text.as_bytes()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
+}
+
+fn render(a: &InfoArgs) -> Result<String> {
+    let mut o = String::new();
     let ds = Dataset::open(&a.dataset.path())?;
     let summary = crate::dataset::reader::summary(&ds);
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-        return Ok(());
+        outln!(o, "{}", serde_json::to_string_pretty(&summary)?);
+        return Ok(o);
     }
     let m = &ds.meta;
-    println!("dataset   {}", ds.root().display());
-    println!("version   {}", m.info.version);
-    println!("robot     {}", m.info.robot_type.as_deref().unwrap_or("-"));
-    println!("fps       {}", m.info.fps);
-    println!("episodes  {}", m.episodes.len());
-    println!("frames    {}", m.total_frames());
-    println!("features");
+    outln!(o, "dataset   {}", ds.root().display());
+    outln!(o, "version   {}", m.info.version);
+    outln!(
+        o,
+        "robot     {}",
+        m.info.robot_type.as_deref().unwrap_or("-")
+    );
+    outln!(o, "fps       {}", m.info.fps);
+    outln!(o, "episodes  {}", m.episodes.len());
+    outln!(o, "frames    {}", m.total_frames());
+    outln!(o, "features");
     for f in &m.info.features {
         let names = f
             .dim_names()
             .map(|n| format!("  [{}]", n.join(", ")))
             .unwrap_or_default();
-        println!("  {:<36} {:<8} {:?}{names}", f.name, f.dtype, f.shape);
+        outln!(o, "  {:<36} {:<8} {:?}{names}", f.name, f.dtype, f.shape);
     }
     let cams = m.info.camera_keys();
-    println!(
+    outln!(
+        o,
         "cameras   {}",
         if cams.is_empty() {
             "-".to_string()
@@ -44,9 +68,9 @@ pub fn run(a: InfoArgs) -> Result<()> {
             cams.join(", ")
         }
     );
-    println!("tasks");
+    outln!(o, "tasks");
     for (i, t) in m.tasks.iter().enumerate() {
-        println!("  {i:>3}  {t}");
+        outln!(o, "  {i:>3}  {t}");
     }
-    Ok(())
+    Ok(o)
 }
