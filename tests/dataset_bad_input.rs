@@ -200,3 +200,22 @@ fn stats_output_that_exists_is_kept_without_overwrite() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/ds"));
 }
+
+/// `unimem info | head`: the reader going away ends the output quietly (it used to panic).
+#[test]
+fn info_into_a_closed_pipe_exits_cleanly() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("data-samples/xarm_tapscooppour_v21");
+    for _ in 0..3 {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_unimem"))
+            .args(["info", "--dataset"])
+            .arg(&root)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take()); // the read end closes before the output is written
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success() && !err.contains("panicked"), "{err}");
+    }
+}
