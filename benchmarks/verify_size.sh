@@ -14,10 +14,10 @@ for ds in "$@"; do
   data=$(find "$ds/data" -name '*.parquet' -printf '%s\n' | awk '{s+=$1} END {print s+0}')
   start=$(date +%s.%N)
   "$unimem" verify --dataset "$ds" --out "$tmp/a.rrd" -q > /dev/null 2>&1
-  secs=$(echo "$(date +%s.%N) - $start" | bc)
+  end=$(date +%s.%N)
   "$unimem" verify --dataset "$ds" --no-diagnostics --out "$tmp/b.rrd" -q > /dev/null 2>&1
-  a=$(stat -c %s "$tmp/a.rrd"); b=$(stat -c %s "$tmp/b.rrd")
-  printf "%-28s %4d %10.1f %10.1f %10.1f %10.1f %6.2fx %6.2fx   (%.2f s)\n" "$(basename "$ds")" "$eps" \
-    "$(echo "$video/1024" | bc -l)" "$(echo "$data/1024" | bc -l)" "$(echo "$a/1024" | bc -l)" \
-    "$(echo "$b/1024" | bc -l)" "$(echo "$a/($video+$data)" | bc -l)" "$(echo "$b/($video+$data)" | bc -l)" "$secs"
+  awk -v n="$(basename "$ds")" -v e="$eps" -v v="$video" -v d="$data" -v t0="$start" -v t1="$end" \
+      -v a="$(stat -c %s "$tmp/a.rrd")" -v b="$(stat -c %s "$tmp/b.rrd")" 'BEGIN {
+    printf "%-28s %4d %10.1f %10.1f %10.1f %10.1f %6.2fx %6.2fx   (%.2f s)\n", n, e,
+      v / 1024, d / 1024, a / 1024, b / 1024, a / (v + d), b / (v + d), t1 - t0 }'
 done

@@ -503,20 +503,7 @@ fn recordings_of_the_same_input_are_identical() {
             f
         })
         .collect();
-    let print = |f: &Path| {
-        let out = Command::new(rerun_cli())
-            .args(["rrd", "print", "-vvv"])
-            .arg(f)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        String::from_utf8(out.stdout).unwrap()
-    };
-    let (a, b) = (print(&files[0]), print(&files[1]));
+    let (a, b) = (rrd_print(&files[0]), rrd_print(&files[1]));
     assert!(
         a.contains("row_") && a.contains("/view/"),
         "the dump shows ids"

@@ -297,19 +297,18 @@ pub fn read_raw_episode(path: &Path, features: &Map<String, Value>) -> Result<Ra
     Ok((task, cols, cams))
 }
 
-/// Imports `raw` into a new dataset at `out`. `progress(done, total)` after each episode.
-pub fn import_raw(
+/// The manifest of `raw` and a writer for `out` created from it.
+fn open_writer(
     raw: &Path,
     out: &Path,
     overwrite: bool,
-    progress: &dyn Fn(usize, usize),
-) -> Result<CreateSummary> {
+    extra: Vec<(PathBuf, Vec<u8>)>,
+) -> Result<(RawManifest, DatasetWriter)> {
     let m = RawManifest::load(raw)?;
-    let files = raw_episode_files(raw)?;
     let mut opts = m.options.clone();
     opts.overwrite = overwrite;
-    opts.extra_files = extra_files(raw)?;
-    let mut w = DatasetWriter::create(
+    opts.extra_files = extra;
+    let w = DatasetWriter::create(
         out,
         m.version,
         m.fps,
@@ -318,6 +317,18 @@ pub fn import_raw(
         opts,
     )
     .with_context(|| format!("{}: manifest", raw.display()))?;
+    Ok((m, w))
+}
+
+/// Imports `raw` into a new dataset at `out`. `progress(done, total)` after each episode.
+pub fn import_raw(
+    raw: &Path,
+    out: &Path,
+    overwrite: bool,
+    progress: &dyn Fn(usize, usize),
+) -> Result<CreateSummary> {
+    let files = raw_episode_files(raw)?;
+    let (m, mut w) = open_writer(raw, out, overwrite, extra_files(raw)?)?;
     for (i, f) in files.iter().enumerate() {
         let (task, cols, cams) =
             read_raw_episode(f, &m.features).with_context(|| format!("{}", f.display()))?;
@@ -341,18 +352,8 @@ pub fn import_follow(
     lines: impl std::io::BufRead,
     progress: &dyn Fn(usize),
 ) -> Result<CreateSummary> {
-    let m = RawManifest::load(raw)?;
-    let mut opts = m.options.clone();
-    opts.overwrite = overwrite;
-    let mut w = DatasetWriter::create(
-        out,
-        m.version,
-        m.fps,
-        m.robot_type.as_deref(),
-        &m.features,
-        opts,
-    )
-    .with_context(|| format!("{}: manifest", raw.display()))?;
+    // Extra files are only complete once the producer says `done`.
+    let (m, mut w) = open_writer(raw, out, overwrite, Vec::new())?;
     progress(0); // the manifest was accepted
     for line in lines.lines() {
         let line = line.context("reading episode announcements")?;

@@ -231,20 +231,12 @@ pub fn log_labels(
     times: &Times,
 ) -> Result<()> {
     let n = times.len().min(view.labels.len());
-    let all: Vec<f64> = view.labels[..n].iter().map(|&v| v as f64).collect();
-    let rows = knots(&[&all], n);
-    let ids: Vec<f64> = rows.iter().map(|&f| all[f]).collect();
-    let p = child(prefix, &["labels", "event_id"]);
-    ctx.rec.log_static(
-        p.clone(),
-        &rerun::SeriesLines::new().with_names(["event id (-1 = none)"]),
-    )?;
-    ctx.rec.send_columns(
-        p,
-        times.columns_at(&rows),
-        rerun::Scalars::update_fields()
-            .with_scalars(ids)
-            .columns_of_unit_batches()?,
+    let ids: Vec<f64> = view.labels[..n].iter().map(|&v| v as f64).collect();
+    send_group(
+        ctx,
+        &child(prefix, &["labels", "event_id"]),
+        times,
+        &[("event id (-1 = none)".to_string(), ids.as_slice())],
     )?;
 
     let names = super::id_names(view);

@@ -75,6 +75,22 @@ pub fn rrd_verify(file: &Path) {
     );
 }
 
+/// `rerun rrd print -vvv FILE`: every chunk with its ids and values, as text.
+pub fn rrd_print(file: &Path) -> String {
+    let out = Command::new(rerun_cli())
+        .args(["rrd", "print", "-vvv"])
+        .arg(file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "rerun rrd print {} failed: {}",
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
 /// The .rrd as `{"entities": {path: {components, rows, static, texts, frames}}, "blueprints": n}`.
 pub fn dump(file: &Path) -> Value {
     let out = Command::new(python())
