@@ -1259,8 +1259,12 @@ fn png_column(f: &Frames, sep: &str) -> Result<ArrayRef> {
     let pngs: Vec<Vec<u8>> = (0..f.frames)
         .into_par_iter()
         .map(|i| {
-            encode_png(&f.data[i * size..(i + 1) * size], f.width, f.height)
-                .with_context(|| format!("frame {i}: PNG encoding failed"))
+            super::reader::encode_png_rgb(
+                &f.data[i * size..(i + 1) * size],
+                f.width as u32,
+                f.height as u32,
+            )
+            .with_context(|| format!("frame {i}: PNG encoding failed"))
         })
         .collect::<Result<_>>()?;
     let bytes: ArrayRef = Arc::new(BinaryArray::from_iter_values(pngs.iter()));
@@ -1273,17 +1277,6 @@ fn png_column(f: &Frames, sep: &str) -> Result<ArrayRef> {
         unreachable!()
     };
     Ok(Arc::new(StructArray::new(fields, vec![bytes, paths], None)))
-}
-
-fn encode_png(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
-    let mut out = Vec::new();
-    let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    let mut wr = enc.write_header()?;
-    wr.write_image_data(rgb)?;
-    wr.finish()?;
-    Ok(out)
 }
 
 /// Fails early, with a fix, when the ffmpeg CLI or the encoder is missing.

@@ -267,6 +267,24 @@ fn flat_f64(a: &ArrayRef) -> Result<Vec<f64>> {
     Ok(c.as_primitive::<Float64Type>().values().to_vec())
 }
 
+/// RGB8 → PNG bytes, with fixed compression and filter and no ancillary chunks, so equal pixels
+/// give equal bytes.
+pub fn encode_png_rgb(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_compression(png::Compression::Default);
+        enc.set_filter(png::FilterType::Sub);
+        enc.set_adaptive_filter(png::AdaptiveFilterType::NonAdaptive);
+        let mut wr = enc.write_header().context("PNG header")?;
+        wr.write_image_data(rgb).context("PNG data")?;
+        wr.finish().context("finishing PNG")?;
+    }
+    Ok(out)
+}
+
 /// PNG → (width, height, RGB8). Gray and RGBA are converted.
 pub fn decode_png_rgb(bytes: &[u8]) -> Result<(u32, u32, Vec<u8>)> {
     let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));

@@ -956,23 +956,8 @@ pub fn render_rgb(chart: &Chart) -> Result<(u32, u32, Vec<u8>)> {
 /// or other ancillary chunks, so equal charts give equal bytes).
 pub fn encode_png(chart: &Chart) -> Result<Vec<u8>> {
     let (w, h, px) = render_rgb(chart)?;
-    let mut out = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut out, w, h);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        enc.set_compression(png::Compression::Default);
-        enc.set_filter(png::FilterType::Sub);
-        enc.set_adaptive_filter(png::AdaptiveFilterType::NonAdaptive);
-        let mut wr = enc
-            .write_header()
-            .with_context(|| format!("PNG header for chart {:?}", chart.title))?;
-        wr.write_image_data(&px)
-            .with_context(|| format!("PNG data for chart {:?}", chart.title))?;
-        wr.finish()
-            .with_context(|| format!("finishing PNG for chart {:?}", chart.title))?;
-    }
-    Ok(out)
+    crate::dataset::reader::encode_png_rgb(&px, w, h)
+        .with_context(|| format!("encoding chart {:?}", chart.title))
 }
 
 static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
