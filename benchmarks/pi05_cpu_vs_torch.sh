@@ -15,7 +15,7 @@ cd "$(dirname "$0")/.."
 THREADS=${THREADS:-1 2}
 ROUNDS=${ROUNDS:-3}
 ITERS=${ITERS:-5}
-PY=${PY:-$( [[ -x /work/scratch/venv-parity312/bin/python ]] && echo /work/scratch/venv-parity312/bin/python || echo python3)}
+PY=${PY:-$( [[ -x .venv-parity312/bin/python ]] && echo .venv-parity312/bin/python || echo python3)}   # tools/parity-requirements.txt
 PRESETS=("$@")
 [[ ${#PRESETS[@]} -gt 0 ]] || PRESETS=(tiny mid)
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}

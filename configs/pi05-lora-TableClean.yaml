@@ -1,5 +1,5 @@
 # Full-size pi0.5 LoRA fine-tune for TableClean with the UniMem event head and keyframe encoder.
-# Reference run: xarm_mem9_coruscant (unimem-reference.md §2.5): batch 44, 30000 steps, cosine 30000 to 3.5e-06.
+# Reference run: xarm_mem9_coruscant (losterberg3/unimem-vla-openpi src/openpi/training/config.py): batch 44, 30000 steps, cosine 30000 to 3.5e-06.
 # Needs a GPU build and real weights: the base checkpoint and PaliGemma's tokenizer.json are not
 # shipped (no hub here). Keys: docs/training.md.
 run_dir: out/train/pi05-lora-TableClean

@@ -1,5 +1,5 @@
 # Full-size pi0.5 LoRA fine-tune for UpDownSpatial with the UniMem event head and keyframe encoder.
-# Reference run: libero_mem4_finetune (unimem-reference.md §2.5): batch 24, 50000 steps, cosine 20000 to 2.5e-06.
+# Reference run: libero_mem4_finetune (losterberg3/unimem-vla-openpi src/openpi/training/config.py): batch 24, 50000 steps, cosine 20000 to 2.5e-06.
 # Needs a GPU build and real weights: the base checkpoint and PaliGemma's tokenizer.json are not
 # shipped (no hub here). Keys: docs/training.md.
 run_dir: out/train/pi05-lora-UpDownSpatial

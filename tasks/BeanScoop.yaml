@@ -5,7 +5,7 @@
 # Trigger sequence 0,1,2,1,2,1,2,3; windows are written in that order (not sorted).
 task: BeanScoop
 description: Pick up the spoon, scoop and pour beans three times, place the spoon.
-reference: unimem-reference.md §1.4 xarm8
+reference: losterberg3/unimem-vla-openpi examples/xarm/label_dataset_xarm.py xarm8
 signals:
   grip: gripper
   y: mm

@@ -4,7 +4,7 @@
 # `extend` searches x over [attach, region_end) (the code computes it only when attach < region_end).
 task: HammerMeasure
 description: Grab the tape measure, attach it to the hammer, extend and retract the tape, place the tape measure.
-reference: unimem-reference.md §1.4 xarm7
+reference: losterberg3/unimem-vla-openpi examples/xarm/label_dataset_xarm.py xarm7
 signals:
   grip: gripper
   x: mm

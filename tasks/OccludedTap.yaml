@@ -8,7 +8,7 @@
 #   unimem label --task OccludedTap --set left_min_y=1e9      # every drop/tap is "right"
 task: OccludedTap
 description: Pick the box, place it in a bin, retract so the bins are hidden, tap the bin that holds the box.
-reference: unimem-reference.md §1.5 kitchen3
+reference: losterberg3/unimem-vla-openpi examples/libero/label_dataset_libero.py kitchen3
 signals:
   grip_cmd: cmd
   x: any

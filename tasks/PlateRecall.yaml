@@ -2,7 +2,7 @@
 # The vocabulary is the reference's shared LIBERO one ("got butter", "tapped plate").
 task: PlateRecall
 description: Pick the box from one of four plates, place it aside, tap the plate it came from.
-reference: unimem-reference.md §1.5 kitchen6
+reference: losterberg3/unimem-vla-openpi examples/libero/label_dataset_libero.py kitchen6
 signals:
   grip_cmd: cmd
   z: any

@@ -2,7 +2,7 @@
 # unimem-vla-openpi examples/xarm/label_dataset_xarm.py (CLI defaults).
 task: TableClean
 description: Grab the bottle, grab the sponge, wipe the table, place the sponge.
-reference: unimem-reference.md §1.4 xarm9
+reference: losterberg3/unimem-vla-openpi examples/xarm/label_dataset_xarm.py xarm9
 signals:
   grip: gripper
   z: mm

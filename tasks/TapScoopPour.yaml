@@ -7,7 +7,7 @@
 # values, profile `function_defaults` the labeler function's own tb=5.
 task: TapScoopPour
 description: A human taps one cup; the robot grabs the spoon, scoops beans, pours them into that cup and places the spoon.
-reference: unimem-reference.md §1.4 xarm10
+reference: losterberg3/unimem-vla-openpi examples/xarm/label_dataset_xarm.py xarm10
 signals:
   human_event: flag
   grip: gripper

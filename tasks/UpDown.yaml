@@ -2,7 +2,7 @@
 # unimem-vla-openpi examples/libero/label_dataset_libero.py: 0 -> 3 -> 6.
 task: UpDown
 description: Pick up the box and put it back down once.
-reference: unimem-reference.md §1.5 kitchen1
+reference: losterberg3/unimem-vla-openpi examples/libero/label_dataset_libero.py kitchen1
 signals:
   grip_cmd: cmd
   dz: cmd

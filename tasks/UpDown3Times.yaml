@@ -5,7 +5,7 @@
 # Windows are written all grabs, then all retracts, then all places.
 task: UpDown3Times
 description: Pick up the box and put it back down three times.
-reference: unimem-reference.md §1.5 kitchen2
+reference: losterberg3/unimem-vla-openpi examples/libero/label_dataset_libero.py kitchen2
 signals:
   grip_cmd: cmd
   dz: cmd

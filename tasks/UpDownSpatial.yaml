@@ -2,7 +2,7 @@
 # pick/place helper with one cycle (grab 0, retract 3, place 6; place = the gripper-open flip).
 task: UpDownSpatial
 description: Pick up the box at one of several locations and put it back at its original location.
-reference: unimem-reference.md §1.5 kitchen4
+reference: losterberg3/unimem-vla-openpi examples/libero/label_dataset_libero.py kitchen4
 signals:
   grip_cmd: cmd
   dz: cmd

@@ -4,17 +4,9 @@ use std::path::Path;
 
 use unimem::model::prompt::{discretize_state, pi05_text, PromptBuilder, PromptConfig};
 
-const FIXTURE: &str = "/work/shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json";
-
 fn fixture() -> std::path::PathBuf {
-    // CI lays shared/ beside the repo; fall back to the absolute path used here.
-    let rel = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json");
-    if rel.exists() {
-        rel
-    } else {
-        FIXTURE.into()
-    }
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json")
 }
 
 #[test]

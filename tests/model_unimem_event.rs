@@ -239,12 +239,7 @@ fn memory_prompt_format() {
         "Task: a, State: 255;\nAction: "
     );
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json");
-    let path = if path.exists() {
-        path
-    } else {
-        "/work/shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json".into()
-    };
+        .join("tests/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json");
     let pb = PromptBuilder::from_file(
         &path,
         PromptConfig {

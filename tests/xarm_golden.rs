@@ -1,6 +1,6 @@
 //! The encoder reproduces, byte for byte, every request frame the official SDK 1.18.4 sent in
 //! the golden wire log (tests/fixtures/xarm/sdk-wire-log.txt, a copy of
-//! shared/fixtures/xarm/sdk-wire-log.txt), and the client sends the same bytes for the same calls.
+//! tests/fixtures/xarm/sdk-wire-log.txt), and the client sends the same bytes for the same calls.
 
 use std::collections::BTreeMap;
 use std::path::Path;

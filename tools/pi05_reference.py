@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Plain-numpy reference of pi0.5 (openpi/JAX formulation), for parity tests of the Burn model.
 
-Written from docs/specs (pi05.md), not from the Rust code: JAX-style einsums, explicit conv
+Written from openpi's model code as docs/model.md describes it, not from the Rust code: JAX-style einsums, explicit conv
 loops, the split-half RoPE of openpi's gemma.py, big_vision's make_attn_mask, and a full
 (uncached) [prefix | suffix] pass at every Euler step. Computes in float64.
 

@@ -1,5 +1,5 @@
 # Ablation arm `no_memory` (current frame only, no History; the reference's _no_memory) for TapScoopPour.
-# Reference run: xarm_mem10_coruscant_no_memory (unimem-reference.md §2.5): batch 44, 40000 steps, cosine 40000 to 3.5e-06.
+# Reference run: xarm_mem10_coruscant_no_memory (losterberg3/unimem-vla-openpi src/openpi/training/config.py): batch 44, 40000 steps, cosine 40000 to 3.5e-06.
 # Needs a GPU build and real weights: the base checkpoint and PaliGemma's tokenizer.json are not
 # shipped (no hub here). Keys: docs/training.md.
 run_dir: out/train/ablations/TapScoopPour-no_memory

@@ -1,4 +1,4 @@
-# Sample settings for BeanScoop (mem8). Reference: unimem-reference.md §2.5 xarm_mem8_coruscant; keys: docs/samples.md.
+# Sample settings for BeanScoop (mem8). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py xarm_mem8_coruscant; keys: docs/samples.md.
 task: BeanScoop
 mode: full
 num_frames: 4            # K: 3 past events + the current frame (xArm)

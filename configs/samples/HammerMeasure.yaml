@@ -1,4 +1,4 @@
-# Sample settings for HammerMeasure (mem7). Reference: unimem-reference.md §2.5 xarm_mem7_coruscant; keys: docs/samples.md.
+# Sample settings for HammerMeasure (mem7). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py xarm_mem7_coruscant; keys: docs/samples.md.
 task: HammerMeasure
 mode: full
 num_frames: 4            # K: 3 past events + the current frame (xArm)

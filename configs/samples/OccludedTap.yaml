@@ -1,4 +1,4 @@
-# Sample settings for OccludedTap (mem3). Reference: unimem-reference.md §2.5 libero_mem3_finetune; keys: docs/samples.md.
+# Sample settings for OccludedTap (mem3). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py libero_mem3_finetune; keys: docs/samples.md.
 task: OccludedTap
 mode: full
 num_frames: 3            # K: 2 past events + the current frame (LIBERO)

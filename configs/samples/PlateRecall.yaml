@@ -1,4 +1,4 @@
-# Sample settings for PlateRecall (mem6). Reference: unimem-reference.md §2.5 libero_mem6_finetune; keys: docs/samples.md.
+# Sample settings for PlateRecall (mem6). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py libero_mem6_finetune; keys: docs/samples.md.
 task: PlateRecall
 mode: full
 num_frames: 3            # K: 2 past events + the current frame (LIBERO)

@@ -1,4 +1,4 @@
-# Sample settings for TableClean (mem9). Reference: unimem-reference.md §2.5 xarm_mem9_coruscant; keys: docs/samples.md.
+# Sample settings for TableClean (mem9). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py xarm_mem9_coruscant; keys: docs/samples.md.
 task: TableClean
 mode: full
 num_frames: 4            # K: 3 past events + the current frame (xArm)

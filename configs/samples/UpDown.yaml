@@ -1,4 +1,4 @@
-# Sample settings for UpDown (mem1). Reference: unimem-reference.md §2.5 libero_mem1_finetune; keys: docs/samples.md.
+# Sample settings for UpDown (mem1). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py libero_mem1_finetune; keys: docs/samples.md.
 task: UpDown
 mode: full
 num_frames: 3            # K: 2 past events + the current frame (LIBERO)

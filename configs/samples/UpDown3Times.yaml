@@ -1,4 +1,4 @@
-# Sample settings for UpDown3Times (mem2). Reference: unimem-reference.md §2.5 libero_mem2_finetune; keys: docs/samples.md.
+# Sample settings for UpDown3Times (mem2). Reference: losterberg3/unimem-vla-openpi src/openpi/training/config.py libero_mem2_finetune; keys: docs/samples.md.
 task: UpDown3Times
 mode: full
 num_frames: 3            # K: 2 past events + the current frame (LIBERO)

@@ -3,7 +3,7 @@
 Two layouts, both robust to AV1/H.264 at crf 30 (bits are 8-px-wide black/white cells, decoded by the
 mean luma of the cell interior against 127.5):
 
-* "fixture" (the lerobot-written fixtures in shared/fixtures/lerobot, H = 64, W in {64, 80}):
+* "fixture" (the lerobot-written fixtures in tests/fixtures/lerobot, H = 64, W in {64, 80}):
   rows 0-15 frame_index (8 bits), rows 16-31 episode_index (8 bits), W/8-wide cells, MSB left;
   rows 32-63 a 16x16 square in the camera colour (camera 0 yellow, 1 cyan).
 * "unimem" (data-samples, any W multiple of 8 with W >= 64 and H >= 40):

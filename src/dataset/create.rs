@@ -1,7 +1,7 @@
 //! Fresh LeRobot datasets (v3.0 and v2.1) from per-episode columns and camera frames: the crate's
 //! one writer of new datasets (`unimem import`, the sim recorder, data-samples).
 //!
-//! Layout, parquet types and metadata follow shared/specs/lerobot-format.md and the lerobot-written
+//! Layout, parquet types and metadata follow lerobot's dataset code (v0.6.1, v0.3.3) and the lerobot-written
 //! fixtures. Videos go through the ffmpeg CLI (rgb24 in, yuv420p, GOP 2, crf 30, CFR, bitexact,
 //! encoder threads pinned) so the bytes depend only on the frames and the ffmpeg build. Everything
 //! is written into a staging folder beside the output and moved into place by `finish()`; dropping

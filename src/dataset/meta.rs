@@ -1,6 +1,6 @@
 //! LeRobot metadata: `meta/info.json`, episodes (v2.1 jsonl | v3.0 parquet), tasks, version detection.
 //!
-//! Format facts: shared/specs/lerobot-format.md §2–§5.
+//! Format facts: lerobot's `src/lerobot/datasets/lerobot_dataset.py` and `utils.py` (v0.6.1 for v3.0, v0.3.3 for v2.1).
 
 use std::collections::BTreeMap;
 use std::fs;

@@ -1,4 +1,4 @@
-//! The memory loop's text side (reference clients, unimem-reference.md §4.2): argmax over the
+//! The memory loop's text side (the authors' clients in losterberg3/unimem-vla-openpi: examples/xarm/xarm_inference.py, examples/libero/libero_inference.py): argmax over the
 //! task's events (null excluded), accepted when `p > threshold` and the id differs from the last
 //! *accepted* one; the phrase joins the History.
 

@@ -1,4 +1,4 @@
-//! Real-time chunking (Black, Galliker, Levine 2025; spec pi05.md §16): the next chunk is
+//! Real-time chunking (Black, Galliker, Levine 2025, arXiv 2506.07339): the next chunk is
 //! generated while the current one executes, as inpainting. Its first `d` actions (the inference
 //! delay) are frozen to the previous chunk's, the overlap is guided toward it with a soft mask,
 //! the rest is free. Guidance is ΠGDM-style: one vector-Jacobian product through the action

@@ -1,5 +1,5 @@
 //! AdamW with global-norm clipping and the warmup-cosine schedule, as optax runs them in the
-//! reference (unimem-reference.md §2.5). The state is keyed by module path, so a checkpoint is a
+//! reference (losterberg3/unimem-vla-openpi src/openpi/training/config.py). The state is keyed by module path, so a checkpoint is a
 //! plain safetensors map and a resumed run does exactly the same float operations.
 
 use std::collections::BTreeMap;

@@ -3,14 +3,15 @@
 
 use std::path::{Path, PathBuf};
 
-/// `../shared/fixtures` beside the checkout (CI lays shared/ there), or `$UNIMEM_FIXTURES`.
+/// The project's own test fixtures (`tests/fixtures`): lerobot-written datasets, the SDK wire log,
+/// a SentencePiece tokenizer, model goldens. `$UNIMEM_FIXTURES` points elsewhere.
 pub fn fixtures() -> PathBuf {
     let p = std::env::var_os("UNIMEM_FIXTURES")
         .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/fixtures"));
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures"));
     assert!(
         p.join("lerobot").is_dir(),
-        "fixtures not found at {} (set UNIMEM_FIXTURES to the shared/fixtures folder)",
+        "fixtures not found at {} (UNIMEM_FIXTURES must name a folder laid out like tests/fixtures)",
         p.display()
     );
     p

@@ -22,7 +22,7 @@ line per problem otherwise (exit 2 for bad usage). What is checked:
 - image columns: every PNG decodes to the declared H x W x 3;
 - videos: every mp4 opens with PyAV; for each checked row the frame at the query time
   (v3.0: from_timestamp + timestamp) exists within tolerance_s, and when the frames carry a known
-  pattern (shared/fixtures/lerobot's or unimem's data-samples'), the decoded frame_index /
+  pattern (tests/fixtures/lerobot's or unimem's data-samples'), the decoded frame_index /
   episode_index / camera match the row.
 """
 from __future__ import annotations

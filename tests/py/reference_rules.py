@@ -1,5 +1,5 @@
 """numpy transcription of the reference labelers' detection rules used by the tests
-(unimem-reference.md §1.4 xarm10 TapScoopPour and §1.5 kitchen1 UpDown). Detection only: no windows,
+(the authors' labelers in losterberg3/unimem-vla-openpi: examples/xarm/label_dataset_xarm.py xarm10 TapScoopPour and examples/libero/label_dataset_libero.py kitchen1 UpDown). Detection only: no windows,
 no history strings. Used to prove that the generated data-samples carry detectable events."""
 from __future__ import annotations
 

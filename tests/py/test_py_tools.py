@@ -5,7 +5,7 @@ broken datasets, the data-samples' events and determinism, the stats baseline.
     tests/py/.venv/bin/python tests/py/test_py_tools.py [-k substring]
 
 Prints one line per test and a final "N passed, M failed" line; exit 1 on any failure.
-The fixtures are looked up in ../shared/fixtures/lerobot (from the repo root) or $UNIMEM_FIXTURES.
+The fixtures are tests/fixtures/lerobot (or $UNIMEM_FIXTURES/lerobot).
 """
 from __future__ import annotations
 
@@ -37,11 +37,11 @@ CHECK = REPO / "tests" / "py" / "check_lerobot.py"
 
 
 def fixtures_dir() -> Path:
-    for c in [(os.environ.get("UNIMEM_FIXTURES") or "") and str(Path(os.environ["UNIMEM_FIXTURES"]) / "lerobot"), REPO.parent / "shared" / "fixtures" / "lerobot",
-              Path("/work/shared/fixtures/lerobot")]:
-        if c and (Path(c) / "v21_xarm" / "meta" / "info.json").is_file():
-            return Path(c)
-    raise RuntimeError("lerobot fixtures not found (set UNIMEM_FIXTURES)")
+    root = Path(os.environ["UNIMEM_FIXTURES"]) if os.environ.get("UNIMEM_FIXTURES") else REPO / "tests" / "fixtures"
+    c = root / "lerobot"
+    if not (c / "v21_xarm" / "meta" / "info.json").is_file():
+        raise RuntimeError(f"lerobot fixtures not found at {c}")
+    return c
 
 
 FX = None

@@ -7,27 +7,21 @@ use std::process::{Command, Stdio};
 
 pub const CAMERA_COLORS: [[u8; 3]; 2] = [[255, 255, 0], [0, 255, 255]];
 
-/// The fixtures folder (`../shared/fixtures/lerobot` beside the repo); `UNIMEM_FIXTURES` overrides.
+/// The lerobot-written datasets (`tests/fixtures/lerobot`); `UNIMEM_FIXTURES` overrides the parent.
 pub fn fixtures_root() -> PathBuf {
-    if let Ok(p) = std::env::var("UNIMEM_FIXTURES") {
-        return PathBuf::from(p).join("lerobot");
-    }
-    let manifest = Path::new(env!("CARGO_MANIFEST_DIR"));
-    for cand in [
-        manifest.join("../shared/fixtures/lerobot"),
-        manifest.join("../../shared/fixtures/lerobot"),
-    ] {
-        if cand.join("README.md").is_file() {
-            return cand;
-        }
-    }
-    panic!(
-        "LeRobot fixtures not found beside {} (set UNIMEM_FIXTURES)",
-        manifest.display()
+    let root = std::env::var_os("UNIMEM_FIXTURES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures"))
+        .join("lerobot");
+    assert!(
+        root.join("README.md").is_file(),
+        "LeRobot fixtures not found at {}",
+        root.display()
     );
+    root
 }
 
-/// Pattern frame as in the fixtures' gen/pattern.py: H = 64, W a multiple of 16.
+/// Pattern frame as in the fixtures' the lerobot fixtures' generator (tests/fixtures/lerobot/README.md): H = 64, W a multiple of 16.
 pub fn make_pattern(w: usize, frame_index: u32, episode_index: u32, cam: usize) -> Vec<u8> {
     let h = 64;
     let mut img = vec![0u8; h * w * 3];
@@ -70,7 +64,7 @@ pub struct Decoded {
     pub cam: usize,
 }
 
-/// Reads the pattern back (same thresholds as gen/pattern.py `decode_frame`).
+/// Reads the pattern back (same thresholds as the lerobot fixtures' generator (tests/fixtures/lerobot/README.md) `decode_frame`).
 pub fn decode_pattern(data: &[u8], w: usize, h: usize) -> Decoded {
     assert_eq!(h, 64, "pattern frames are 64 rows");
     assert_eq!(data.len(), w * h * 3);
