@@ -15,8 +15,8 @@ model:
   preset: pi05_base
   max_token_len: 200
   action_horizon: 50
-  vocab_from_tokenizer: false   # keep the 257,152-entry embedding; the fixture tokenizer gives ids < 32k
-  tokenizer: ../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json
+  vocab_from_tokenizer: false   # keep the 257,152-entry embedding; the project tokenizer gives ids < 1024
+  tokenizer: configs/tokenizers/unimem-tasks.tokenizer.json   # random base weights: any tokenizer does
   base_checkpoint: null       # random init (no hub here); point at a pi0.5 safetensors for real runs
   init_seed: 0
   video: {temporal_every: 4, pe: relative_kv, attn: delta}

@@ -16,7 +16,7 @@ model:
   max_token_len: 96
   action_horizon: 8
   vocab_from_tokenizer: true
-  tokenizer: ../shared/fixtures/tokenizers/sentencepiece-bpe-32k.tokenizer.json
+  tokenizer: configs/tokenizers/unimem-tasks.tokenizer.json   # made by `unimem tokenizer train` (byte-level BPE)
   base_checkpoint: null       # random init (no hub here); point at a pi0.5 safetensors for real runs
   init_seed: 0
   video: {temporal_layers: [1], pe: relative_kv, attn: delta}

@@ -106,7 +106,14 @@ pub fn label_episode(
 fn yaml_stems(dir: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
     use anyhow::Context;
     let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+    let entries = std::fs::read_dir(dir).with_context(|| {
+        format!(
+            "reading {} (run unimem from the repository root, or name the folder with its flag \
+             or $UNIMEM_TASKS / $UNIMEM_LABELERS)",
+            dir.display()
+        )
+    })?;
+    for e in entries {
         let p = e?.path();
         if p.extension().is_some_and(|x| x == "yaml" || x == "yml") {
             if let Some(s) = p.file_stem().and_then(|s| s.to_str()) {

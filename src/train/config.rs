@@ -137,7 +137,7 @@ fn clip() -> f64 {
 }
 
 impl Default for OptimConfig {
-    /// The reference (unimem-reference.md §2.5): warmup 1k, peak 2.5e-5, cosine to 2.5e-6 over 30k.
+    /// The reference (losterberg3/unimem-vla-openpi src/openpi/training/config.py): warmup 1k, peak 2.5e-5, cosine to 2.5e-6 over 30k.
     fn default() -> Self {
         Self {
             peak_lr: 2.5e-5,
@@ -204,7 +204,7 @@ pub struct TrainConfig {
     pub task: String,
     /// Sample settings (the keys of configs/samples/*.yaml); `from: FILE` starts from a file and
     /// the other keys override it.
-    pub samples: serde_yaml::Value,
+    pub samples: serde_norway::Value,
     pub model: ModelSection,
     /// `null` = full fine-tune (every parameter trains).
     pub lora: Option<LoraConfig>,
@@ -253,8 +253,8 @@ pub struct Resolved {
 }
 
 /// Merges `over` into `base` (maps key by key, anything else replaced).
-fn merge(base: &mut serde_yaml::Value, over: serde_yaml::Value) {
-    use serde_yaml::Value;
+fn merge(base: &mut serde_norway::Value, over: serde_norway::Value) {
+    use serde_norway::Value;
     match (base, over) {
         (Value::Mapping(b), Value::Mapping(o)) => {
             for (k, v) in o {
@@ -270,17 +270,21 @@ fn merge(base: &mut serde_yaml::Value, over: serde_yaml::Value) {
     }
 }
 
-/// Resolves `p` against the working directory, then the repository (for configs that ship).
-pub fn resolve_path(p: &Path) -> PathBuf {
+/// Resolves a path a config names: absolute as is; else against the working directory, then
+/// against the folder of the config file `config`. Never against the folder the binary was built
+/// from, which would make a binary from one clone read another clone's files. A path found in
+/// neither place comes back relative to the working directory, for the caller's error message.
+pub fn resolve_path(p: &Path, config: Option<&Path>) -> PathBuf {
     if p.is_absolute() || p.exists() {
         return p.to_path_buf();
     }
-    let in_repo = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(p);
-    if in_repo.exists() {
-        in_repo
-    } else {
-        p.to_path_buf()
+    if let Some(dir) = config.and_then(Path::parent) {
+        let beside = dir.join(p);
+        if beside.exists() {
+            return beside;
+        }
     }
+    p.to_path_buf()
 }
 
 impl TrainConfig {
@@ -292,7 +296,7 @@ impl TrainConfig {
 
     pub fn parse(text: &str, path: &Path) -> Result<Resolved> {
         let cfg: TrainConfig =
-            serde_yaml::from_str(text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            serde_norway::from_str(text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
         let at = |what: &str| format!("{}: {what}", path.display());
         ensure!(
             !cfg.datasets.is_empty(),
@@ -350,7 +354,7 @@ impl TrainConfig {
             .and_then(|v| v.as_str())
             .map(PathBuf::from)
         {
-            let file = resolve_path(&from);
+            let file = resolve_path(&from, Some(path));
             let base_text = std::fs::read_to_string(&file).with_context(|| {
                 format!(
                     "{}: samples.from: cannot read {}",
@@ -358,9 +362,9 @@ impl TrainConfig {
                     file.display()
                 )
             })?;
-            let mut base: serde_yaml::Value =
-                serde_yaml::from_str(&base_text).map_err(|e| anyhow!("{}: {e}", file.display()))?;
-            if let serde_yaml::Value::Mapping(m) = &mut samples_v {
+            let mut base: serde_norway::Value =
+                serde_norway::from_str(&base_text).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+            if let serde_norway::Value::Mapping(m) = &mut samples_v {
                 m.remove("from");
             }
             merge(&mut base, samples_v);
@@ -371,11 +375,11 @@ impl TrainConfig {
                 file.display()
             );
         }
-        if let serde_yaml::Value::Mapping(m) = &mut samples_v {
+        if let serde_norway::Value::Mapping(m) = &mut samples_v {
             m.insert("task".into(), cfg.task.clone().into());
-            m.insert("seed".into(), serde_yaml::Value::Number(cfg.seed.into()));
+            m.insert("seed".into(), serde_norway::Value::Number(cfg.seed.into()));
         }
-        let stext = serde_yaml::to_string(&samples_v)?;
+        let stext = serde_norway::to_string(&samples_v)?;
         let mut samples =
             SamplesConfig::parse(&stext, Path::new(&origin)).map_err(|e| anyhow!("{e}"))?;
         samples.loader.batch_size = cfg.batch_size;
@@ -417,7 +421,7 @@ impl TrainConfig {
             .unwrap_or(0);
 
         // model
-        let tokenizer = resolve_path(&cfg.model.tokenizer);
+        let tokenizer = resolve_path(&cfg.model.tokenizer, Some(path));
         ensure!(
             tokenizer.is_file(),
             "{}",
@@ -427,7 +431,7 @@ impl TrainConfig {
             ))
         );
         let mut model =
-            Pi05Config::load(&resolve_path(Path::new(&cfg.model.preset)).to_string_lossy())
+            Pi05Config::load(&resolve_path(Path::new(&cfg.model.preset), Some(path)).to_string_lossy())
                 .or_else(|_| Pi05Config::load(&cfg.model.preset))
                 .with_context(|| at("model.preset"))?;
         if let Some(n) = cfg.model.max_token_len {

@@ -1,5 +1,7 @@
 //! Small shared helpers: progress bars and locating the bundled data.
 
+pub mod font;
+
 use std::path::PathBuf;
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -19,30 +21,19 @@ pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
     pb
 }
 
-/// The repository's `data-samples/` folder: `$UNIMEM_DATA_SAMPLES`, else `./data-samples`, else the
-/// folder this crate was built from.
+/// The repository's `data-samples/` folder: `$UNIMEM_DATA_SAMPLES`, else `./data-samples`.
 pub fn data_samples_dir() -> PathBuf {
-    if let Some(p) = std::env::var_os("UNIMEM_DATA_SAMPLES") {
-        return PathBuf::from(p);
-    }
-    let cwd = PathBuf::from("data-samples");
-    if cwd.is_dir() {
-        return cwd;
-    }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("data-samples")
+    repo_dir("data-samples")
 }
 
-/// A folder of the repository that users edit (`tasks`, `labelers`, `configs`): `$UNIMEM_<NAME>`,
-/// else `./<name>`, else the folder this crate was built from.
+/// A folder of the repository that users edit (`tasks`, `labelers`, `configs`): `$UNIMEM_<NAME>`
+/// (`-` as `_`), else `./<name>` in the working directory. Never the folder the binary was built
+/// from: a binary built in one clone must not silently read another clone's rule files.
 pub fn repo_dir(name: &str) -> PathBuf {
-    if let Some(p) = std::env::var_os(format!("UNIMEM_{}", name.to_uppercase())) {
-        return PathBuf::from(p);
-    }
-    let cwd = PathBuf::from(name);
-    if cwd.is_dir() {
-        return cwd;
-    }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(name)
+    let var = format!("UNIMEM_{}", name.to_uppercase().replace('-', "_"));
+    std::env::var_os(var)
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(name))
 }
 
 /// The default dataset of every command: the bundled xArm TapScoopPour sample.

@@ -512,12 +512,13 @@ pub fn find_on_path(name: &str) -> Option<PathBuf> {
         .find(|p| p.is_file())
 }
 
-/// The rerun CLI: `$UNIMEM_RERUN`, else `<crate>/.venv/bin/rerun`, else `rerun` on PATH.
+/// The rerun CLI: `$UNIMEM_RERUN`, else `./.venv/bin/rerun` (what `./setup.sh` installs), else
+/// `rerun` on PATH.
 pub fn rerun_cli() -> Option<PathBuf> {
     if let Some(p) = std::env::var_os("UNIMEM_RERUN") {
         return Some(PathBuf::from(p));
     }
-    let venv = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/rerun");
+    let venv = PathBuf::from(".venv/bin/rerun");
     if venv.is_file() {
         return Some(venv);
     }
