@@ -53,6 +53,15 @@ if ! .venv-openpi/bin/python -c "import openpi_client" 2>/dev/null || [[ tests/p
   touch .venv-openpi/.installed
 fi
 
+# rust-toolchain.toml pins 1.95.0. Where rustup has no toolchain of that name but its default one is
+# 1.95.0 (the machines here: no toolchain can be downloaded), register the default under that name.
+if command -v rustup >/dev/null 2>&1 && ! (cd / && rustup run 1.95.0 rustc --version >/dev/null 2>&1); then
+  if [[ "$(cd / && rustc --version)" == "rustc 1.95.0 "* ]]; then
+    echo "==> rustup toolchain link 1.95.0 (the default toolchain is that version)"
+    rustup toolchain link 1.95.0 "$(cd / && rustc --print sysroot)"
+  fi
+fi
+
 # A cargo target folder outside the clone is reused when present (cold builds take ~15 min on 2 cores).
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-${UNIMEM_TARGET_DIR:-$HOME/.cache/unimem/target}}"
 mkdir -p "$CARGO_TARGET_DIR"

@@ -8,9 +8,8 @@ use unimem::model::event_head::{
     event_loss, gather_z, EventHead, EventHeadConfig, EventLossConfig, EventReduction,
 };
 use unimem::model::flow::{sample_actions, sample_noise};
-use unimem::model::memory_prompt::{
-    build_memory_prompt, history_string, memory_text, HISTORY_NONE,
-};
+use unimem::label::history::HistoryFormat;
+use unimem::model::memory_prompt::{build_memory_prompt, memory_text};
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
 use unimem::model::prompt::{PromptBuilder, PromptConfig};
 use unimem::model::unimem::{joint_loss_inputs, sample_with_events};
@@ -221,9 +220,10 @@ fn event_loss_gradient_reaches_the_backbone() {
 
 #[test]
 fn memory_prompt_format() {
-    assert_eq!(history_string::<&str>(&[]), "History: none");
+    let fmt = HistoryFormat::default();
+    assert_eq!(fmt.render::<&str>(&[]), "History: none");
     assert_eq!(
-        history_string(&["scooped beans", "poured beans"]),
+        fmt.render(&["scooped beans", "poured beans"]),
         "History: scooped beans, poured beans"
     );
     assert_eq!(
@@ -231,7 +231,7 @@ fn memory_prompt_format() {
         "Task: pick up cup, History: grabbed box, State: 128 0;\nAction: "
     );
     assert_eq!(
-        memory_text("a", Some(HISTORY_NONE), &[1.0]),
+        memory_text("a", Some(&fmt.none), &[1.0]),
         "Task: a, History: none, State: 255;\nAction: "
     );
     assert_eq!(

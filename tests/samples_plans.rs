@@ -6,7 +6,6 @@ mod samples_support;
 use std::collections::BTreeMap;
 
 use samples_support::*;
-use unimem::samples::build::HISTORY_NONE;
 use unimem::samples::{
     memory_at, plan_at, plan_draw, windows_from_labels, ActionPad, Mode, Padding, Slot, Window,
 };
@@ -346,7 +345,7 @@ fn each_mode_produces_exactly_its_inputs() {
                     assert_eq!(p.history.as_deref(), Some(ep.history[t].as_str()))
                 }
                 Mode::KeyframeOnly | Mode::NoMemory => {
-                    assert_eq!(p.history.as_deref(), Some(HISTORY_NONE))
+                    assert_eq!(p.history.as_deref(), Some("History: none"))
                 }
                 Mode::Video => assert_eq!(p.history, None),
             }
@@ -369,7 +368,7 @@ fn dropout_blanks_what_it_should_at_its_rate() {
         kd += p.keyframes_dropped as u64;
         both += (p.text_dropped && p.keyframes_dropped) as u64;
         if p.text_dropped {
-            assert_eq!(p.history.as_deref(), Some(HISTORY_NONE));
+            assert_eq!(p.history.as_deref(), Some("History: none"));
         } else {
             assert_eq!(p.history.as_deref(), Some(ep.history[p.t].as_str()));
         }

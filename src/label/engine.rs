@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use super::expr;
-use super::history::{self, History, HistoryFormat};
+use super::history::{self, History};
 use super::primitives::{crossings, extrema, filters, plateaus, rises, runs, selection, windows};
 use super::rules::{Cond, EmitDef, ExprSrc, Kind, MissingPolicy, StepDef, Task, WriteOrder};
 use super::signals::Signals;
@@ -1147,13 +1147,7 @@ pub fn label_signals(
         .iter()
         .map(|e| (e.history_from, e.phrase.as_str()))
         .collect();
-    let h = &task.file.history;
-    let fmt = HistoryFormat {
-        prefix: h.prefix.clone(),
-        separator: h.separator.clone(),
-        none: h.none.clone(),
-    };
-    let history = history::history(n, &acts, &fmt);
+    let history = history::history(n, &acts, &task.file.history.format());
     Ok(EpisodeLabels {
         episode_index: ep,
         len: n,

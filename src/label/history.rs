@@ -1,6 +1,7 @@
-//! Per-frame event labels and "History: …" strings.
+//! Per-frame event labels and "History: …" strings, and the one History format that the labeler,
+//! the training samples, the exported bundle and the runtime all render with.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The null label.
 pub const NULL_LABEL: i64 = -1;
@@ -33,12 +34,38 @@ impl History {
     }
 }
 
-/// How history strings are rendered.
-#[derive(Debug, Clone)]
+/// How History strings are rendered: `prefix + phrases.join(separator)`, or `none` before the
+/// first event. A task file sets it (`history: {prefix, separator, none}`); the labeled dataset
+/// stores it (`meta/unimem_labels.json`), training carries it into the bundle, and the runtime
+/// renders its memory with it, so a policy is served the strings it was trained on.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct HistoryFormat {
     pub prefix: String,
     pub separator: String,
     pub none: String,
+}
+
+impl Default for HistoryFormat {
+    /// The reference's format: `History: a, b`, and `History: none` before any event.
+    fn default() -> Self {
+        HistoryFormat {
+            prefix: "History: ".into(),
+            separator: ", ".into(),
+            none: "History: none".into(),
+        }
+    }
+}
+
+impl HistoryFormat {
+    /// The History string of `phrases` in order.
+    pub fn render<S: AsRef<str>>(&self, phrases: &[S]) -> String {
+        if phrases.is_empty() {
+            return self.none.clone();
+        }
+        let p: Vec<&str> = phrases.iter().map(|s| s.as_ref()).collect();
+        format!("{}{}", self.prefix, p.join(&self.separator))
+    }
 }
 
 /// Window `[t - back, t + forward]` clamped to `[0, n-1]`; `None` when empty.
@@ -97,11 +124,21 @@ mod tests {
     use super::*;
 
     fn fmt() -> HistoryFormat {
-        HistoryFormat {
-            prefix: "History: ".into(),
-            separator: ", ".into(),
-            none: "History: none".into(),
-        }
+        HistoryFormat::default()
+    }
+
+    #[test]
+    fn render_matches_the_per_frame_strings() {
+        let f = HistoryFormat {
+            prefix: "Done: ".into(),
+            separator: "; ".into(),
+            none: "Done: nothing".into(),
+        };
+        let h = history(3, &[(1, "a"), (2, "b")], &f);
+        assert_eq!(h.frame(0), f.render::<&str>(&[]));
+        assert_eq!(h.frame(1), f.render(&["a"]));
+        assert_eq!(h.frame(2), f.render(&["a", "b"]));
+        assert_eq!(h.frame(2), "Done: a; b");
     }
 
     #[test]

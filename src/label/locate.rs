@@ -1,6 +1,6 @@
 #![allow(clippy::needless_range_loop)]
 //! Load-time errors with `file:line:column`, and a locator that finds the line of a key path
-//! in YAML text (serde_yaml reports syntax and shape errors itself; semantic errors use this).
+//! in YAML text (serde_norway reports syntax and shape errors itself; semantic errors use this).
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -54,13 +54,13 @@ impl RuleError {
     }
 }
 
-/// Convert a serde_yaml error, keeping its location.
-pub fn yaml_error(path: &Path, _text: &str, e: &serde_yaml::Error) -> RuleError {
+/// Convert a serde_norway error, keeping its location.
+pub fn yaml_error(path: &Path, _text: &str, e: &serde_norway::Error) -> RuleError {
     let (line, column) = e
         .location()
         .map(|l| (l.line(), l.column()))
         .unwrap_or((0, 0));
-    // serde_yaml appends "at line X column Y"; the position is already in front
+    // serde_norway appends "at line X column Y"; the position is already in front
     let mut msg = e.to_string();
     if let Some(i) = msg.find(" at line ") {
         msg.truncate(i);

@@ -70,13 +70,24 @@ pub struct HistoryDef {
 }
 
 fn d_prefix() -> String {
-    "History: ".into()
+    super::history::HistoryFormat::default().prefix
 }
 fn d_sep() -> String {
-    ", ".into()
+    super::history::HistoryFormat::default().separator
 }
 fn d_none() -> String {
-    "History: none".into()
+    super::history::HistoryFormat::default().none
+}
+
+impl HistoryDef {
+    /// The format the labeler renders this task's History strings with.
+    pub fn format(&self) -> super::history::HistoryFormat {
+        super::history::HistoryFormat {
+            prefix: self.prefix.clone(),
+            separator: self.separator.clone(),
+            none: self.none.clone(),
+        }
+    }
 }
 
 impl Default for HistoryDef {
@@ -767,7 +778,7 @@ pub struct TaskFile {
     pub params: BTreeMap<String, Param>,
     pub events: Vec<EventDef>,
     /// each step is a single-key mapping `{primitive: {params}}`
-    #[serde(with = "serde_yaml::with::singleton_map_recursive")]
+    #[serde(with = "serde_norway::with::singleton_map_recursive")]
     pub steps: BTreeMap<String, StepDef>,
     pub emit: Vec<EmitDef>,
     #[serde(default)]
@@ -849,7 +860,7 @@ impl Task {
         sets: &[(String, String)],
     ) -> Result<Task, RuleError> {
         let mut file: TaskFile =
-            serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
+            serde_norway::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
         if let Some(p) = profile {
             let Some(pd) = file.profiles.get(p).cloned() else {

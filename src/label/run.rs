@@ -151,7 +151,7 @@ pub fn label_dataset(
     }
     let written = match &opts.out {
         None => None,
-        Some(out) => Some(write_labeled(ds, out, opts, &results, progress)?),
+        Some(out) => Some(write_labeled(ds, task, out, opts, &results, progress)?),
     };
     Ok(LabelRun {
         results,
@@ -162,6 +162,7 @@ pub fn label_dataset(
 
 fn write_labeled(
     ds: &Dataset,
+    task: &Task,
     out: &Path,
     opts: &LabelRunOptions,
     results: &[EpisodeLabels],
@@ -177,9 +178,22 @@ fn write_labeled(
             events.push('\n');
         }
     }
+    let format = task.file.history.format();
+    let meta = summary::LabelsMeta {
+        task: task.name.clone(),
+        label_column: opts.label_column.clone(),
+        history_column: opts.history_column.clone(),
+        history: format.clone(),
+    };
     let wopts = WriteOptions {
         overwrite: opts.overwrite,
-        extra_files: vec![(PathBuf::from("meta/events.jsonl"), events.into_bytes())],
+        extra_files: vec![
+            (PathBuf::from("meta/events.jsonl"), events.into_bytes()),
+            (
+                PathBuf::from(summary::LABELS_META_FILE),
+                format!("{}\n", serde_json::to_string_pretty(&meta)?).into_bytes(),
+            ),
+        ],
     };
     write_dataset(
         ds,
@@ -190,7 +204,7 @@ fn write_labeled(
             let (labels, history) = if r.outcome == Outcome::Skipped {
                 (
                     vec![-1; ep.len()],
-                    vec!["History: none".to_string(); ep.len()],
+                    vec![format.none.clone(); ep.len()],
                 )
             } else {
                 (r.labels.clone(), r.history.to_strings())

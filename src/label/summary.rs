@@ -26,6 +26,36 @@ pub struct EventRow {
     pub history_from: i64,
 }
 
+/// Where a labeled dataset keeps [`LabelsMeta`], beside `meta/events.jsonl`.
+pub const LABELS_META_FILE: &str = "meta/unimem_labels.json";
+
+/// What `unimem label` wrote and how (`meta/unimem_labels.json`): the task, the two columns and
+/// the History format their strings follow, which training carries into the bundle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelsMeta {
+    pub task: String,
+    pub label_column: String,
+    pub history_column: String,
+    pub history: super::history::HistoryFormat,
+}
+
+impl LabelsMeta {
+    /// Reads `root/meta/unimem_labels.json`; `None` for datasets labeled before the file existed
+    /// (they used the default format, the only one the labeler wrote then).
+    pub fn load(root: &std::path::Path) -> anyhow::Result<Option<LabelsMeta>> {
+        use anyhow::Context;
+        let p = root.join(LABELS_META_FILE);
+        if !p.is_file() {
+            return Ok(None);
+        }
+        let text =
+            std::fs::read_to_string(&p).with_context(|| format!("{}: cannot read", p.display()))?;
+        let m = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a unimem labels file", p.display()))?;
+        Ok(Some(m))
+    }
+}
+
 /// Reads an event table; each bad line is an error naming the file and line.
 pub fn read_event_rows(path: &std::path::Path) -> anyhow::Result<Vec<EventRow>> {
     use anyhow::Context;

@@ -6,21 +6,10 @@ use anyhow::{anyhow, Result};
 
 use super::prompt::{clean_task, discretize_state, Prompt, PromptBuilder};
 
-/// The text the history renders to before any event: exactly `History: none`.
-pub const HISTORY_NONE: &str = "History: none";
-
-/// `"History: " + ", ".join(phrases)`, or [`HISTORY_NONE`] when there are none.
-pub fn history_string<S: AsRef<str>>(phrases: &[S]) -> String {
-    if phrases.is_empty() {
-        HISTORY_NONE.to_string()
-    } else {
-        let p: Vec<&str> = phrases.iter().map(|s| s.as_ref()).collect();
-        format!("History: {}", p.join(", "))
-    }
-}
-
 /// Prompt text. `history` is the full `phase_history` string (e.g. `History: grabbed box`);
-/// `None` = no history key (plain pi0.5 text). Text dropout passes `Some(HISTORY_NONE)`.
+/// `None` = no history key (plain pi0.5 text). Text dropout passes the format's `none` text.
+/// The History string arrives rendered (`label::history::HistoryFormat`), so its format is the
+/// task's, never fixed here.
 pub fn memory_text(task: &str, history: Option<&str>, state: &[f32]) -> String {
     let bins: Vec<String> = discretize_state(state)
         .iter()

@@ -4,7 +4,8 @@
 
 use serde::Serialize;
 
-use crate::train::export::{EventEntry, HistoryFormat};
+use crate::label::history::HistoryFormat;
+use crate::train::export::EventEntry;
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Decision {

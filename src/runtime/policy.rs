@@ -275,7 +275,7 @@ impl Session {
         } else if b.policy.mode == crate::samples::Mode::Video {
             None
         } else {
-            Some(crate::model::memory_prompt::HISTORY_NONE)
+            Some(b.policy.history.none.as_str())
         };
         let t1 = Instant::now();
         let dev = &m.device;

@@ -7,9 +7,6 @@ use super::config::{ActionPad, Mode, Padding, SamplesConfig};
 use super::index::{memory_at, SampleIndex};
 use super::rng::SampleRng;
 
-/// The text the reference puts in place of the History when it is absent or dropped.
-pub const HISTORY_NONE: &str = "History: none";
-
 /// What fills one image slot of one camera.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "snake_case")]
@@ -139,7 +136,8 @@ pub fn plan_at(
     let history = match mode {
         Mode::Video => None,
         m if m.uses_text() && !text_dropped => Some(ep.history[t].clone()),
-        _ => Some(HISTORY_NONE.to_string()),
+        // The reference puts the "no events yet" text in place of an absent or dropped History.
+        _ => Some(index.history_format.none.clone()),
     };
     let effective = match mode {
         Mode::Video => Mode::Video,

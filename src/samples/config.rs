@@ -207,7 +207,7 @@ impl SamplesConfig {
 
     pub fn parse(text: &str, path: &Path) -> Result<SamplesConfig, RuleError> {
         let mut c: SamplesConfig =
-            serde_yaml::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
+            serde_norway::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         c.source = Some((path.to_path_buf(), text.to_string()));
         c.check()?;
         Ok(c)

@@ -115,6 +115,9 @@ pub struct SampleIndex {
     pub episodes: Vec<EpisodeIndex>,
     /// id → (name, phrase), from the event table.
     pub vocabulary: BTreeMap<i64, (String, String)>,
+    /// The format of the dataset's History strings (`meta/unimem_labels.json`; the default for
+    /// datasets labeled before that file existed). Dropped text becomes its `none`.
+    pub history_format: crate::label::history::HistoryFormat,
     /// Global frame offset of each episode.
     pub offsets: Vec<usize>,
     /// Cumulative sampling weight per global frame.
@@ -189,6 +192,9 @@ impl SampleIndex {
             }
         }
         let events = read_events(&root)?;
+        let history_format = crate::label::summary::LabelsMeta::load(&root)?
+            .map(|m| m.history)
+            .unwrap_or_default();
         let mut vocabulary = BTreeMap::new();
         for e in &events {
             vocabulary
@@ -384,6 +390,7 @@ impl SampleIndex {
             action_dim: action_dim.unwrap_or(0),
             episodes,
             vocabulary,
+            history_format,
             offsets,
             cumulative,
         })

@@ -41,6 +41,10 @@ pub struct State {
     pub vocabulary: Vec<(i64, String, String)>,
     /// Camera features of the first dataset, in model slot order.
     pub cameras: Vec<String>,
+    /// The History format of the training data (every dataset's), which the bundle serves with.
+    /// Checkpoints written before it was stored used the default.
+    #[serde(default)]
+    pub history: crate::label::history::HistoryFormat,
     pub state_dim: usize,
     pub action_dim: usize,
     pub fps: f64,

@@ -91,7 +91,7 @@ impl Mixture {
     pub fn open(res: &Resolved) -> Result<Mixture> {
         let mut sources = Vec::new();
         for d in &res.cfg.datasets {
-            let root = super::config::resolve_path(&d.path);
+            let root = super::config::resolve_path(&d.path, Some(&res.path));
             if !root.is_dir() {
                 bail!("{}: dataset {} does not exist: label it first (`unimem label --task {} --dataset RAW --out {}`)", res.path.display(), root.display(), res.cfg.task, root.display());
             }
@@ -119,6 +119,16 @@ impl Mixture {
         }
         let (sd, ad) = (sources[0].index.state_dim, sources[0].index.action_dim);
         for s in &sources[1..] {
+            // One model serves one History format: mixing formats would train on strings the
+            // runtime never renders.
+            ensure!(
+                s.index.history_format == sources[0].index.history_format,
+                "dataset {}: its History format {:?} differs from {}'s {:?} (label both with tasks of the same `history:` settings)",
+                s.name,
+                s.index.history_format,
+                sources[0].name,
+                sources[0].index.history_format
+            );
             ensure!(
                 s.index.state_dim == sd && s.index.action_dim == ad,
                 "dataset {}: state/action widths {}/{} differ from {}'s {sd}/{ad}",

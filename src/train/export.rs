@@ -45,33 +45,7 @@ pub struct EventEntry {
     pub phrase: String,
 }
 
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-pub struct HistoryFormat {
-    pub prefix: String,
-    pub separator: String,
-    pub none: String,
-}
-
-impl Default for HistoryFormat {
-    fn default() -> Self {
-        Self {
-            prefix: "History: ".into(),
-            separator: ", ".into(),
-            none: crate::model::memory_prompt::HISTORY_NONE.into(),
-        }
-    }
-}
-
-impl HistoryFormat {
-    pub fn render<S: AsRef<str>>(&self, phrases: &[S]) -> String {
-        if phrases.is_empty() {
-            self.none.clone()
-        } else {
-            let p: Vec<&str> = phrases.iter().map(|s| s.as_ref()).collect();
-            format!("{}{}", self.prefix, p.join(&self.separator))
-        }
-    }
-}
+pub use crate::label::history::HistoryFormat;
 
 /// Runtime settings of a policy.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -121,8 +95,8 @@ pub fn export(ckpt: &Path, out: &Path, overwrite: bool) -> Result<PathBuf> {
     let s = trained_from_checkpoint(&ckpt, &device.clone().autodiff())?;
     let net = s.net.valid();
     let pi05 = merge(net.pi05);
-    let mut w = pi05.export();
-    net.head.export(&mut w);
+    let mut w = pi05.export()?;
+    net.head.export(&mut w)?;
     let policy = PolicyFile {
         task: s.res.cfg.task.clone(),
         events: s
@@ -135,7 +109,7 @@ pub fn export(ckpt: &Path, out: &Path, overwrite: bool) -> Result<PathBuf> {
                 phrase: p.clone(),
             })
             .collect(),
-        history: HistoryFormat::default(),
+        history: s.state.history.clone(),
         norm: s.state.norm.clone(),
         cameras: s.state.cameras.clone(),
         image_size: s.res.model.siglip.image_size,

@@ -76,7 +76,7 @@ pub struct SafetyConfig {
 
 impl SafetyConfig {
     pub fn from_yaml_str(s: &str) -> Result<SafetyConfig> {
-        let cfg: SafetyConfig = serde_yaml::from_str(s).context("parsing xArm safety YAML")?;
+        let cfg: SafetyConfig = serde_norway::from_str(s).context("parsing xArm safety YAML")?;
         cfg.validate()?;
         Ok(cfg)
     }
