@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
+use arrow::array::{Array, AsArray};
 use unimem::label::history::HistoryFormat;
 use unimem::label::summary::{read_event_rows, LabelsMeta};
 use unimem::runtime::memory::Memory;
@@ -66,7 +67,7 @@ fn dataset_histories(root: &Path, ep: usize) -> Vec<String> {
     let e = ds.read_episode_columns(ep, Some(&["phase_history"])).unwrap();
     let col = e.column("phase_history").unwrap();
     let col = arrow::compute::cast(col, &arrow::datatypes::DataType::Utf8).unwrap();
-    let s = arrow::array::AsArray::as_string::<i32>(&col);
+    let s = col.as_string::<i32>();
     let mut out: Vec<String> = Vec::new();
     for i in 0..s.len() {
         if out.last().map(String::as_str) != Some(s.value(i)) {
