@@ -3,8 +3,11 @@
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+use arrow::array::AsArray;
 
 fn unimem(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_unimem"))
@@ -27,6 +30,51 @@ fn ok(o: &Output) -> String {
         String::from_utf8_lossy(&o.stderr)
     );
     String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// The events in a labeled dataset's own columns, per episode: every change of the History
+/// column appends one phrase (the phrases in order), and the labels column has one run of an
+/// event id per event window (checked to agree in number).
+fn events_in_columns(out: &Path) -> BTreeMap<i64, Vec<String>> {
+    let ds = unimem::dataset::Dataset::open(out).unwrap();
+    let mut per = BTreeMap::new();
+    for i in 0..ds.num_episodes() {
+        let e = ds
+            .read_episode_columns(i, Some(&["labels", "phase_history"]))
+            .unwrap();
+        let col = e.column("phase_history").unwrap();
+        let col = arrow::compute::cast(col, &arrow::datatypes::DataType::Utf8).unwrap();
+        let hist = col.as_string::<i32>();
+        let (_, labels) = e.numeric("labels").unwrap();
+        let mut phrases = Vec::new();
+        let mut prev = "History: none".to_string();
+        for h in hist.iter().map(Option::unwrap) {
+            if h != prev {
+                let added = if prev == "History: none" {
+                    h.strip_prefix("History: ")
+                } else {
+                    h.strip_prefix(prev.as_str())
+                        .and_then(|r| r.strip_prefix(", "))
+                };
+                let added = added.unwrap_or_else(|| panic!("episode {i}: {prev:?} -> {h:?}"));
+                phrases.push(added.to_string());
+                prev = h.to_string();
+            }
+        }
+        let mut runs = 0;
+        for (k, &l) in labels.iter().enumerate() {
+            if l >= 0.0 && (k == 0 || labels[k - 1] != l) {
+                runs += 1;
+            }
+        }
+        assert_eq!(
+            runs,
+            phrases.len(),
+            "episode {i}: label runs vs History phrases"
+        );
+        per.insert(e.meta.index as i64, phrases);
+    }
+    per
 }
 
 fn label_and_check(dataset: &str, task: &str) {
@@ -53,16 +101,29 @@ fn label_and_check(dataset: &str, task: &str) {
         .output()
         .unwrap();
     ok(&chk);
-    // The event table has one row per detected event.
+    // The event table has one row per detected event: per episode, the events the labeled
+    // columns themselves hold (History changes and label runs), in History order.
     let events = std::fs::read_to_string(out.join("meta/events.jsonl")).unwrap();
     let rows: Vec<serde_json::Value> = events
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert!(!rows.is_empty());
     assert!(rows
         .iter()
         .all(|r| r["trigger"].is_u64() && r["phrase"].is_string()));
+    let detected = events_in_columns(&out);
+    let total: usize = detected.values().map(Vec::len).sum();
+    assert!(total > 0, "no event in the labeled columns");
+    assert_eq!(rows.len(), total, "{task}: rows of meta/events.jsonl");
+    for (ep, phrases) in &detected {
+        let mut mine: Vec<&serde_json::Value> = rows
+            .iter()
+            .filter(|r| r["episode_index"].as_i64() == Some(*ep))
+            .collect();
+        mine.sort_by_key(|r| r["history_from"].as_u64());
+        let got: Vec<&str> = mine.iter().map(|r| r["phrase"].as_str().unwrap()).collect();
+        assert_eq!(&got, phrases, "{task}: episode {ep}");
+    }
     // Same input, same bytes.
     let out2 = tmp.path().join("again");
     ok(&unimem(&[

@@ -13,6 +13,13 @@ fn line_of(text: &str, needle: &str) -> usize {
     text.lines().position(|l| l.contains(needle)).unwrap() + 1
 }
 
+/// 1-based line and column of the first occurrence of `needle`.
+fn pos_of(text: &str, needle: &str) -> (usize, usize) {
+    let line = line_of(text, needle);
+    let col = text.lines().nth(line - 1).unwrap().find(needle).unwrap() + 1;
+    (line, col)
+}
+
 #[test]
 fn typo_in_a_key_gives_line_and_column() {
     let text = task_text("TapScoopPour").replace("      width: 40", "      widht: 40");
@@ -57,7 +64,7 @@ fn typo_in_a_signal_name_points_at_the_key() {
 fn typo_in_a_primitive_and_an_expression() {
     let text = task_text("TapScoopPour").replace("    sliding_window:", "    sliding_windw:");
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(e.line, line_of(&text, "sliding_windw"), "{e}");
+    assert_eq!((e.line, e.column), pos_of(&text, "sliding_windw:"), "{e}");
     assert!(
         e.message.contains("unknown variant `sliding_windw`")
             && e.message.contains("sliding_window"),
@@ -69,7 +76,11 @@ fn typo_in_a_primitive_and_an_expression() {
         "frame: min(scoop_windw + scoop_anchor, n - 1)",
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(e.line, line_of(&text, "scoop_windw"), "{e}");
+    assert_eq!(
+        (e.line, e.column),
+        pos_of(&text, "frame: min(scoop_windw"),
+        "{e}"
+    );
     assert!(e.message.contains("unknown name `scoop_windw`"), "{e}");
 
     let text = task_text("TapScoopPour").replace(
@@ -78,7 +89,11 @@ fn typo_in_a_primitive_and_an_expression() {
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
     assert!(e.message.contains("bad expression"), "{e}");
-    assert_eq!(e.line, line_of(&text, "scoop_window + ,"), "{e}");
+    assert_eq!(
+        (e.line, e.column),
+        pos_of(&text, "frame: min(scoop_window + ,"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -88,7 +103,7 @@ fn unknown_event_cycle_and_bad_parameter() {
         "  - {event: pours, at: pour}",
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(e.line, line_of(&text, "event: pours"), "{e}");
+    assert_eq!((e.line, e.column), pos_of(&text, "event: pours"), "{e}");
     assert!(
         e.message.contains("unknown event `pours`") && e.message.contains("place"),
         "{e}"
@@ -99,21 +114,32 @@ fn unknown_event_cycle_and_bad_parameter() {
         "    first_after: {list: closes, after: grab}",
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert!(
-        e.message.contains("cycle") && e.message.contains("grab -> grab_close -> grab")
-            || e.message.contains("grab_close -> grab -> grab_close"),
+    // steps are visited by name, so the cycle is found from `grab` and reported at its key
+    assert_eq!(
+        e.message, "cycle in step references: grab -> grab_close -> grab",
         "{e}"
     );
-    assert!(e.line > 0);
+    let line = text.lines().position(|l| l == "  grab:").unwrap() + 1;
+    assert_eq!((e.line, e.column), (line, 3), "{e}");
+    assert_eq!(
+        e.to_string(),
+        format!("tasks/TapScoopPour.yaml:{line}:3: {}", e.message)
+    );
 
     let text = task_text("TapScoopPour").replace("      width: 40", "      width: 0");
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(e.line, line_of(&text, "width: 0"), "{e}");
+    assert_eq!((e.line, e.column), pos_of(&text, "width: 0"), "{e}");
     assert!(e.message.contains("width must be at least 1"), "{e}");
 
     let text = task_text("TapScoopPour").replace("      width: 40", "      width: -4");
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(e.line, line_of(&text, "width: -4"), "{e}");
+    // serde points at the value
+    let (line, col) = pos_of(&text, "width: -4");
+    assert_eq!((e.line, e.column), (line, col + "width: ".len()), "{e}");
+    assert_eq!(
+        e.message,
+        "steps.scoop_window.sliding_window.width: invalid type: integer `-4`, expected usize"
+    );
 
     let e = task("TapScoopPour")
         .configure(Some("papr"), &[])
@@ -138,20 +164,24 @@ fn semantic_errors_in_windows_history_and_profiles_have_lines() {
         "  poor: {back: tb + 15, forward: tf - 30}",
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(e.line, line_of(&text, "  poor: {back"), "{e}");
+    assert_eq!((e.line, e.column), pos_of(&text, "poor: {back"), "{e}");
     assert!(e.message.contains("window for unknown event `poor`"), "{e}");
     let text = task_text("TapScoopPour").replace("    params: {tb: 5}", "    params: {tbx: 5}");
     let e = task("TapScoopPour");
     let t = parse_task(&text, "TapScoopPour").unwrap(); // profiles are checked when chosen
     let err = t.configure(Some("function_defaults"), &[]).unwrap_err();
-    assert_eq!(err.line, line_of(&text, "tbx: 5"), "{err}");
+    assert_eq!((err.line, err.column), pos_of(&text, "tbx: 5"), "{err}");
     assert!(err.message.contains("unknown parameter `tbx`"), "{err}");
     let text = task_text("TapScoopPour").replace(
         "  grab: {back: tb - 5, forward: tf - 30}",
         "  grab: {back: grab - 5, forward: tf - 30}",
     );
     let err = parse_task(&text, "TapScoopPour").unwrap_err();
-    assert_eq!(err.line, line_of(&text, "back: grab - 5"), "{err}");
+    assert_eq!(
+        (err.line, err.column),
+        pos_of(&text, "back: grab - 5"),
+        "{err}"
+    );
     assert!(err.message.contains("`grab` is not a parameter"), "{err}");
     assert!(
         e.describe().contains("scooped beans")

@@ -4,7 +4,9 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use unimem::label::{label_signals, LabelOptions, Labeler, RawColumn, RawEpisode, Signals, Task};
+use unimem::label::{
+    label_signals, EpisodeLabels, LabelOptions, Labeler, RawColumn, RawEpisode, Signals, Task,
+};
 
 fn signals(n: usize, pairs: &[(&str, Vec<f64>)]) -> Signals {
     let mut map = BTreeMap::new();
@@ -29,18 +31,20 @@ fn task(body: &str) -> Task {
     Task::parse(&text, Path::new("tasks/T.yaml")).unwrap_or_else(|e| panic!("{e}\n{text}"))
 }
 
-fn frames(t: &Task, s: &Signals) -> BTreeMap<String, Option<usize>> {
-    label_signals(t, s, &LabelOptions { diagnostics: true })
-        .unwrap()
-        .diagnostics
-        .unwrap()
-        .frames
+/// The engine's diagnostics for `steps` (YAML lines under `steps:`) emitted at `emit`, with
+/// `params` (a YAML mapping) and zero-width windows.
+fn run(params: &str, steps: &str, emit: &str, s: &Signals) -> EpisodeLabels {
+    let t = task(&format!(
+        "params: {params}\nsteps:\n{steps}emit: [{emit}]\nwindows: {{default: {{back: 1, forward: 1}}}}\n"
+    ));
+    label_signals(&t, s, &LabelOptions { diagnostics: true }).unwrap()
 }
 
-#[test]
-fn every_frame_primitive_through_the_engine() {
+// ---- frame primitives on one rising-then-falling signal and a gripper-like step ----
+
+/// a: 0, 3, …, 27 (frames 0–9) then 27, 24, …, 0 (frames 10–19); b: +1 on [5, 15), else -1.
+fn ramp_and_step() -> Signals {
     let n = 20;
-    // a: 0..19 rising then falling; b: a gripper-like step
     let a: Vec<f64> = (0..n)
         .map(|i| {
             if i < 10 {
@@ -53,76 +57,201 @@ fn every_frame_primitive_through_the_engine() {
     let b: Vec<f64> = (0..n)
         .map(|i| if (5..15).contains(&i) { 1.0 } else { -1.0 })
         .collect();
-    let t = task(
-        r#"params: {k0: 0}
-steps:
-  flips: {sign_flips: {signal: b, edge: neg_to_pos}}
+    signals(n, &[("a", a), ("b", b)])
+}
+
+/// [`run`] on [`ramp_and_step`]: the frames found, by step.
+fn ramp_frames(steps: &str, emit_at: &str) -> BTreeMap<String, Option<usize>> {
+    let emit = format!("{{event: e0, at: {emit_at}}}");
+    run("{k0: 0}", steps, &emit, &ramp_and_step())
+        .diagnostics
+        .unwrap()
+        .frames
+}
+
+const FLIPS: &str = "  flips: {sign_flips: {signal: b, edge: neg_to_pos}}
   unflips: {sign_flips: {signal: b, edge: pos_to_neg}}
-  first_flip: {nth: {list: flips, k: k0}}
-  next_unflip: {first_after: {list: unflips, after: first_flip}}
-  peak: {argmax: {signal: a}}
-  low_late: {argmin: {signal: a, from: peak}}
-  masked: {argmax: {signal: a, where: [{signal: b, lt: 0}]}}
-  band: {extremum_band: {signal: a, extremum: max, band: 6}}
-  leave: {first_where: {from: peak, where: [{signal: a, lt: band}]}}
-  never: {first_where: {where: [{signal: a, gt: 1000}], default: n - 1}}
-  near0: {first_where: {from: 1, where: [{signal: a, relative_to: 0, abs: true, le: 3}]}}
-  back: {return_to_start: {signal: a, after: peak, tol: 3}}
-  tail: {from_end: {frames: 5}}
-  shifted: {offset: {at: peak, add: 30}}
-  shifted_lo: {offset: {at: peak, add: -30}}
-  rp: {rise_peak: {signal: a, start: 0, min_rise: 10, drop_tol: 4}}
-  onset: {rise_onset: {signal: a, start: 0, min_rise: 10, base_band: 3, drop_tol: 4}}
-  half: {value: "band / 2"}
-  halfway: {frame: "round(half / 3)"}
-emit: [{event: e0, at: peak}, {event: e1, at: tail}]
-windows: {default: {back: 1, forward: 1}}
-"#,
+";
+const PEAK: &str = "  peak: {argmax: {signal: a}}\n";
+const BAND: &str = "  band: {extremum_band: {signal: a, extremum: max, band: 6}}\n";
+
+#[test]
+fn sign_flips() {
+    let d = run("{k0: 0}", FLIPS, "{event: e0, at: flips}", &ramp_and_step())
+        .diagnostics
+        .unwrap();
+    assert_eq!(d.lists["flips"], vec![5]);
+    assert_eq!(d.lists["unflips"], vec![15]);
+}
+
+#[test]
+fn nth() {
+    let f = ramp_frames(
+        &format!("{FLIPS}  first_flip: {{nth: {{list: flips, k: k0}}}}\n"),
+        "first_flip",
     );
-    let s = signals(n, &[("a", a.clone()), ("b", b.clone())]);
-    let f = frames(&t, &s);
     assert_eq!(f["first_flip"], Some(5));
+}
+
+#[test]
+fn first_after() {
+    let f = ramp_frames(
+        &format!(
+            "{FLIPS}  first_flip: {{nth: {{list: flips, k: k0}}}}
+  next_unflip: {{first_after: {{list: unflips, after: first_flip}}}}
+"
+        ),
+        "next_unflip",
+    );
     assert_eq!(f["next_unflip"], Some(15));
+}
+
+#[test]
+fn argmax() {
+    let f = ramp_frames(
+        &format!("{PEAK}  masked: {{argmax: {{signal: a, where: [{{signal: b, lt: 0}}]}}}}\n"),
+        "peak",
+    );
     assert_eq!(f["peak"], Some(9)); // tie 9/10 (27 each): the first
-    assert_eq!(f["low_late"], Some(19));
     assert_eq!(f["masked"], Some(4)); // b < 0 outside [5, 15)
+}
+
+#[test]
+fn argmin() {
+    let f = ramp_frames(
+        &format!("{PEAK}  low_late: {{argmin: {{signal: a, from: peak}}}}\n"),
+        "low_late",
+    );
+    assert_eq!(f["low_late"], Some(19));
+}
+
+#[test]
+fn extremum_band() {
+    let d = run(
+        "{k0: 0}",
+        &format!("{PEAK}{BAND}"),
+        "{event: e0, at: peak}",
+        &ramp_and_step(),
+    )
+    .diagnostics
+    .unwrap();
+    assert_eq!(d.values["band"], Some(21.0)); // max 27 - 6
+}
+
+#[test]
+fn first_where() {
+    let f = ramp_frames(
+        &format!(
+            "{PEAK}{BAND}  leave: {{first_where: {{from: peak, where: [{{signal: a, lt: band}}]}}}}
+  never: {{first_where: {{where: [{{signal: a, gt: 1000}}], default: n - 1}}}}
+  near0: {{first_where: {{from: 1, where: [{{signal: a, relative_to: 0, abs: true, le: 3}}]}}}}
+"
+        ),
+        "leave",
+    );
     assert_eq!(f["leave"], Some(13)); // a < 27 - 6 = 21 after the peak (a[12] = 21 is not < 21)
     assert_eq!(f["never"], Some(19));
     assert_eq!(f["near0"], Some(1)); // |3 - 0| <= 3
+}
+
+#[test]
+fn return_to_start() {
+    let f = ramp_frames(
+        &format!("{PEAK}  back: {{return_to_start: {{signal: a, after: peak, tol: 3}}}}\n"),
+        "back",
+    );
     assert_eq!(f["back"], Some(18)); // |a - a[0]| <= 3 after 9: a[18] = 3
+}
+
+#[test]
+fn from_end() {
+    let f = ramp_frames("  tail: {from_end: {frames: 5}}\n", "tail");
     assert_eq!(f["tail"], Some(15));
+}
+
+#[test]
+fn offset() {
+    let f = ramp_frames(
+        &format!(
+            "{PEAK}  shifted: {{offset: {{at: peak, add: 30}}}}
+  shifted_lo: {{offset: {{at: peak, add: -30}}}}
+"
+        ),
+        "shifted",
+    );
     assert_eq!(f["shifted"], Some(19)); // clamped to n-1
     assert_eq!(f["shifted_lo"], Some(0));
-    assert_eq!(f["rp"], Some(9));
-    assert_eq!(f["onset"], Some(1)); // valley 0, band 3: last frame <= 3 before the apex
-    assert_eq!(f["halfway"], Some(4)); // band 21 → 10.5 → /3 → 3.5 → round 4
-                                       // activity stop, settle, lift apex, plateau, crossings, run start on their own signals
-    let t = task(
-        r#"steps:
-  closes: {threshold_crossings: {signal: a, threshold: 0.5, edge: close}}
-  opens: {threshold_crossings: {signal: a, threshold: 0.5, edge: open}}
-  plat: {plateau: {signal: a, at: "closes[0]", length: 10, tol: 0.05}}
-  apex: {lift_apex: {signal: b, after: 0}}
-  still: {settle: {signal: b, after: apex, tol: 0.0}}
-  stop: {activity_stop: {signals: [b], anchor: still, after: 0, width: 40, threshold: 0.1}}
-  fall: {run_start: {from: 0, run: {signal: b, lt: 0, length: 2}, net: {signal: a, rise: 0.1}}}
-emit: [{event: e0, at: plat}, {event: e1, at: "opens"}]
-windows: {default: {back: 0, forward: 0}}
-"#,
+}
+
+#[test]
+fn rise_peak() {
+    let f = ramp_frames(
+        "  rp: {rise_peak: {signal: a, start: 0, min_rise: 10, drop_tol: 4}}\n",
+        "rp",
     );
+    assert_eq!(f["rp"], Some(9));
+}
+
+#[test]
+fn rise_onset() {
+    let f = ramp_frames(
+        "  onset: {rise_onset: {signal: a, start: 0, min_rise: 10, base_band: 3, drop_tol: 4}}\n",
+        "onset",
+    );
+    assert_eq!(f["onset"], Some(1)); // valley 0, band 3: last frame <= 3 before the apex
+}
+
+#[test]
+fn value_and_frame_expressions() {
+    let d = run(
+        "{k0: 0}",
+        &format!(
+            "{PEAK}{BAND}  half: {{value: \"band / 2\"}}
+  halfway: {{frame: \"round(half / 3)\"}}
+"
+        ),
+        "{event: e0, at: halfway}",
+        &ramp_and_step(),
+    )
+    .diagnostics
+    .unwrap();
+    assert_eq!(d.values["half"], Some(10.5));
+    assert_eq!(d.frames["halfway"], Some(4)); // band 21 → 10.5 → /3 → 3.5 → round 4
+}
+
+// ---- activity stop, settle, lift apex, plateau, crossings, run start on their own signals ----
+
+fn short_signals() -> Signals {
     let a = vec![0.0, 0.0, 0.6, 0.9, 1.0, 1.0, 0.2, 0.2, 0.9, 0.1];
     let b = vec![0.0, 1.0, 1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    let s = signals(10, &[("a", a), ("b", b)]);
-    let r = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
-    let d = r.diagnostics.unwrap();
+    signals(10, &[("a", a), ("b", b)])
+}
+
+fn short_run(steps: &str, emit_at: &str) -> EpisodeLabels {
+    let t = task(&format!(
+        "steps:\n{steps}emit: [{{event: e0, at: {emit_at}}}]\nwindows: {{default: {{back: 0, forward: 0}}}}\n"
+    ));
+    label_signals(&t, &short_signals(), &LabelOptions { diagnostics: true }).unwrap()
+}
+
+const CLOSES: &str = "  closes: {threshold_crossings: {signal: a, threshold: 0.5, edge: close}}\n";
+const APEX: &str = "  apex: {lift_apex: {signal: b, after: 0}}\n";
+const STILL: &str = "  still: {settle: {signal: b, after: apex, tol: 0.0}}\n";
+
+#[test]
+fn threshold_crossings() {
+    let t = task(&format!(
+        "steps:
+{CLOSES}  opens: {{threshold_crossings: {{signal: a, threshold: 0.5, edge: open}}}}
+emit: [{{event: e0, at: closes}}, {{event: e1, at: \"opens\"}}]
+windows: {{default: {{back: 0, forward: 0}}}}
+"
+    ));
+    let r = label_signals(&t, &short_signals(), &LabelOptions { diagnostics: true }).unwrap();
+    let d = r.diagnostics.as_ref().unwrap();
     assert_eq!(d.lists["closes"], vec![2, 8]);
     assert_eq!(d.lists["opens"], vec![6, 9]);
-    assert_eq!(d.frames["plat"], Some(4)); // max 1.0 in [2, 12): first >= 0.95
-    assert_eq!(d.frames["apex"], Some(3));
-    assert_eq!(d.frames["still"], Some(5));
-    assert_eq!(d.frames["stop"], Some(5)); // last |b| > 0.1 before 5 is 4 → 5
-    assert_eq!(d.frames["fall"], Some(2)); // b[3], b[4] < 0 and a[4] - a[2] = 0.4 >= 0.1
-                                           // frames-list emit: one event per crossing
+    // frames-list emit: one event per crossing
     let e1: Vec<usize> = r
         .events
         .iter()
@@ -130,6 +259,47 @@ windows: {default: {back: 0, forward: 0}}
         .map(|e| e.trigger)
         .collect();
     assert_eq!(e1, vec![6, 9]);
+}
+
+#[test]
+fn plateau() {
+    let r = short_run(
+        &format!("{CLOSES}  plat: {{plateau: {{signal: a, at: \"closes[0]\", length: 10, tol: 0.05}}}}\n"),
+        "plat",
+    );
+    assert_eq!(r.diagnostics.unwrap().frames["plat"], Some(4)); // max 1.0 in [2, 12): first >= 0.95
+}
+
+#[test]
+fn lift_apex() {
+    let r = short_run(APEX, "apex");
+    assert_eq!(r.diagnostics.unwrap().frames["apex"], Some(3));
+}
+
+#[test]
+fn settle() {
+    let r = short_run(&format!("{APEX}{STILL}"), "still");
+    assert_eq!(r.diagnostics.unwrap().frames["still"], Some(5));
+}
+
+#[test]
+fn activity_stop() {
+    let r = short_run(
+        &format!(
+            "{APEX}{STILL}  stop: {{activity_stop: {{signals: [b], anchor: still, after: 0, width: 40, threshold: 0.1}}}}\n"
+        ),
+        "stop",
+    );
+    assert_eq!(r.diagnostics.unwrap().frames["stop"], Some(5)); // last |b| > 0.1 before 5 is 4 → 5
+}
+
+#[test]
+fn run_start() {
+    let r = short_run(
+        "  fall: {run_start: {from: 0, run: {signal: b, lt: 0, length: 2}, net: {signal: a, rise: 0.1}}}\n",
+        "fall",
+    );
+    assert_eq!(r.diagnostics.unwrap().frames["fall"], Some(2)); // b[3], b[4] < 0 and a[4] - a[2] = 0.4 >= 0.1
 }
 
 #[test]

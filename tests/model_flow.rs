@@ -1,11 +1,18 @@
-//! Flow matching: time sampling, loss definition, and a few Adam steps on the tiny config.
+//! Flow matching: time sampling, loss definition, and a few Adam steps on the tiny config;
+//! LoRA on the expert's q/v trains the adapters only.
 
+use std::collections::{BTreeMap, BTreeSet};
+
+use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use unimem::model::flow::{flow_loss, flow_loss_sampled, sample_beta, sample_noise, FlowConfig};
+use unimem::model::lora::{apply_lora, count_adapters, LoraConfig, LoraPart};
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
+use unimem::train::config::OptimConfig;
+use unimem::train::optim::{AdamW, GradAccum};
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_data()
@@ -133,36 +140,155 @@ fn loss_decreases_with_adam() {
     assert!(l.is_finite());
 }
 
+/// Every float parameter by module path (as the trainer keys them): trainable flag and the
+/// f32 bit patterns of its stored value (a LoRA-adapted weight's frozen base, its factors apart).
+#[derive(Default)]
+struct Snapshot {
+    path: Vec<String>,
+    params: BTreeMap<String, (bool, Vec<u32>)>,
+}
+
+impl ModuleVisitor for Snapshot {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        let trainable = t.is_require_grad();
+        let bits = t
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect();
+        self.params.insert(self.path.join("."), (trainable, bits));
+    }
+}
+
+fn snapshot(m: &Pi05) -> BTreeMap<String, (bool, Vec<u32>)> {
+    let mut s = Snapshot::default();
+    m.visit(&mut s);
+    s.params
+}
+
 #[test]
 fn lora_on_expert_q_v_trains_adapters_only() {
-    use burn::module::{Lora, Module, ParamGroup};
+    // the project's LoRA (model::lora, as `unimem train` applies it) on lerobot's default pi05
+    // PEFT targets, the expert's q/v projections, with vision and action projections frozen too;
+    // one optimizer step as the trainer takes it (GradAccum + AdamW, keyed by module path)
     let d = Device::flex().autodiff();
     let cfg = Pi05Config::tiny();
-    let base = Pi05::random(&cfg, 13, &d).unwrap();
-    let before = base.export();
-    // lerobot's default pi05 PEFT targets: expert q/v projections
-    let group = ParamGroup::from_regex(r"^expert\.layers\.\d+\.block\.(q|v)\.weight$").unwrap();
-    let mut model = base.apply_lora(Lora::new(4, 4.0).set_param_group(group));
+    let lc = LoraConfig {
+        gemma: None,
+        expert: Some(LoraPart {
+            rank: 4,
+            alpha: 4.0,
+            targets: vec!["q".into(), "v".into()],
+        }),
+        train_vision: false,
+        train_action_projections: false,
+        ..LoraConfig::default()
+    };
+    let mut model = apply_lora(Pi05::random(&cfg, 13, &d).unwrap(), &lc).unwrap();
+    assert_eq!(count_adapters(&model), 2 * cfg.expert.depth);
+    let adapters: BTreeSet<String> = (0..cfg.expert.depth)
+        .flat_map(|i| {
+            [
+                "q.weight.lora.a",
+                "q.weight.lora.b",
+                "v.weight.lora.a",
+                "v.weight.lora.b",
+            ]
+            .map(|p| format!("expert.layers.{i}.block.{p}"))
+        })
+        .collect();
+    let before = snapshot(&model);
+    // the frozen tensors are in the snapshot, the adapted q/v bases under their own paths
+    for k in [
+        "expert.layers.0.block.q.weight",
+        "expert.layers.0.block.k.weight",
+        "gemma.layers.0.block.q.weight",
+        "gemma.embed",
+        "siglip.patch.weight",
+        "expert.action_in.weight",
+    ] {
+        assert_eq!(before.get(k).map(|p| p.0), Some(false), "{k}");
+    }
+    let trainable: BTreeSet<String> = before
+        .iter()
+        .filter(|(_, (t, _))| *t)
+        .map(|(k, _)| k.clone())
+        .collect();
+    assert_eq!(trainable, adapters, "trainable parameters");
     let inp = synthetic_inputs(&cfg, 2, 6, &d).unwrap();
     let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
     let mut rng = ChaCha8Rng::seed_from_u64(21);
     let actions = sample_noise(&mut rng, shape, &d).mul_scalar(0.5);
     let noise = sample_noise(&mut rng, shape, &d);
-    let mut opt = AdamConfig::new().init();
+    let mut opt = AdamW::new(OptimConfig {
+        peak_lr: 5e-3,
+        warmup_steps: 0,
+        decay_steps: 0,
+        end_lr: 5e-3,
+        ..OptimConfig::default()
+    });
     let mut losses = Vec::new();
-    for _ in 0..6 {
+    for step in 0..6 {
         let loss = flow_loss(&model, &inp, actions.clone(), noise.clone(), &[0.4, 0.7])
             .unwrap()
             .loss;
         losses.push(scalar(loss.clone()));
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = opt.step(5e-3, model, grads);
+        let raw = loss.backward();
+        let mut acc = GradAccum::default();
+        acc.add(&model, &raw);
+        if step == 0 {
+            // gradients reach exactly the adapter factors, each of them nonzero ...
+            let got: BTreeSet<String> = acc.grads.keys().cloned().collect();
+            assert_eq!(got, adapters, "parameters with gradients");
+            for (k, g) in &acc.grads {
+                let s = g.clone().abs().sum().into_scalar::<f32>();
+                assert!(s > 0.0 && s.is_finite(), "{k}: |grad| sums to {s}");
+            }
+            // ... and none reaches a frozen tensor, the adapted q/v bases included
+            let q = &model.expert.layers[0].block.q.weight;
+            assert!(q.base().grad(&raw).is_none(), "grad for the q base");
+            assert!(q.adapter().unwrap().a.val().grad(&raw).is_some());
+            let frozen = [
+                model.expert.layers[0].block.k.weight.val(),
+                model.gemma.layers[0].block.q.weight.val(),
+                model.siglip.patch.weight.val(),
+                model.expert.action_in.weight.val(),
+            ];
+            for (i, t) in frozen.iter().enumerate() {
+                assert!(t.grad(&raw).is_none(), "frozen tensor {i} has a gradient");
+            }
+        }
+        let (m, info) = opt.step(model, &acc, "head.").unwrap();
+        assert_eq!(info.updated, adapters.len(), "step {step}");
+        model = m;
     }
     assert!(losses[5] < losses[0], "losses {losses:?}");
-    // frozen weights are untouched (the export reads the base parameters)
-    let after = model.export();
-    let key = "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj.weight";
-    assert_eq!(before.map[key], after.map[key]);
+    // after the steps: the same parameters with the same flags; every adapter factor moved,
+    // everything else (the bases of the adapted weights included) is bitwise unchanged
+    let after = snapshot(&model);
+    assert_eq!(
+        after.keys().collect::<Vec<_>>(),
+        before.keys().collect::<Vec<_>>()
+    );
+    for (k, (trainable, bits)) in &after {
+        let (trainable0, bits0) = &before[k];
+        assert_eq!(trainable, trainable0, "{k}: trainable flag");
+        if adapters.contains(k) {
+            assert_ne!(bits, bits0, "{k} did not train");
+        } else {
+            assert!(bits == bits0, "{k} changed");
+        }
+    }
 }
 
 #[test]

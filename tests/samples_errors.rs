@@ -55,16 +55,40 @@ fn decisive_range_with_unknown_event_fails_at_load_with_its_line() {
 
 #[test]
 fn every_shipped_config_loads_against_its_task() {
-    let dir = root().join("configs/samples");
-    let mut n = 0;
-    for e in std::fs::read_dir(&dir).unwrap() {
-        let p = e.unwrap().path();
+    // (config, K = num_frames, the events its decisive ranges follow): one per paper task
+    let want: [(&str, usize, &[&str]); 9] = [
+        ("BeanScoop", 4, &["pour"]),
+        ("HammerMeasure", 4, &[]),
+        ("OccludedTap", 3, &["retract"]),
+        ("PlateRecall", 3, &[]),
+        ("TableClean", 4, &[]),
+        ("TapScoopPour", 4, &["scoop"]),
+        ("UpDown", 3, &[]),
+        ("UpDown3Times", 3, &["place"]),
+        ("UpDownSpatial", 3, &[]),
+    ];
+    let stems = |dir: &str| {
+        let mut v: Vec<String> = std::fs::read_dir(root().join(dir))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "yaml"))
+            .map(|p| p.file_stem().unwrap().to_str().unwrap().to_string())
+            .collect();
+        v.sort();
+        v
+    };
+    let names: Vec<String> = want.iter().map(|w| w.0.to_string()).collect();
+    assert_eq!(stems("configs/samples"), names);
+    assert_eq!(stems("tasks"), names, "one sample config per task");
+    for (name, k, after) in want {
+        let p = root().join("configs/samples").join(format!("{name}.yaml"));
         let c = unimem::cli::samples::resolve_config(None, Some(&p), Some(&root().join("tasks")))
-            .unwrap();
-        assert_eq!(c.task.as_deref(), p.file_stem().and_then(|s| s.to_str()));
-        n += 1;
+            .unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        assert_eq!(c.task.as_deref(), Some(name));
+        assert_eq!(c.num_frames, k, "{name}");
+        let got: Vec<&str> = c.decisive.iter().map(|d| d.after.as_str()).collect();
+        assert_eq!(got, after, "{name}");
     }
-    assert!(n >= 2);
 }
 
 fn corrupt_copy() -> (tempfile::TempDir, std::path::PathBuf) {

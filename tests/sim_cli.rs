@@ -25,20 +25,34 @@ fn sim_check_runs_a_scored_demo() {
 
 #[test]
 fn sim_errors_are_clear() {
+    // a missing interpreter: refused before anything runs, with the fix
     let out = unimem()
         .args(["sim", "--python", "/nonexistent/python", "check"])
         .output()
         .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("setup.sh"));
+    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(
+        String::from_utf8_lossy(&out.stderr),
+        "error: /nonexistent/python missing: run ./setup.sh (it creates sim/.venv with robosuite \
+         1.5.2 and mujoco 3.3.7), or pass --python\n"
+    );
+    assert!(out.stdout.is_empty());
+    // the package refuses an unknown task (argparse, exit 2): its message reaches the caller's
+    // stderr, and unimem names the subcommand and the status it passed on
     let out = unimem()
         .args(["sim", "check", "--task", "NoSuchTask", "--episodes", "1"])
         .output()
         .unwrap();
-    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(
-        String::from_utf8_lossy(&out.stderr).contains("exited"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        err.contains(
+            "python -m unimem_sim check: error: argument --task: invalid choice: 'NoSuchTask'"
+        ),
+        "{err}"
+    );
+    assert!(
+        err.ends_with("\nerror: unimem_sim check exited with exit status: 2\n"),
+        "{err}"
     );
 }
