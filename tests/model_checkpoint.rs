@@ -83,7 +83,7 @@ fn bf16_round_trip_equals_bf16_rounded_weights() {
         .all(|(_, v)| v.dtype() == safetensors::Dtype::BF16));
     let (m2, _) = load_pi05(&p, &cfg, &d, &LoadOptions::default()).unwrap();
     // reference: the same weights rounded to bf16 on the host
-    let mut w = m.export();
+    let mut w = m.export().unwrap();
     for (_, data) in w.map.values_mut() {
         for x in data.iter_mut() {
             *x = half::bf16::from_f32(*x).to_f32();
@@ -186,7 +186,7 @@ fn tied_embedding_under_lm_head_and_unused_expert_head() {
         rep.ignored,
         vec!["model.paligemma_with_expert.gemma_expert.lm_head.weight".to_string()]
     );
-    let got = m.export().map.remove(EMBED).unwrap().1;
+    let got = m.export().unwrap().map.remove(EMBED).unwrap().1;
     let want: Vec<f32> = d
         .iter()
         .map(|x| half::bf16::from_f32(*x).to_f32())
@@ -251,6 +251,6 @@ fn bf16_compute_is_close_to_f32_and_really_bf16() {
     );
     eprintln!("bf16 vs f32 actions: max |diff| {diff:.3e}, max |a| {scale:.2}");
     // the exported weights of a bf16 model are its bf16 values, readable as f32
-    let w = mb.export();
+    let w = mb.export().unwrap();
     assert_eq!(w.map.len(), cfg.specs().len());
 }

@@ -41,7 +41,7 @@ fn tiny_model() -> (Pi05Config, Pi05) {
 fn spec_table_matches_exported_parameters() {
     let (cfg, m) = tiny_model();
     let specs = cfg.specs();
-    let w = m.export();
+    let w = m.export().unwrap();
     assert_eq!(w.map.len(), specs.len());
     // every tensor is a registered burn parameter (trainable, saved, moved with the module)
     use burn::module::Module;
@@ -101,7 +101,7 @@ fn embedding_is_scaled_by_sqrt_width_once() {
     let d = dev();
     let ids = Tensor::<2, Int>::from_data(TensorData::new(vec![5i64, 9], [1, 2]), &d);
     let e = vec3(m.gemma.embed_tokens(ids));
-    let table = m.export();
+    let table = m.export().unwrap();
     let (_, tab) =
         &table.map["paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"];
     let w = cfg.gemma.width;

@@ -274,7 +274,7 @@ fn merged_equals_unmerged_and_adapters_round_trip() {
         "merged vs unmerged: {}",
         maxdiff(&mv, &adapted)
     );
-    let mut w = merged.export();
+    let mut w = merged.export().unwrap();
     let rebuilt = Pi05::from_weights(&cfg, &mut w, &d).unwrap();
     assert!(maxdiff(&v_t(&rebuilt, &inp, x), &mv) < 1e-6);
 }

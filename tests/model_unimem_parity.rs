@@ -63,7 +63,7 @@ fn make_unimem_fixture() {
     .unwrap();
     let head = EventHead::random(&head_cfg(), 41, &d).unwrap();
     let mut w = Weights::default();
-    head.export(&mut w);
+    head.export(&mut w).unwrap();
     let mut map = TensorMap::new();
     for (k, (s, v)) in w.map {
         map.insert(k, HostTensor::f32(s, v));

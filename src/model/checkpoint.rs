@@ -342,7 +342,7 @@ pub fn save_weights(path: &Path, w: &Weights, layout: KeyLayout, dtype: StoreDty
 }
 
 pub fn save_pi05(model: &Pi05, path: &Path, layout: KeyLayout, dtype: StoreDtype) -> Result<()> {
-    let w = model.export();
+    let w = model.export()?;
     let expected = model.cfg.specs().len();
     if w.map.len() != expected {
         bail!(

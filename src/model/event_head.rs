@@ -161,11 +161,12 @@ impl EventHead {
         Self::from_weights(cfg, &mut w, device)
     }
 
-    pub fn export(&self, w: &mut Weights) {
-        w.put_linear(&format!("{HEAD_PREFIX}.fc1"), &self.fc1);
-        w.put_layer_norm(&format!("{HEAD_PREFIX}.norm"), &self.norm);
-        w.put_linear(&format!("{HEAD_PREFIX}.fc2"), &self.fc2);
-        w.put_linear(&format!("{HEAD_PREFIX}.out"), &self.out);
+    pub fn export(&self, w: &mut Weights) -> Result<()> {
+        w.put_linear(&format!("{HEAD_PREFIX}.fc1"), &self.fc1)?;
+        w.put_layer_norm(&format!("{HEAD_PREFIX}.norm"), &self.norm)?;
+        w.put_linear(&format!("{HEAD_PREFIX}.fc2"), &self.fc2)?;
+        w.put_linear(&format!("{HEAD_PREFIX}.out"), &self.out)?;
+        Ok(())
     }
 
     /// `z: [B, d_in]` -> logits `[B, |E|+1]` (f32). Dropout runs only when `dropout_rng` is given

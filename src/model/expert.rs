@@ -202,21 +202,22 @@ impl ActionExpert {
         })
     }
 
-    pub fn export(&self, prefix: &str, top: &str, w: &mut Weights) {
+    pub fn export(&self, prefix: &str, top: &str, w: &mut Weights) -> Result<()> {
         for (i, l) in self.layers.iter().enumerate() {
             let k = format!("{prefix}.layers.{i}");
-            w.put_linear(&format!("{k}.input_layernorm.dense"), &l.pre_attn.dense);
-            l.block.export(&k, w);
+            w.put_linear(&format!("{k}.input_layernorm.dense"), &l.pre_attn.dense)?;
+            l.block.export(&k, w)?;
             w.put_linear(
                 &format!("{k}.post_attention_layernorm.dense"),
                 &l.pre_ffw.dense,
-            );
+            )?;
         }
-        w.put_linear(&format!("{prefix}.norm.dense"), &self.norm.dense);
-        w.put_linear(&format!("{top}action_in_proj"), &self.action_in);
-        w.put_linear(&format!("{top}action_out_proj"), &self.action_out);
-        w.put_linear(&format!("{top}time_mlp_in"), &self.time_in);
-        w.put_linear(&format!("{top}time_mlp_out"), &self.time_out);
+        w.put_linear(&format!("{prefix}.norm.dense"), &self.norm.dense)?;
+        w.put_linear(&format!("{top}action_in_proj"), &self.action_in)?;
+        w.put_linear(&format!("{top}action_out_proj"), &self.action_out)?;
+        w.put_linear(&format!("{top}time_mlp_in"), &self.time_in)?;
+        w.put_linear(&format!("{top}time_mlp_out"), &self.time_out)?;
+        Ok(())
     }
 
     /// Time condition `swish(time_mlp_out(swish(time_mlp_in(sincos(t)))))`, `[B, W]`.

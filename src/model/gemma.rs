@@ -162,14 +162,15 @@ impl GemmaBlock {
         })
     }
 
-    pub fn export(&self, l: &str, w: &mut Weights) {
-        w.put_linear(&format!("{l}.self_attn.q_proj"), &self.q);
-        w.put_linear(&format!("{l}.self_attn.k_proj"), &self.k);
-        w.put_linear(&format!("{l}.self_attn.v_proj"), &self.v);
-        w.put_linear(&format!("{l}.self_attn.o_proj"), &self.o);
-        w.put_linear(&format!("{l}.mlp.gate_proj"), &self.gate);
-        w.put_linear(&format!("{l}.mlp.up_proj"), &self.up);
-        w.put_linear(&format!("{l}.mlp.down_proj"), &self.down);
+    pub fn export(&self, l: &str, w: &mut Weights) -> Result<()> {
+        w.put_linear(&format!("{l}.self_attn.q_proj"), &self.q)?;
+        w.put_linear(&format!("{l}.self_attn.k_proj"), &self.k)?;
+        w.put_linear(&format!("{l}.self_attn.v_proj"), &self.v)?;
+        w.put_linear(&format!("{l}.self_attn.o_proj"), &self.o)?;
+        w.put_linear(&format!("{l}.mlp.gate_proj"), &self.gate)?;
+        w.put_linear(&format!("{l}.mlp.up_proj"), &self.up)?;
+        w.put_linear(&format!("{l}.mlp.down_proj"), &self.down)?;
+        Ok(())
     }
 
     /// Normed input `[B, S, W]` -> q (RoPE'd and scaled by `head_dim^-0.5`) `[B, Hq, S, Dh]`,
@@ -240,15 +241,16 @@ impl Gemma {
         })
     }
 
-    pub fn export(&self, prefix: &str, w: &mut Weights) {
-        w.put(format!("{prefix}.embed_tokens.weight"), self.embed.val());
+    pub fn export(&self, prefix: &str, w: &mut Weights) -> Result<()> {
+        w.put(format!("{prefix}.embed_tokens.weight"), self.embed.val())?;
         for (i, l) in self.layers.iter().enumerate() {
             let k = format!("{prefix}.layers.{i}");
-            w.put_rms(&format!("{k}.input_layernorm"), &l.pre_attn);
-            l.block.export(&k, w);
-            w.put_rms(&format!("{k}.post_attention_layernorm"), &l.pre_ffw);
+            w.put_rms(&format!("{k}.input_layernorm"), &l.pre_attn)?;
+            l.block.export(&k, w)?;
+            w.put_rms(&format!("{k}.post_attention_layernorm"), &l.pre_ffw)?;
         }
-        w.put_rms(&format!("{prefix}.norm"), &self.norm);
+        w.put_rms(&format!("{prefix}.norm"), &self.norm)?;
+        Ok(())
     }
 
     /// Token ids `[B, L]` -> embeddings `[B, L, W]`, multiplied by √W (once, here).

@@ -10,17 +10,13 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::checkpoint::{load_pi05, LoadOptions};
 use super::flow::{flow_loss, sample_actions};
 use super::pi05::{inputs_from_host, Pi05, Pi05Config, Pi05Inputs};
-use super::tensor_io::{get, read_tensors, write_tensors, HostTensor, TensorMap};
+use super::tensor_io::{get, host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
 
-fn host<const D: usize>(t: Tensor<D>) -> HostTensor {
-    let shape = t.dims().to_vec();
-    HostTensor::f32(
-        shape,
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap_or_default(),
-    )
+/// Adds an output tensor; a failed read names the output instead of writing an empty tensor.
+fn put<const D: usize>(out: &mut TensorMap, name: String, t: Tensor<D>) -> Result<()> {
+    let h = host_tensor(t, &name)?;
+    out.insert(name, h);
+    Ok(())
 }
 
 fn tensor3(t: &HostTensor, name: &str, device: &Device) -> Result<Tensor<3>> {
@@ -111,7 +107,7 @@ pub fn infer_map(
     let mut out = TensorMap::new();
     let actions = sample_actions(model, &inp, noise.clone(), cfg.flow.num_steps)
         .with_context(|| format!("sampling actions for {file}"))?;
-    out.insert("actions".into(), host(actions));
+    put(&mut out, "actions".into(), actions)?;
     let t: Vec<f32> = match map.get("t") {
         Some(t) => t.to_f32(),
         None => vec![1.0; b],
@@ -120,13 +116,13 @@ pub fn infer_map(
     if let Some(a) = map.get("actions") {
         let a = tensor3(a, "actions", device)?;
         let fl = flow_loss(model, &inp, a, noise.clone(), &t)?;
-        out.insert("v_t".into(), host(fl.v_t));
-        out.insert("x_t".into(), host(fl.x_t));
-        out.insert("loss".into(), host(fl.loss));
+        put(&mut out, "v_t".into(), fl.v_t)?;
+        put(&mut out, "x_t".into(), fl.x_t)?;
+        put(&mut out, "loss".into(), fl.loss)?;
     } else {
         let prefix = model.embed_prefix(&inp)?;
         let (v, _) = model.forward_full(&prefix, noise, &t, false)?;
-        out.insert("v_t".into(), host(v));
+        put(&mut out, "v_t".into(), v)?;
     }
     if trace {
         let prefix = model.embed_prefix(&inp)?;
@@ -139,12 +135,12 @@ pub fn infer_map(
             .flat_map(|r| r.iter().map(|&v| v as u8 as f32))
             .collect();
         let keep: Tensor<3> = Tensor::from_data(TensorData::new(keep, [b, p, 1]), device);
-        out.insert("vision".into(), host(prefix.vision));
+        put(&mut out, "vision".into(), prefix.vision)?;
         for (l, h) in po.prefix_hidden.into_iter().enumerate() {
-            out.insert(format!("prefix_hidden_{l}"), host(h * keep.clone()));
+            put(&mut out, format!("prefix_hidden_{l}"), h * keep.clone())?;
         }
         if let Some(x) = po.prefix {
-            out.insert("prefix_out".into(), host(x * keep));
+            put(&mut out, "prefix_out".into(), x * keep)?;
         }
     }
     Ok(out)

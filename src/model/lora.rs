@@ -25,7 +25,7 @@ use super::checkpoint::{EXPERT_PREFIX, LLM_PREFIX};
 use super::gemma::GemmaBlock;
 use super::layers::Linear;
 use super::pi05::Pi05;
-use super::tensor_io::{read_tensors, write_tensors, HostTensor, TensorMap};
+use super::tensor_io::{host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
 use super::weights::normal;
 
 /// Targets in a Gemma block: `q`, `kv` (= k and v), `k`, `v`, `o`, `gate`, `up`, `down`.
@@ -307,26 +307,33 @@ pub fn count_adapters(model: &Pi05) -> usize {
 /// `.lora_scale` `[1]` (α/r), f32.
 pub fn save_adapters(model: &Pi05, path: &Path) -> Result<usize> {
     let mut map = TensorMap::new();
-    let h = |t: Tensor<2>| {
-        let s = t.dims().to_vec();
-        HostTensor::f32(
-            s,
-            t.into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .unwrap_or_default(),
-        )
-    };
+    // The block walk takes an infallible callback; the first failed read is kept and returned.
+    let mut failed = None;
     for_each_block_linear(model, |_, key, l| {
-        if let Some(a) = l.weight.adapter() {
-            map.insert(format!("{key}.lora_a"), h(a.a.val()));
-            map.insert(format!("{key}.lora_b"), h(a.b.val()));
-            map.insert(
-                format!("{key}.lora_scale"),
-                HostTensor::f32(vec![1], vec![a.scale as f32]),
-            );
+        let Some(a) = l.weight.adapter() else {
+            return;
+        };
+        if failed.is_some() {
+            return;
+        }
+        let (ka, kb) = (format!("{key}.lora_a"), format!("{key}.lora_b"));
+        let read =
+            host_tensor(a.a.val(), &ka).and_then(|ta| Ok((ta, host_tensor(a.b.val(), &kb)?)));
+        match read {
+            Ok((ta, tb)) => {
+                map.insert(ka, ta);
+                map.insert(kb, tb);
+                map.insert(
+                    format!("{key}.lora_scale"),
+                    HostTensor::f32(vec![1], vec![a.scale as f32]),
+                );
+            }
+            Err(e) => failed = Some(e),
         }
     });
+    if let Some(e) = failed {
+        return Err(e.context(format!("saving adapters to {}", path.display())));
+    }
     ensure!(!map.is_empty(), "the model has no LoRA adapters to save");
     let n = map.len() / 3;
     write_tensors(path, &map).with_context(|| format!("writing adapters {}", path.display()))?;

@@ -295,12 +295,12 @@ impl Pi05 {
     }
 
     /// All parameters by openpi key, f32, PyTorch layout.
-    pub fn export(&self) -> Weights {
+    pub fn export(&self) -> Result<Weights> {
         let mut w = Weights::default();
-        self.siglip.export(VISION_PREFIX, PROJ_PREFIX, &mut w);
-        self.gemma.export(LLM_PREFIX, &mut w);
-        self.expert.export(EXPERT_PREFIX, TOP_PREFIX, &mut w);
-        w
+        self.siglip.export(VISION_PREFIX, PROJ_PREFIX, &mut w)?;
+        self.gemma.export(LLM_PREFIX, &mut w)?;
+        self.expert.export(EXPERT_PREFIX, TOP_PREFIX, &mut w)?;
+        Ok(w)
     }
 
     fn check_inputs(&self, inp: &Pi05Inputs) -> Result<()> {

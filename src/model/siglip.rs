@@ -200,32 +200,33 @@ impl Siglip {
         })
     }
 
-    pub fn export(&self, prefix: &str, proj_prefix: &str, w: &mut Weights) {
+    pub fn export(&self, prefix: &str, proj_prefix: &str, w: &mut Weights) -> Result<()> {
         let (d, p) = (self.cfg.width, self.cfg.patch_size);
         w.put(
             format!("{prefix}.embeddings.patch_embedding.weight"),
             self.patch.weight.val().transpose().reshape([d, 3, p, p]),
-        );
+        )?;
         if let Some(b) = &self.patch.bias {
-            w.put(format!("{prefix}.embeddings.patch_embedding.bias"), b.val());
+            w.put(format!("{prefix}.embeddings.patch_embedding.bias"), b.val())?;
         }
         w.put(
             format!("{prefix}.embeddings.position_embedding.weight"),
             self.pos.val(),
-        );
+        )?;
         for (i, l) in self.layers.iter().enumerate() {
             let k = format!("{prefix}.encoder.layers.{i}");
-            w.put_layer_norm(&format!("{k}.layer_norm1"), &l.ln1);
-            w.put_linear(&format!("{k}.self_attn.q_proj"), &l.q);
-            w.put_linear(&format!("{k}.self_attn.k_proj"), &l.k);
-            w.put_linear(&format!("{k}.self_attn.v_proj"), &l.v);
-            w.put_linear(&format!("{k}.self_attn.out_proj"), &l.o);
-            w.put_layer_norm(&format!("{k}.layer_norm2"), &l.ln2);
-            w.put_linear(&format!("{k}.mlp.fc1"), &l.fc1);
-            w.put_linear(&format!("{k}.mlp.fc2"), &l.fc2);
+            w.put_layer_norm(&format!("{k}.layer_norm1"), &l.ln1)?;
+            w.put_linear(&format!("{k}.self_attn.q_proj"), &l.q)?;
+            w.put_linear(&format!("{k}.self_attn.k_proj"), &l.k)?;
+            w.put_linear(&format!("{k}.self_attn.v_proj"), &l.v)?;
+            w.put_linear(&format!("{k}.self_attn.out_proj"), &l.o)?;
+            w.put_layer_norm(&format!("{k}.layer_norm2"), &l.ln2)?;
+            w.put_linear(&format!("{k}.mlp.fc1"), &l.fc1)?;
+            w.put_linear(&format!("{k}.mlp.fc2"), &l.fc2)?;
         }
-        w.put_layer_norm(&format!("{prefix}.post_layernorm"), &self.post_ln);
-        w.put_linear(proj_prefix, &self.proj);
+        w.put_layer_norm(&format!("{prefix}.post_layernorm"), &self.post_ln)?;
+        w.put_linear(proj_prefix, &self.proj)?;
+        Ok(())
     }
 
     /// `images: [N, 3, H, W]` in [-1, 1] -> tower output `[N, tokens, width]` (before projection).

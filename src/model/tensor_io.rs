@@ -3,7 +3,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
+use burn::tensor::{Tensor, TensorData};
 use safetensors::{Dtype, SafeTensors};
 
 #[derive(Clone, Debug, PartialEq)]
@@ -58,6 +59,38 @@ impl HostTensor {
 }
 
 pub type TensorMap = BTreeMap<String, HostTensor>;
+
+/// A tensor's values on the host as f32; `name` is what an error calls the tensor.
+///
+/// A failed read or conversion is an error, never an empty Vec: the caller stores the values
+/// under the tensor's shape, and an empty one would be written as a valid-looking tensor (or
+/// sliced out of range later).
+pub fn host_f32<const D: usize>(t: Tensor<D>, name: &str) -> Result<Vec<f32>> {
+    let data = t
+        .try_into_data()
+        .map_err(|e| anyhow!("tensor {name}: reading it from the device failed: {e}"))?;
+    data_f32(data, name)
+}
+
+/// [`host_f32`] for data already on the host.
+pub fn data_f32(data: TensorData, name: &str) -> Result<Vec<f32>> {
+    let (dtype, n) = (data.dtype(), data.num_elements());
+    let v = data
+        .try_into_vec_as::<f32>()
+        .map_err(|e| anyhow!("tensor {name}: its {dtype:?} values cannot be read as f32: {e}"))?;
+    ensure!(
+        v.len() == n,
+        "tensor {name}: read {} values, its shape holds {n}",
+        v.len()
+    );
+    Ok(v)
+}
+
+/// A tensor as an f32 [`HostTensor`] of the same shape (see [`host_f32`]).
+pub fn host_tensor<const D: usize>(t: Tensor<D>, name: &str) -> Result<HostTensor> {
+    let shape = t.dims().to_vec();
+    Ok(HostTensor::f32(shape, host_f32(t, name)?))
+}
 
 pub fn write_tensors(path: &Path, map: &TensorMap) -> Result<()> {
     let mut bufs = Vec::with_capacity(map.len());
@@ -156,4 +189,34 @@ pub fn get<'a>(map: &'a TensorMap, name: &str, file: &str) -> Result<&'a HostTen
             map.keys().cloned().collect::<Vec<_>>().join(", ")
         )
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::quantization::QuantScheme;
+    use burn::tensor::{DType, Device};
+
+    #[test]
+    fn host_f32_reads_a_float_tensor() {
+        let d = Device::flex();
+        let t = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, -2.0, 3.5, 0.0], [2, 2]), &d);
+        let h = host_tensor(t, "x").unwrap();
+        assert_eq!(h, HostTensor::f32(vec![2, 2], vec![1.0, -2.0, 3.5, 0.0]));
+    }
+
+    /// Quantized values have no f32 cast. The old `.convert::<f32>().try_into_vec::<f32>()
+    /// .unwrap_or_default()` panicked in `convert` on them, and any `try_into_vec` failure became
+    /// an empty Vec stored under the full shape.
+    #[test]
+    fn unreadable_dtype_is_an_error_naming_the_tensor() {
+        let q =
+            TensorData::from_bytes_vec(vec![0u8; 8], [4], DType::QFloat(QuantScheme::default()));
+        let e = format!(
+            "{:#}",
+            data_f32(q, "expert.layers.0.q_proj.lora_a").unwrap_err()
+        );
+        assert!(e.contains("tensor expert.layers.0.q_proj.lora_a"), "{e}");
+        assert!(e.contains("QFloat"), "{e}");
+    }
 }

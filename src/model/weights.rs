@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::layers::{GemmaRmsNorm, LayerNorm, Linear};
+use super::tensor_io::host_f32;
 
 /// What a parameter is; decides the random init and the transposition on load/save.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -179,30 +180,30 @@ impl Weights {
 
     // --- export side ---
 
-    pub fn put<const D: usize>(&mut self, key: impl Into<String>, t: Tensor<D>) {
+    /// Stores `t` under `key`; a tensor that cannot be read back as f32 is an error naming `key`.
+    pub fn put<const D: usize>(&mut self, key: impl Into<String>, t: Tensor<D>) -> Result<()> {
+        let key = key.into();
         let shape = t.dims().to_vec();
-        let data = t
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap_or_default();
+        let data = host_f32(t, &key)?;
         self.insert(key, shape, data);
+        Ok(())
     }
 
-    pub fn put_linear(&mut self, prefix: &str, l: &Linear) {
-        self.put(format!("{prefix}.weight"), l.weight.val().transpose());
+    pub fn put_linear(&mut self, prefix: &str, l: &Linear) -> Result<()> {
+        self.put(format!("{prefix}.weight"), l.weight.val().transpose())?;
         if let Some(b) = &l.bias {
-            self.put(format!("{prefix}.bias"), b.val());
+            self.put(format!("{prefix}.bias"), b.val())?;
         }
+        Ok(())
     }
 
-    pub fn put_rms(&mut self, prefix: &str, n: &GemmaRmsNorm) {
-        self.put(format!("{prefix}.weight"), n.weight.val());
+    pub fn put_rms(&mut self, prefix: &str, n: &GemmaRmsNorm) -> Result<()> {
+        self.put(format!("{prefix}.weight"), n.weight.val())
     }
 
-    pub fn put_layer_norm(&mut self, prefix: &str, n: &LayerNorm) {
-        self.put(format!("{prefix}.weight"), n.weight.val());
-        self.put(format!("{prefix}.bias"), n.bias.val());
+    pub fn put_layer_norm(&mut self, prefix: &str, n: &LayerNorm) -> Result<()> {
+        self.put(format!("{prefix}.weight"), n.weight.val())?;
+        self.put(format!("{prefix}.bias"), n.bias.val())
     }
 
     /// Random weights for every spec, reproducible from `seed` (each key has its own stream,

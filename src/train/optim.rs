@@ -9,7 +9,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Gradients, Tensor, TensorData};
 
 use super::config::OptimConfig;
-use crate::model::tensor_io::{HostTensor, TensorMap};
+use crate::model::tensor_io::{host_f32, host_tensor, HostTensor, TensorMap};
 
 /// optax `warmup_cosine_decay_schedule(init = peak/(warmup+1), peak, warmup, decay_steps, end)`,
 /// evaluated at the 0-based optimizer step.
@@ -25,13 +25,6 @@ pub fn learning_rate(o: &OptimConfig, step: u64) -> f64 {
     let t = ((step - o.warmup_steps) as f64 / span as f64).min(1.0);
     let cos = 0.5 * (1.0 + (std::f64::consts::PI * t).cos());
     o.end_lr + (o.peak_lr - o.end_lr) * cos
-}
-
-fn host(t: Tensor<1>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .unwrap_or_default()
 }
 
 /// Path-tracking helper shared by the visitors and mappers here.
@@ -114,18 +107,21 @@ impl GradAccum {
     }
 
     /// `sqrt(Σ g²)` of the averaged gradient (one device-to-host read for all parameters).
-    pub fn global_norm(&self) -> f64 {
+    pub fn global_norm(&self) -> Result<f64> {
         let scale = 1.0 / self.micro.max(1) as f64;
         if self.grads.is_empty() {
-            return 0.0;
+            return Ok(0.0);
         }
         let sums: Vec<Tensor<1>> = self
             .grads
             .values()
             .map(|g| g.clone().powi_scalar(2).sum())
             .collect();
-        let s: f64 = host(Tensor::cat(sums, 0)).iter().map(|&x| x as f64).sum();
-        s.sqrt() * scale
+        let s: f64 = host_f32(Tensor::cat(sums, 0), "squared gradient sums")?
+            .iter()
+            .map(|&x| x as f64)
+            .sum();
+        Ok(s.sqrt() * scale)
     }
 }
 
@@ -161,6 +157,8 @@ struct Apply<'a> {
     lr: f64,
     head_prefix: &'a str,
     updated: usize,
+    /// The mapper cannot return an error: the first one is kept here and `step` returns it.
+    failed: Option<anyhow::Error>,
 }
 
 impl ModuleMapper for Apply<'_> {
@@ -175,9 +173,23 @@ impl ModuleMapper for Apply<'_> {
         let Some(g) = self.grads.get(&key) else {
             return param;
         };
+        if self.failed.is_some() {
+            return param;
+        }
+        let n: usize = param.dims().iter().product();
+        if let Some(Moments::Pending { m, v }) = self.opt.state.get(&key) {
+            if m.len() != n || v.len() != n {
+                self.failed = Some(anyhow::anyhow!(
+                    "optimizer state {key}: the checkpoint has {} / {} moment values, the \
+                     parameter has {n}",
+                    m.len(),
+                    v.len()
+                ));
+                return param;
+            }
+        }
         let (id, value, mapper) = param.consume();
         let dims = value.dims();
-        let n: usize = dims.iter().product();
         let p = value.inner().reshape([n]);
         let g = g.clone().mul_scalar(self.gscale);
         let c = &self.opt.cfg;
@@ -229,9 +241,9 @@ impl AdamW {
         module: M,
         acc: &GradAccum,
         head_prefix: &str,
-    ) -> (M, StepInfo) {
+    ) -> Result<(M, StepInfo)> {
         let lr = learning_rate(&self.cfg, self.count);
-        let norm = acc.global_norm();
+        let norm = acc.global_norm()?;
         let clip = self.cfg.clip_norm;
         let clipped = clip > 0.0 && norm > clip;
         let mut gscale = 1.0 / acc.micro.max(1) as f64;
@@ -246,11 +258,15 @@ impl AdamW {
             lr,
             head_prefix,
             updated: 0,
+            failed: None,
         };
         let module = module.map(&mut ap);
+        if let Some(e) = ap.failed {
+            return Err(e);
+        }
         let updated = ap.updated;
         self.count += 1;
-        (
+        Ok((
             module,
             StepInfo {
                 lr,
@@ -258,21 +274,22 @@ impl AdamW {
                 clipped,
                 updated,
             },
-        )
+        ))
     }
 
     /// Moments as `m.{path}` / `v.{path}` f32 tensors.
-    pub fn state_map(&self) -> TensorMap {
+    pub fn state_map(&self) -> Result<TensorMap> {
         let mut map = TensorMap::new();
         for (k, s) in &self.state {
+            let (mk, vk) = (format!("m.{k}"), format!("v.{k}"));
             let (m, v) = match s {
-                Moments::Live { m, v } => (host(m.clone()), host(v.clone())),
+                Moments::Live { m, v } => (host_f32(m.clone(), &mk)?, host_f32(v.clone(), &vk)?),
                 Moments::Pending { m, v } => (m.clone(), v.clone()),
             };
-            map.insert(format!("m.{k}"), HostTensor::f32(vec![m.len()], m));
-            map.insert(format!("v.{k}"), HostTensor::f32(vec![v.len()], v));
+            map.insert(mk, HostTensor::f32(vec![m.len()], m));
+            map.insert(vk, HostTensor::f32(vec![v.len()], v));
         }
-        map
+        Ok(map)
     }
 
     pub fn load_state(&mut self, map: &TensorMap, count: u64) -> Result<()> {
@@ -308,6 +325,8 @@ impl AdamW {
 struct Values<'a> {
     path: PathStack,
     out: &'a mut TensorMap,
+    /// The visitor cannot return an error: the first one is kept here.
+    failed: Option<anyhow::Error>,
 }
 
 impl ModuleVisitor for Values<'_> {
@@ -319,27 +338,31 @@ impl ModuleVisitor for Values<'_> {
     }
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let t = param.val();
-        if t.is_require_grad() {
-            let shape = t.dims().to_vec();
-            let data = t
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .unwrap_or_default();
-            self.out
-                .insert(self.path.path(), HostTensor::f32(shape, data));
+        if t.is_require_grad() && self.failed.is_none() {
+            let key = self.path.path();
+            match host_tensor(t, &key) {
+                Ok(h) => {
+                    self.out.insert(key, h);
+                }
+                Err(e) => self.failed = Some(e),
+            }
         }
     }
 }
 
 /// The values of every trainable parameter (adapters included), f32, by module path.
-pub fn trainable_values<M: Module>(module: &M) -> TensorMap {
+pub fn trainable_values<M: Module>(module: &M) -> Result<TensorMap> {
     let mut out = TensorMap::new();
-    module.visit(&mut Values {
+    let mut v = Values {
         path: PathStack::default(),
         out: &mut out,
-    });
-    out
+        failed: None,
+    };
+    module.visit(&mut v);
+    if let Some(e) = v.failed {
+        return Err(e);
+    }
+    Ok(out)
 }
 
 struct Load<'a> {

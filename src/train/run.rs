@@ -22,6 +22,7 @@ use super::optim::{load_trainable, trainable_values, AdamW, GradAccum};
 use super::preprocess::{Norm, Preprocess};
 use crate::model::flow::sample_noise;
 use crate::model::prompt::PromptBuilder;
+use crate::model::tensor_io::host_f32;
 use crate::model::unimem::joint_loss;
 use crate::samples::rng::hash3;
 
@@ -282,13 +283,7 @@ fn micro_step_on(
         scalar(out.event.clone()),
     );
     // event accuracy of this micro-batch (argmax over all classes)
-    let logits = out
-        .logits
-        .clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .unwrap_or_default();
+    let logits = host_f32(out.logits.clone(), "event logits")?;
     let nc = s.classes.len();
     let mut correct = 0;
     for (i, &lab) in prep.labels.iter().enumerate() {
@@ -615,7 +610,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
             pb.set_position(s.step);
             continue;
         }
-        let (net, info) = s.opt.step(s.net, &acc, HEAD_PATH);
+        let (net, info) = s.opt.step(s.net, &acc, HEAD_PATH)?;
         s.net = net;
         if let Some(b) = crate::model::device::reserved_bytes(&device) {
             peak = Some(peak.unwrap_or(0).max(b));
@@ -704,6 +699,6 @@ fn save_checkpoint(s: &mut Setup, run_dir: &Path) -> Result<PathBuf> {
     let mut st = s.state.clone();
     st.step = s.step;
     st.next_batch = s.step * s.res.cfg.grad_accum as u64;
-    let dir = checkpoint::save(run_dir, st, &trainable_values(&s.net), &s.opt.state_map())?;
+    let dir = checkpoint::save(run_dir, st, &trainable_values(&s.net)?, &s.opt.state_map()?)?;
     Ok(dir)
 }
