@@ -90,6 +90,7 @@ fn run_runtime(a: BenchArgs) -> Result<()> {
     use crate::runtime::deploy::{self, percentile, DeployOptions};
     use crate::runtime::source::ReplaySource;
     use crate::runtime::{EncoderPath, Observation, PolicyModel, Session};
+    let mut o = super::stdout();
     let model = PolicyModel::load_on(&a.bundle, false, &a.device)?;
     let p = model.bundle.policy.clone();
     let root = a.dataset.path();
@@ -159,36 +160,40 @@ fn run_runtime(a: BenchArgs) -> Result<()> {
     let single = rows[0].1;
     if a.json {
         let v: Vec<serde_json::Value> = rows.iter().map(|(n, p50, p90, p99)| serde_json::json!({"variant": n, "p50_ms": p50, "p90_ms": p90, "p99_ms": p99, "vs_single_frame": p50 / single})).collect();
-        println!(
+        writeln!(
+            o,
             "{}",
             serde_json::to_string_pretty(
                 &serde_json::json!({"bundle": a.bundle, "calls": a.calls, "threads": rayon::current_num_threads(), "latency": v,
             "jitter_p50_us": percentile(&r.jitter_us, 0.5), "jitter_p99_us": percentile(&r.jitter_us, 0.99), "jitter_max_us": percentile(&r.jitter_us, 1.0), "starved_steps": r.starved_steps})
             )?
-        );
+        )?;
     } else {
-        println!(
+        writeln!(
+            o,
             "policy call latency, {} calls each, bundle {} (K = {}, image {}, H = {}):",
             a.calls,
             a.bundle.display(),
             p.num_frames,
             p.image_size,
             p.action_horizon
-        );
+        )?;
         for (n, p50, p90, p99) in &rows {
-            println!("  {n:<13} p50 {p50:7.2} ms  p90 {p90:7.2} ms  p99 {p99:7.2} ms  ({:.2}x single-frame)", p50 / single);
+            writeln!(o, "  {n:<13} p50 {p50:7.2} ms  p90 {p90:7.2} ms  p99 {p99:7.2} ms  ({:.2}x single-frame)", p50 / single)?;
         }
-        println!("  uncached / cached = {:.2}x", rows[2].1 / rows[1].1);
-        println!(
+        writeln!(o, "  uncached / cached = {:.2}x", rows[2].1 / rows[1].1)?;
+        writeln!(
+            o,
             "control loop ({} Hz set points, {} steps, policy in the loop): jitter p50 {:.0} us, p99 {:.0} us, max {:.0} us; {} starved steps",
             opts.servo_hz, r.steps, percentile(&r.jitter_us, 0.5), percentile(&r.jitter_us, 0.99), percentile(&r.jitter_us, 1.0), r.starved_steps
-        );
+        )?;
     }
     Ok(())
 }
 
 fn run_label(a: BenchArgs) -> Result<()> {
     use crate::label::{self, run as lrun};
+    let mut o = super::stdout();
     let root = a.dataset.path();
     let ds = Dataset::open(&root)?;
     let task = label::load_task(&crate::util::repo_dir("tasks"), &a.task)?;
@@ -228,28 +233,32 @@ fn run_label(a: BenchArgs) -> Result<()> {
         "label_and_write_s": t_write, "label_and_write_vs_scan": t_write / t_scan,
     });
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        writeln!(o, "{}", serde_json::to_string_pretty(&r)?)?;
     } else {
-        println!(
+        writeln!(
+            o,
             "{} episodes, {rows} rows, task {}, {threads} threads, best of {}",
             ds.num_episodes(),
             task.name,
             a.repeat
-        );
-        println!("bare scan of {:?}   {t_scan:8.3} s", signal_cols);
-        println!(
+        )?;
+        writeln!(o, "bare scan of {:?}   {t_scan:8.3} s", signal_cols)?;
+        writeln!(
+            o,
             "unimem label (no write)   {t_label:8.3} s  {:.2}x scan  ({events} events)",
             t_label / t_scan
-        );
-        println!(
+        )?;
+        writeln!(
+            o,
             "unimem label + write      {t_write:8.3} s  {:.2}x scan",
             t_write / t_scan
-        );
+        )?;
     }
     Ok(())
 }
 
 fn run_dataset(a: BenchArgs) -> Result<()> {
+    let mut o = super::stdout();
     let root = a.dataset.path();
     let ds = Dataset::open(&root)?;
     let feats = ds.numeric_features();
@@ -272,28 +281,32 @@ fn run_dataset(a: BenchArgs) -> Result<()> {
         "stats_s": t_stats, "stats_rows_per_s": rows as f64 / t_stats, "stats_vs_scan": t_stats / t_scan,
     });
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        writeln!(o, "{}", serde_json::to_string_pretty(&r)?)?;
     } else {
-        println!(
+        writeln!(
+            o,
             "{} episodes, {rows} rows, {} numeric features, {threads} threads, best of {}",
             ds.num_episodes(),
             feats.len(),
             a.repeat
-        );
-        println!(
+        )?;
+        writeln!(
+            o,
             "bare parquet scan   {t_scan:8.3} s  {:>12.0} rows/s",
             rows as f64 / t_scan
-        );
-        println!(
+        )?;
+        writeln!(
+            o,
             "dataset read        {t_read:8.3} s  {:>12.0} rows/s  {:.2}x scan",
             rows as f64 / t_read,
             t_read / t_scan
-        );
-        println!(
+        )?;
+        writeln!(
+            o,
             "unimem stats        {t_stats:8.3} s  {:>12.0} rows/s  {:.2}x scan",
             rows as f64 / t_stats,
             t_stats / t_scan
-        );
+        )?;
     }
     Ok(())
 }

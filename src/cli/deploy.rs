@@ -1,3 +1,4 @@
+use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -186,6 +187,9 @@ fn replay_source(spec: &str, cameras: &[String]) -> Result<ReplaySource> {
 
 pub fn run_deploy(a: DeployArgs) -> Result<()> {
     let model = PolicyModel::load_on(&a.bundle, a.rtc, &a.device)?;
+    // The summary is printed after the report file is written: a reader that closes stdout
+    // early (`| head`) ends the command, and must not cost the report that was asked for.
+    let mut text = String::new();
     let report_json = match a.robot {
         RobotKind::Robosuite => {
             let task = a
@@ -204,15 +208,17 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
             let eps = run_sim(model, &a.sim, &opts)?;
             let n = eps.len().max(1) as f64;
             let succ = eps.iter().filter(|e| e.success).count();
-            println!(
+            writeln!(
+                text,
                 "{task}: success {succ}/{} ({:.1} %), mean metric {:.3}, {:.1} ms per policy call",
                 eps.len(),
                 100.0 * succ as f64 / n,
                 eps.iter().map(|e| e.metric).sum::<f64>() / n,
                 eps.iter().map(|e| e.mean_call_ms).sum::<f64>() / n
-            );
+            )?;
             for e in &eps {
-                println!(
+                writeln!(
+                    text,
                     "  episode {} seed {}: success {} metric {:.3}; env events [{}]; {}",
                     e.episode,
                     e.seed,
@@ -220,7 +226,7 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
                     e.metric,
                     e.env_events.join(", "),
                     e.history
-                );
+                )?;
             }
             serde_json::to_string_pretty(&eps)?
         }
@@ -253,7 +259,8 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
             };
             let stop = crate::util::interrupt_flag();
             let r = deploy::run(session, &mut robot, &mut src, &task, &opts, stop)?;
-            println!(
+            writeln!(
+                text,
                 "{} steps, {} set points, {} policy calls; latency p50 {:.1} ms p99 {:.1} ms; set-point jitter p50 {:.0} us p99 {:.0} us; delay d p50 {:.0}; {} starved steps",
                 r.steps,
                 r.commands,
@@ -264,25 +271,27 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
                 percentile(&r.jitter_us, 0.99),
                 percentile(&r.delays.iter().map(|&d| d as f64).collect::<Vec<_>>(), 0.5),
                 r.starved_steps
-            );
-            println!(
+            )?;
+            writeln!(
+                text,
                 "events: {}",
                 r.events
                     .iter()
                     .map(|e| format!("{}@{}", e.name, e.step))
                     .collect::<Vec<_>>()
                     .join(", ")
-            );
-            println!(
+            )?;
+            writeln!(
+                text,
                 "{}",
                 if r.history.is_empty() {
                     "History: none"
                 } else {
                     &r.history
                 }
-            );
+            )?;
             if let Some(s) = &r.stopped {
-                println!("stopped: {s}");
+                writeln!(text, "stopped: {s}")?;
             }
             serde_json::to_string_pretty(&r)?
         }
@@ -290,5 +299,6 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
     if let Some(p) = &a.report {
         crate::dataset::atomic::write_file(p, report_json.as_bytes())?;
     }
+    write!(super::stdout(), "{text}")?;
     Ok(())
 }

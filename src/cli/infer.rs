@@ -29,6 +29,7 @@ pub struct InferArgs {
 }
 
 pub fn run(a: InferArgs) -> Result<()> {
+    let mut o = super::stdout();
     crate::model::infer::run_infer(
         &a.checkpoint,
         &a.config,
@@ -37,6 +38,6 @@ pub fn run(a: InferArgs) -> Result<()> {
         a.trace,
         &burn::tensor::Device::flex(),
     )?;
-    println!("wrote {}", a.out.display());
+    writeln!(o, "wrote {}", a.out.display())?;
     Ok(())
 }

@@ -1,5 +1,4 @@
 use std::fmt::Write as _;
-use std::io::Write as _;
 
 use anyhow::Result;
 use clap::Args;
@@ -24,11 +23,9 @@ macro_rules! outln {
 
 pub fn run(a: InfoArgs) -> Result<()> {
     let text = render(&a)?;
-    // A closed pipe (`unimem info | head`) ends the output quietly, like other Unix tools.
-    match std::io::stdout().lock().write_all(text.as_bytes()) {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
-        _ => Ok(()),
-    }
+    // A closed pipe (`unimem info | head`) ends the output quietly: see `cli::main`.
+    write!(super::stdout(), "{text}")?;
+    Ok(())
 }
 
 fn render(a: &InfoArgs) -> Result<String> {

@@ -80,6 +80,7 @@ pub struct LabelArgs {
 }
 
 pub fn run(a: LabelArgs) -> Result<()> {
+    let mut o = super::stdout();
     let tasks_dir = a
         .tasks_dir
         .clone()
@@ -89,13 +90,13 @@ pub fn run(a: LabelArgs) -> Result<()> {
         .clone()
         .unwrap_or_else(|| crate::util::repo_dir("labelers"));
     if a.list {
-        println!("tasks ({}):", tasks_dir.display());
+        writeln!(o, "tasks ({}):", tasks_dir.display())?;
         for (n, _) in label::list_tasks(&tasks_dir)? {
-            println!("  {n}");
+            writeln!(o, "  {n}")?;
         }
-        println!("labelers ({}):", labelers_dir.display());
+        writeln!(o, "labelers ({}):", labelers_dir.display())?;
         for (n, _) in label::list_labelers(&labelers_dir)? {
-            println!("  {n}");
+            writeln!(o, "  {n}")?;
         }
         return Ok(());
     }
@@ -124,13 +125,14 @@ pub fn run(a: LabelArgs) -> Result<()> {
     };
     if a.check {
         task.check_labeler(&labeler)?;
-        println!("{}", task.describe());
-        println!(
+        writeln!(o, "{}", task.describe())?;
+        writeln!(
+            o,
             "ok: task {} fits labeler {} on {}",
             task.name,
             labeler.name,
             ds.root().display()
-        );
+        )?;
         return Ok(());
     }
 
@@ -168,31 +170,33 @@ pub fn run(a: LabelArgs) -> Result<()> {
         let t = eval::Truth::load(truth)?.with_event_names(&task)?;
         let report = eval::evaluate(&task.name, &res.results, &t, a.tolerance);
         if a.json {
-            println!("{}", serde_json::to_string_pretty(&report)?);
+            writeln!(o, "{}", serde_json::to_string_pretty(&report)?)?;
         } else {
-            print!("{}", report.table());
+            write!(o, "{}", report.table())?;
         }
         return Ok(());
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&res.summary)?);
+        writeln!(o, "{}", serde_json::to_string_pretty(&res.summary)?)?;
     } else {
         eprint!("{}", res.summary.render());
-        println!(
+        writeln!(
+            o,
             "task {} with labeler {}: {} episodes labeled",
             task.name,
             labeler.name,
             res.results.len()
-        );
+        )?;
     }
     if let Some(w) = &res.written {
-        println!(
+        writeln!(
+            o,
             "wrote {} ({} episodes, {} frames, new columns {})",
             out.display(),
             w.episodes,
             w.frames,
             w.new_features.join(", ")
-        );
+        )?;
     }
     Ok(())
 }

@@ -1,5 +1,7 @@
 //! The `unimem` command line: each subcommand turns flags into one library call.
 
+use std::fmt;
+use std::io::{ErrorKind, Write as _};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -82,6 +84,51 @@ impl DatasetArg {
     }
 }
 
+/// Command output: `writeln!(stdout(), ...)?` instead of `println!`, which panics when the reader
+/// has gone away (`unimem samples | head`). The error ends the command and [`main`] exits 0
+/// without a message.
+pub fn stdout() -> Stdout {
+    Stdout
+}
+
+/// See [`stdout`]; `write!`/`writeln!` call its `write_fmt`.
+pub struct Stdout;
+
+impl Stdout {
+    pub fn write_fmt(&mut self, args: fmt::Arguments) -> Result<(), StdoutError> {
+        std::io::stdout()
+            .lock()
+            .write_fmt(args)
+            .map_err(StdoutError)
+    }
+}
+
+/// A failed write of command output. Its own type, so that [`main`] tells a reader that went
+/// away from a broken pipe elsewhere (a robot or client socket), which stays an error.
+#[derive(Debug)]
+pub struct StdoutError(pub std::io::Error);
+
+impl fmt::Display for StdoutError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "writing to stdout: {}", self.0)
+    }
+}
+
+impl std::error::Error for StdoutError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(&self.0)
+    }
+}
+
+fn stdout_closed(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<StdoutError>()
+            .is_some_and(|s| s.0.kind() == ErrorKind::BrokenPipe)
+    })
+}
+
+/// Exit status: 0 success (a closed stdout pipe included), 1 error, 2 usage (clap, in
+/// `Cli::parse`). README.md "Exit codes" documents it.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = match cli.command {
@@ -101,11 +148,33 @@ pub fn main() -> ExitCode {
         Command::XarmSim(a) => xarm::run_sim(&a),
         Command::Xarm(a) => xarm::run(&a, Some(&xarm::load_xarm_episode)),
     };
+    // Output still buffered is written here, so its errors count like the others.
+    let res = res.and_then(|()| std::io::stdout().flush().map_err(|e| StdoutError(e).into()));
     match res {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if stdout_closed(&e) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod stdout_tests {
+    use super::*;
+
+    /// Only a closed stdout is a quiet success: a broken pipe to a robot or a client, or any
+    /// other stdout error, is still an error.
+    #[test]
+    fn only_a_closed_stdout_counts_as_success() {
+        let pipe = || std::io::Error::from(ErrorKind::BrokenPipe);
+        let closed = anyhow::Error::from(StdoutError(pipe())).context("printing the report");
+        assert!(stdout_closed(&closed));
+        assert!(!stdout_closed(
+            &anyhow::Error::from(pipe()).context("xArm socket")
+        ));
+        let denied = std::io::Error::from(ErrorKind::PermissionDenied);
+        assert!(!stdout_closed(&anyhow::Error::from(StdoutError(denied))));
     }
 }

@@ -118,6 +118,7 @@ fn peak_rss_mib() -> Option<f64> {
 }
 
 pub fn run(a: SamplesArgs) -> Result<()> {
+    let mut o = super::stdout();
     let mut cfg = resolve_config(
         a.task.as_deref(),
         a.config.as_deref(),
@@ -150,30 +151,34 @@ pub fn run(a: SamplesArgs) -> Result<()> {
     let index = Arc::new(SampleIndex::load(&ds, &cfg)?);
     let draws = a.draws.unwrap_or(index.total_frames() as u64);
     let report = tally(&index, &cfg, draws);
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
-        print_report(&report);
-    }
-    if a.sheet.is_some() || a.bench.is_some() {
-        let loader = Arc::new(Loader::new(
+    let loader = if a.sheet.is_some() || a.bench.is_some() {
+        Some(Arc::new(Loader::new(
             index.clone(),
             cfg.clone(),
             a.threads.unwrap_or(0),
             a.skip_bad_frames,
-        )?);
-        if let Some(p) = &a.sheet {
-            let plans = (0..a.sheet_samples.max(1) as u64)
-                .map(|d| samples::plan_draw(&index, &cfg, d))
-                .collect();
-            let b = loader.load(plans)?;
-            warn_skipped(b.skipped_frames);
-            samples::sheet::write_sheet(p, &index, &b, a.sheet_samples)?;
-            eprintln!("wrote {}", p.display());
-        }
-        if let Some(n) = a.bench {
-            bench(&loader, &cfg, n, a.plans_out.as_deref())?;
-        }
+        )?))
+    } else {
+        None
+    };
+    // The sheet is written before the report is printed: a reader that closes stdout early
+    // (`| head`) ends the command, and must not cost the file that was asked for.
+    if let (Some(p), Some(loader)) = (&a.sheet, &loader) {
+        let plans = (0..a.sheet_samples.max(1) as u64)
+            .map(|d| samples::plan_draw(&index, &cfg, d))
+            .collect();
+        let b = loader.load(plans)?;
+        warn_skipped(b.skipped_frames);
+        samples::sheet::write_sheet(p, &index, &b, a.sheet_samples)?;
+        eprintln!("wrote {}", p.display());
+    }
+    if a.json {
+        writeln!(o, "{}", serde_json::to_string_pretty(&report)?)?;
+    } else {
+        print_report(&report)?;
+    }
+    if let (Some(n), Some(loader)) = (a.bench, &loader) {
+        bench(loader, &cfg, n, a.plans_out.as_deref())?;
     }
     Ok(())
 }
@@ -190,6 +195,7 @@ fn bench(
     batches: u64,
     plans_out: Option<&Path>,
 ) -> Result<()> {
+    let mut o = super::stdout();
     let mut out = match plans_out {
         Some(p) => Some(std::io::BufWriter::new(
             std::fs::File::create(p).with_context(|| format!("{}: cannot create", p.display()))?,
@@ -233,7 +239,8 @@ fn bench(
     } else {
         n as f64 / total
     };
-    println!(
+    writeln!(
+        o,
         "bench: {n} samples in {total:.2}s = {:.1} samples/s overall, {steady:.1} samples/s after the first batch \
          ({} threads, batch {}, {}x{}, {} camera(s), {} frame(s) each, mode {})",
         n as f64 / total,
@@ -244,10 +251,11 @@ fn bench(
         loader.index.cameras.len(),
         cfg.frames_per_camera(),
         cfg.mode
-    );
+    )?;
     let st = &loader.stats;
     use std::sync::atomic::Ordering::Relaxed;
-    println!(
+    writeln!(
+        o,
         "bench: frames decoded {}, cache hits {}, caches {:.1} MiB of {} MiB (decoded) + {:.1} MiB of {} MiB (resized), peak RSS {}",
         st.decoded.load(Relaxed),
         st.cache_hits.load(Relaxed),
@@ -256,7 +264,7 @@ fn bench(
         loader.cache_bytes().1 as f64 / (1 << 20) as f64,
         cfg.loader.resized_cache_mib,
         peak_rss_mib().map(|m| format!("{m:.0} MiB")).unwrap_or_else(|| "unknown".into())
-    );
+    )?;
     Ok(())
 }
 
@@ -347,63 +355,72 @@ pub fn tally(index: &SampleIndex, cfg: &SamplesConfig, draws: u64) -> Report {
     }
 }
 
-fn print_report(r: &Report) {
-    println!(
+fn print_report(r: &Report) -> Result<()> {
+    let mut o = super::stdout();
+    writeln!(
+        o,
         "{}: {} episodes, {} frames = {} samples (one per frame); mode {}, K = {}",
         r.dataset, r.episodes, r.frames, r.frames, r.mode, r.num_frames
-    );
-    println!("tallied {} weighted draws (with replacement)", r.draws);
-    println!(
+    )?;
+    writeln!(o, "tallied {} weighted draws (with replacement)", r.draws)?;
+    writeln!(
+        o,
         "  {:<24} {:>8} {:>8} {:>8}",
         "event label", "frames", "draws", "share"
-    );
+    )?;
     for (e, (f, d)) in &r.per_event {
-        println!(
+        writeln!(
+            o,
             "  {:<24} {:>8} {:>8} {:>7.1}%",
             e,
             f,
             d,
             100.0 * *d as f64 / r.draws.max(1) as f64
-        );
+        )?;
     }
-    println!("  inputs after dropout:");
+    writeln!(o, "  inputs after dropout:")?;
     for (m, d) in &r.per_mode {
-        println!(
+        writeln!(
+            o,
             "  {:<24} {:>8} draws {:>7.1}%",
             m,
             d,
             100.0 * *d as f64 / r.draws.max(1) as f64
-        );
+        )?;
     }
-    println!(
+    writeln!(
+        o,
         "decisive frames: {} of {} ({:.1}% of frames); effective decisive share of draws: {:.1}% expected, {:.1}% drawn",
         r.decisive_frames,
         r.frames,
         100.0 * r.decisive_frames as f64 / r.frames.max(1) as f64,
         100.0 * r.decisive_share_expected,
         100.0 * r.decisive_share_drawn
-    );
-    println!(
+    )?;
+    writeln!(
+        o,
         "memory entries per sample: {}",
         r.memory_sizes
             .iter()
             .map(|(k, v)| format!("{k}: {v}"))
             .collect::<Vec<_>>()
             .join(", ")
-    );
+    )?;
     for e in &r.decisive_events_absent {
-        println!("warning: decisive event `{e}` never occurs in this dataset's meta/events.jsonl, so its range marks nothing");
+        writeln!(o, "warning: decisive event `{e}` never occurs in this dataset's meta/events.jsonl, so its range marks nothing")?;
     }
     if r.history_before_window_end > 0 {
-        println!(
+        writeln!(
+            o,
             "note: {} frame(s) show a History phrase before its label window ends (the task's history delay is shorter than its window)",
             r.history_before_window_end
-        );
+        )?;
     }
-    println!("History strings seen ({}):", r.histories.len());
+    writeln!(o, "History strings seen ({}):", r.histories.len())?;
     let mut h: Vec<_> = r.histories.iter().collect();
     h.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
     for (s, n) in h {
-        println!("  {n:>7}  {s}");
+        writeln!(o, "  {n:>7}  {s}")?;
     }
+    Ok(())
 }

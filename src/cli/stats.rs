@@ -33,6 +33,7 @@ pub struct StatsArgs {
 }
 
 pub fn run(a: StatsArgs) -> Result<()> {
+    let mut o = super::stdout();
     let root = a.dataset.path();
     let ds = Dataset::open(&root)?;
     let features = ds.numeric_features();
@@ -55,12 +56,13 @@ pub fn run(a: StatsArgs) -> Result<()> {
     if a.write_into_dataset {
         stats::write_json_pretty(&ds.root().join("meta/stats.json"), &lerobot)?;
     }
-    println!(
+    writeln!(
+        o,
         "{} features over {} episodes, {} frames -> {}",
         st.len(),
         ds.num_episodes(),
         ds.meta.total_frames(),
         out.display()
-    );
+    )?;
     Ok(())
 }

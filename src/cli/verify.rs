@@ -69,6 +69,7 @@ pub struct VerifyArgs {
 }
 
 pub fn run(a: VerifyArgs) -> Result<()> {
+    let mut o = super::stdout();
     let root = match &a.dataset {
         Some(d) => d.clone(),
         None => {
@@ -143,7 +144,8 @@ pub fn run(a: VerifyArgs) -> Result<()> {
     for w in &r.warnings {
         eprintln!("warning: {w}");
     }
-    println!(
+    writeln!(
+        o,
         "recorded {} episode(s), {} frames, {} detections, {} video + {} image camera stream(s){}{} in {:.2} s",
         r.episodes,
         r.frames,
@@ -153,20 +155,21 @@ pub fn run(a: VerifyArgs) -> Result<()> {
         r.task.as_deref().map(|t| format!(", task {t}")).unwrap_or_default(),
         r.labeler.as_deref().map(|l| format!(", labeler {l}")).unwrap_or_default(),
         t0.elapsed().as_secs_f64()
-    );
+    )?;
     match sink {
         Sink::File(p) => {
             let size = std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
-            println!(
+            writeln!(
+                o,
                 "wrote {} ({:.1} KiB, of which mp4 {:.1} KiB)",
                 p.display(),
                 size as f64 / 1024.0,
                 r.video_bytes as f64 / 1024.0
-            );
-            println!("open it with:  rerun {}    (viewer {RERUN_VERSION}: pip install rerun-sdk=={RERUN_VERSION})", p.display());
+            )?;
+            writeln!(o, "open it with:  rerun {}    (viewer {RERUN_VERSION}: pip install rerun-sdk=={RERUN_VERSION})", p.display())?;
         }
-        Sink::Spawn => println!("streamed to the spawned viewer"),
-        Sink::Connect(c) => println!("streamed to {}", verify::connect_url(&c)),
+        Sink::Spawn => writeln!(o, "streamed to the spawned viewer")?,
+        Sink::Connect(c) => writeln!(o, "streamed to {}", verify::connect_url(&c))?,
     }
     Ok(())
 }

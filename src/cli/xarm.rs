@@ -175,21 +175,28 @@ pub fn connect_xarm(
 }
 
 pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
+    let mut o = super::stdout();
     match &a.command {
         XarmCommand::Status => {
             let c = connect(a, true)?;
             let v = c.version();
-            println!("version     {}", v.raw);
-            println!("state       {:?} ({})", c.get_state()?, c.get_state_raw()?);
+            writeln!(o, "version     {}", v.raw)?;
+            writeln!(
+                o,
+                "state       {:?} ({})",
+                c.get_state()?,
+                c.get_state_raw()?
+            )?;
             let (e, w) = c.get_err_warn()?;
-            println!(
+            writeln!(
+                o,
                 "error/warn  {e} ({}) / {w} ({})",
                 crate::robots::xarm::protocol::controller_error_meaning(e),
                 crate::robots::xarm::protocol::controller_warn_meaning(w)
-            );
-            println!("cmdnum      {}", c.get_cmdnum()?);
-            println!("pose        {:?}", c.get_position()?);
-            println!("joints      {:?}", c.get_joints()?);
+            )?;
+            writeln!(o, "cmdnum      {}", c.get_cmdnum()?)?;
+            writeln!(o, "pose        {:?}", c.get_position()?)?;
+            writeln!(o, "joints      {:?}", c.get_joints()?)?;
             // Give the 100 Hz stream a moment to deliver its first frame.
             let until = std::time::Instant::now() + Duration::from_millis(300);
             while matches!(
@@ -200,11 +207,12 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
                 std::thread::sleep(Duration::from_millis(10));
             }
             match c.report(Duration::from_millis(500)) {
-                Ok(r) => println!(
+                Ok(r) => writeln!(
+                    o,
                     "report      mode {} state {} ({} frames)",
                     r.report.mode, r.report.state, r.frames
-                ),
-                Err(e) => println!("report      {e}"),
+                )?,
+                Err(e) => writeln!(o, "report      {e}")?,
             }
         }
         XarmCommand::Home => {
@@ -214,14 +222,15 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
             let arm = SafeArm::new(connect(a, true)?, Safety::new(cfg));
             arm.start(Mode::Position)?;
             let clamps = arm.move_line(home, speed, Some(Duration::from_secs(60)))?;
-            println!(
+            writeln!(
+                o,
                 "home reached: {:?} (clamps: {clamps:?})",
                 arm.client().get_position()?
-            );
+            )?;
         }
         XarmCommand::Estop => {
             connect(a, false)?.emergency_stop()?;
-            println!("stopped (state 4)");
+            writeln!(o, "stopped (state 4)")?;
         }
         XarmCommand::Replay {
             dataset,
@@ -257,10 +266,11 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
                 ..Default::default()
             };
             match replay::replay(&arm, &acts, &opts) {
-                Ok(s) => println!(
+                Ok(s) => writeln!(
+                    o,
                     "replayed {} frames, {} servo commands ({} clamped), schedule jitter p50 {:.0} us p99 {:.0} us",
                     s.frames, s.servo_commands, s.clamped_commands, s.jitter_p50_us, s.jitter_p99_us
-                ),
+                )?,
                 Err(e) => {
                     let _ = stop.trigger();
                     return Err(e).context("replay failed; the arm was stopped");
@@ -281,14 +291,18 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
             let r = bench::run(&c, *n, 40.0, *seconds)?;
             c.close();
             let show = |who: &str, what: &str, p: &bench::Percentiles| {
-                println!(
+                format!(
                     "{who:<8} {what:<22} n={:<6} p50 {:>8.1} us  p99 {:>8.1} us  max {:>8.1} us",
                     p.n, p.p50_us, p.p99_us, p.max_us
                 )
             };
-            show("rust", "rtt get_position", &r.rtt);
-            show("rust", "servo 40Hz jitter", &r.servo_jitter);
-            show("rust", "servo period error", &r.servo_period_error);
+            writeln!(o, "{}", show("rust", "rtt get_position", &r.rtt))?;
+            writeln!(o, "{}", show("rust", "servo 40Hz jitter", &r.servo_jitter))?;
+            writeln!(
+                o,
+                "{}",
+                show("rust", "servo period error", &r.servo_period_error)
+            )?;
             if let Some(py) = python {
                 let out = std::process::Command::new(py)
                     .arg(script)
@@ -325,7 +339,7 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
                         p99_us: v[key]["p99_us"].as_f64().unwrap_or(f64::NAN),
                         max_us: v[key]["max_us"].as_f64().unwrap_or(f64::NAN),
                     };
-                    show("python", what, &p);
+                    writeln!(o, "{}", show("python", what, &p))?;
                 }
             }
         }
