@@ -224,3 +224,31 @@ fn frame_cache_stays_within_budget_and_evicts_least_recently_used() {
     none.insert(key(0), frame(0));
     assert!(none.is_empty());
 }
+
+/// The loader letterboxes with the runtime's function (openpi-client's resize_with_pad), so a
+/// trained policy is served the same pixels: a loaded slot equals `dataset::image::resize_with_pad`
+/// of the decoded frame. It used to go through swscale instead.
+#[test]
+fn slots_are_the_runtime_resize_of_the_decoded_frame() {
+    let cfg = small("TapScoopPour");
+    let idx = index(xarm(), &cfg);
+    let l = Loader::new(idx.clone(), cfg.clone(), 1, false).unwrap();
+    let [tw, th] = cfg.image_size;
+    for (e, t) in [(0, 3), (1, 17)] {
+        let b = l.load(vec![plan_at(&idx, &cfg, e, t, 0)]).unwrap();
+        let ep = &idx.episodes[e];
+        for (c, seg) in ep.videos.iter().enumerate() {
+            let mut r =
+                unimem::dataset::video::VideoReader::open(&idx.root.join(&seg.path)).unwrap();
+            let f = r
+                .frame_at(seg.from_timestamp + ep.timestamps[t], cfg.tolerance_s, None)
+                .unwrap();
+            let want = unimem::dataset::image::resize_with_pad(&f.data, f.width, f.height, tw, th)
+                .unwrap();
+            assert!(
+                b.image(0, c, b.slots - 1) == want.as_slice(),
+                "episode {e}, camera {c}, frame {t}"
+            );
+        }
+    }
+}

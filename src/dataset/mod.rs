@@ -4,6 +4,7 @@
 pub mod atomic;
 pub mod bench;
 pub mod create;
+pub mod image;
 pub mod import;
 pub mod meta;
 pub mod mp4;

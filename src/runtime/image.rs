@@ -1,7 +1,7 @@
 //! Camera frames into the model's square input: bilinear resize that keeps the aspect ratio,
-//! centred on black (openpi's `resize_with_pad`; the training loader letterboxes the same way).
+//! centred on black (openpi's `resize_with_pad`, shared with the training loader).
 
-use anyhow::{ensure, Result};
+use anyhow::{anyhow, ensure, Result};
 
 /// An RGB frame, row-major `height × width × 3`.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,40 +39,13 @@ impl Frame {
     }
 }
 
-/// Resizes `f` to fit `size × size` and pads with black; returns `size·size·3` bytes.
+/// Resizes `f` to fit `size × size` and pads with black; returns `size·size·3` bytes. The same
+/// function as the training loader's ([`crate::dataset::image::resize_with_pad`], openpi's
+/// client-side resize), so the policy is served the pixels it was trained on.
 pub fn resize_with_pad(f: &Frame, size: usize) -> Result<Vec<u8>> {
     f.check()?;
-    let (w, h) = (f.width as usize, f.height as usize);
-    if w == size && h == size {
-        return Ok(f.data.clone());
-    }
-    let scale = (size as f64 / w as f64).min(size as f64 / h as f64);
-    let nw = ((w as f64 * scale).round() as usize).clamp(1, size);
-    let nh = ((h as f64 * scale).round() as usize).clamp(1, size);
-    let (ox, oy) = ((size - nw) / 2, (size - nh) / 2);
-    let mut out = vec![0u8; size * size * 3];
-    let sx = w as f64 / nw as f64;
-    let sy = h as f64 / nh as f64;
-    for y in 0..nh {
-        let fy = ((y as f64 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f64);
-        let y0 = fy.floor() as usize;
-        let y1 = (y0 + 1).min(h - 1);
-        let wy = fy - y0 as f64;
-        for x in 0..nw {
-            let fx = ((x as f64 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f64);
-            let x0 = fx.floor() as usize;
-            let x1 = (x0 + 1).min(w - 1);
-            let wx = fx - x0 as f64;
-            for c in 0..3 {
-                let px = |yy: usize, xx: usize| f.data[(yy * w + xx) * 3 + c] as f64;
-                let top = px(y0, x0) * (1.0 - wx) + px(y0, x1) * wx;
-                let bot = px(y1, x0) * (1.0 - wx) + px(y1, x1) * wx;
-                out[((oy + y) * size + ox + x) * 3 + c] =
-                    (top * (1.0 - wy) + bot * wy).round().clamp(0.0, 255.0) as u8;
-            }
-        }
-    }
-    Ok(out)
+    let size = u32::try_from(size).map_err(|_| anyhow!("image size {size} is too large"))?;
+    crate::dataset::image::resize_with_pad(&f.data, f.width, f.height, size, size)
 }
 
 #[cfg(test)]
@@ -107,5 +80,20 @@ mod tests {
             4
         )
         .is_err());
+    }
+
+    /// Served frames get the training loader's size: 848x480 fits 224x224 as 224x126 (openpi
+    /// truncates), 49 black rows above and below. Rounding used to give 224x127 here.
+    #[test]
+    fn wide_frames_fit_with_the_training_size() {
+        let f = Frame {
+            width: 848,
+            height: 480,
+            data: vec![90; 848 * 480 * 3],
+        };
+        let o = resize_with_pad(&f, 224).unwrap();
+        let black = |y: usize| o[y * 224 * 3..(y + 1) * 224 * 3].iter().all(|&v| v == 0);
+        assert!((0..49).all(black) && (175..224).all(black));
+        assert!(!black(49) && !black(174));
     }
 }

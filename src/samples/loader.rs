@@ -2,7 +2,6 @@
 //! bounded prefetch thread. Batches depend only on (dataset, config, seed, batch number): the
 //! thread count, the cache and the prefetch depth change speed, never bytes.
 
-use std::cell::RefCell;
 use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -16,8 +15,8 @@ use rayon::prelude::*;
 use super::build::{plan_draw, SamplePlan};
 use super::config::{Resize, SamplesConfig};
 use super::index::SampleIndex;
+use crate::dataset::image;
 use crate::dataset::video::{RgbFrame, VideoReader};
-use ffmpeg_next::{format::Pixel, software::scaling, util::frame};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct FrameKey {
@@ -492,102 +491,31 @@ impl Loader {
     }
 }
 
-/// Size to decode at: the whole target (stretch) or the aspect-preserving fit (letterbox).
+/// Size to resize to: the whole target (stretch) or the aspect-preserving fit (letterbox), the
+/// latter exactly as the runtime computes it for served frames ([`image::fit_size`]).
 pub fn fit(w: u32, h: u32, tw: u32, th: u32, resize: Resize) -> (u32, u32) {
     match resize {
         Resize::Stretch => (tw, th),
-        Resize::Letterbox => {
-            let ratio = (w as f64 / tw as f64).max(h as f64 / th as f64);
-            (
-                ((w as f64 / ratio) as u32).clamp(1, tw),
-                ((h as f64 / ratio) as u32).clamp(1, th),
-            )
-        }
+        Resize::Letterbox => image::fit_size(w, h, tw, th),
     }
 }
 
-struct RgbScaler {
-    key: (u32, u32, u32, u32),
-    ctx: scaling::Context,
-    src: frame::Video,
-    dst: frame::Video,
-}
-
-thread_local! {
-    // swscale contexts are per thread; the result does not depend on which thread ran it.
-    static SCALER: RefCell<Option<RgbScaler>> = const { RefCell::new(None) };
-}
-
-/// Bilinear resize (swscale) of `src` to `fw`×`fh`.
+/// Bilinear resize of `src` to `fw`×`fh`: the runtime's resample ([`image::resize_bilinear`],
+/// Pillow's BILINEAR as openpi clients use it), so training sees the pixels serving will.
 fn scale(src: &Native, fw: u32, fh: u32) -> Result<Arc<Native>> {
     if (src.width, src.height) == (fw, fh) {
         return Ok(Arc::new(src.clone()));
     }
-    let (sw, sh, fwu, fhu) = (
-        src.width as usize,
-        src.height as usize,
-        fw as usize,
-        fh as usize,
-    );
-    SCALER.with(|cell| {
-        let mut cell = cell.borrow_mut();
-        let key = (src.width, src.height, fw, fh);
-        if cell.as_ref().is_none_or(|s| s.key != key) {
-            let ctx = scaling::Context::get(
-                Pixel::RGB24,
-                src.width,
-                src.height,
-                Pixel::RGB24,
-                fw,
-                fh,
-                scaling::Flags::BILINEAR,
-            )
-            .map_err(|e| {
-                anyhow!(
-                    "swscale rgb24 {}x{} -> {fw}x{fh}: {e}",
-                    src.width,
-                    src.height
-                )
-            })?;
-            *cell = Some(RgbScaler {
-                key,
-                ctx,
-                src: frame::Video::new(Pixel::RGB24, src.width, src.height),
-                dst: frame::Video::new(Pixel::RGB24, fw, fh),
-            });
-        }
-        let s = cell.as_mut().expect("scaler set above");
-        let stride = s.src.stride(0);
-        let plane = s.src.data_mut(0);
-        for y in 0..sh {
-            plane[y * stride..y * stride + sw * 3]
-                .copy_from_slice(&src.data[y * sw * 3..(y + 1) * sw * 3]);
-        }
-        s.ctx
-            .run(&s.src, &mut s.dst)
-            .map_err(|e| anyhow!("swscale run: {e}"))?;
-        let stride = s.dst.stride(0);
-        let plane = s.dst.data(0);
-        let mut data = Vec::with_capacity(fwu * fhu * 3);
-        for y in 0..fhu {
-            data.extend_from_slice(&plane[y * stride..y * stride + fwu * 3]);
-        }
-        Ok(Arc::new(Native {
-            width: fw,
-            height: fh,
-            data,
-        }))
-    })
+    Ok(Arc::new(Native {
+        width: fw,
+        height: fh,
+        data: image::resize_bilinear(&src.data, src.width, src.height, fw, fh)?,
+    }))
 }
 
 /// Centres `img` on the black `tw`×`th` canvas `dst`.
 fn place(img: &Native, dst: &mut [u8], tw: u32, th: u32) {
-    let (fw, fh) = (img.width as usize, img.height as usize);
-    let (top, left, tw) = ((th as usize - fh) / 2, (tw as usize - fw) / 2, tw as usize);
-    for y in 0..fh {
-        let d = ((top + y) * tw + left) * 3;
-        dst[d..d + fw * 3].copy_from_slice(&img.data[y * fw * 3..(y + 1) * fw * 3]);
-    }
+    image::pad_into(&img.data, img.width, img.height, dst, tw, th);
 }
 
 /// Endless batches from a background thread; iteration ends only after an error batch.

@@ -1,0 +1,306 @@
+//! The one frame resize of training (the samples loader) and serving (runtime sessions), so that
+//! a policy is served the pixels it was trained on. It is openpi's client-side
+//! `openpi_client.image_tools.resize_with_pad`: the fitted size truncates (`int(w / ratio)`), the
+//! resample is Pillow's `Image.resize(..., BILINEAR)`, and the picture is centred on black.
+//!
+//! Pillow's BILINEAR is not 2-tap interpolation: the triangle filter is widened by the scale
+//! factor when shrinking (so every source pixel contributes, as an antialiasing filter), it runs
+//! as a horizontal then a vertical pass with 8-bit rounding in between, and its weights are
+//! 22-bit fixed point. All of that is reproduced, so the bytes equal Pillow's (the tests compare
+//! against the openpi-client peer).
+
+use anyhow::{ensure, Result};
+
+/// Fixed-point fraction bits of the filter weights (Pillow: 32 - 8 bits of value - 2 of headroom).
+const FRAC_BITS: u32 = 22;
+
+/// `(width, height)` of a `w`×`h` frame fitted into `tw`×`th` with its aspect ratio kept:
+/// `ratio = max(w / tw, h / th)`, then `int(w / ratio)`, `int(h / ratio)` as openpi computes it
+/// (truncation, not rounding: 848×480 into 224×224 is 224×126). At least 1 pixel, where openpi
+/// would hand Pillow a zero size and fail.
+pub fn fit_size(w: u32, h: u32, tw: u32, th: u32) -> (u32, u32) {
+    let ratio = (w as f64 / tw as f64).max(h as f64 / th as f64);
+    (
+        ((w as f64 / ratio) as u32).clamp(1, tw.max(1)),
+        ((h as f64 / ratio) as u32).clamp(1, th.max(1)),
+    )
+}
+
+fn check_rgb(data: &[u8], w: u32, h: u32) -> Result<()> {
+    ensure!(w > 0 && h > 0, "frame of size {w}x{h}");
+    let want = w as usize * h as usize * 3;
+    ensure!(
+        data.len() == want,
+        "frame {w}x{h} has {} bytes, expected {want} (RGB)",
+        data.len()
+    );
+    Ok(())
+}
+
+/// One pass of the separable filter: for output index `o`, source indices
+/// `first[o] .. first[o] + count[o]` with weights `weights[o * taps ..]`.
+struct Pass {
+    first: Vec<usize>,
+    count: Vec<usize>,
+    taps: usize,
+    weights: Vec<i32>,
+}
+
+impl Pass {
+    fn new(src: usize, dst: usize) -> Pass {
+        let scale = src as f64 / dst as f64;
+        // Shrinking widens the filter to cover every source pixel; enlarging keeps 2 taps.
+        let widen = scale.max(1.0);
+        let support = widen; // the triangle's half-width is 1 source pixel before widening
+        let taps = support.ceil() as usize * 2 + 1;
+        let mut first = Vec::with_capacity(dst);
+        let mut count = Vec::with_capacity(dst);
+        let mut weights = vec![0i32; dst * taps];
+        let mut w = vec![0f64; taps];
+        // Multiplying by the reciprocal (not dividing) keeps the weights bit-identical to Pillow's.
+        let inv = 1.0 / widen;
+        for o in 0..dst {
+            let center = (o as f64 + 0.5) * scale;
+            // `as i64` truncates toward zero, like the C cast these bounds are defined by.
+            let lo = ((center - support + 0.5) as i64).max(0) as usize;
+            let hi = ((center + support + 0.5) as i64)
+                .min(src as i64)
+                .max(lo as i64) as usize;
+            let n = (hi - lo).min(taps);
+            let mut sum = 0.0;
+            for (i, wi) in w.iter_mut().enumerate().take(n) {
+                let d = (((lo + i) as f64 - center + 0.5) * inv).abs();
+                *wi = if d < 1.0 { 1.0 - d } else { 0.0 };
+                sum += *wi;
+            }
+            for (i, wi) in w.iter().enumerate().take(n) {
+                let v = if sum != 0.0 { wi / sum } else { *wi };
+                // The weights are never negative, so rounding is +0.5 then truncation.
+                weights[o * taps + i] = (0.5 + v * (1u32 << FRAC_BITS) as f64) as i32;
+            }
+            first.push(lo);
+            count.push(n);
+        }
+        Pass {
+            first,
+            count,
+            taps,
+            weights,
+        }
+    }
+
+    /// The weighted sum of `n` samples `px(i)` for output `o`, rounded to 8 bits.
+    fn apply(&self, o: usize, px: impl Fn(usize) -> u8) -> u8 {
+        let k = &self.weights[o * self.taps..];
+        let mut acc: i32 = 1 << (FRAC_BITS - 1);
+        for (i, &wi) in k.iter().enumerate().take(self.count[o]) {
+            acc += px(self.first[o] + i) as i32 * wi;
+        }
+        (acc >> FRAC_BITS).clamp(0, 255) as u8
+    }
+}
+
+/// Pillow's `Image.resize((nw, nh), BILINEAR)` of an RGB24 frame (row-major `h × w × 3`).
+pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<Vec<u8>> {
+    check_rgb(src, w, h)?;
+    ensure!(nw > 0 && nh > 0, "cannot resize a frame to {nw}x{nh}");
+    let (w, h, nw, nh) = (w as usize, h as usize, nw as usize, nh as usize);
+    let vertical = Pass::new(h, nh);
+    // Only the source rows some output row reads go through the horizontal pass.
+    let (row0, row1) = (
+        vertical.first[0],
+        vertical.first[nh - 1] + vertical.count[nh - 1],
+    );
+    let mid = if nw == w {
+        src[row0 * w * 3..row1 * w * 3].to_vec()
+    } else {
+        let horizontal = Pass::new(w, nw);
+        let mut mid = vec![0u8; (row1 - row0) * nw * 3];
+        for y in row0..row1 {
+            let line = &src[y * w * 3..(y + 1) * w * 3];
+            let out = &mut mid[(y - row0) * nw * 3..(y - row0 + 1) * nw * 3];
+            for x in 0..nw {
+                for c in 0..3 {
+                    out[x * 3 + c] = horizontal.apply(x, |i| line[i * 3 + c]);
+                }
+            }
+        }
+        mid
+    };
+    if nh == h {
+        return Ok(mid);
+    }
+    let mut out = vec![0u8; nh * nw * 3];
+    for y in 0..nh {
+        let row = &mut out[y * nw * 3..(y + 1) * nw * 3];
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = vertical.apply(y, |i| mid[(i - row0) * nw * 3 + j]);
+        }
+    }
+    Ok(out)
+}
+
+/// Centres the `w`×`h` RGB frame `img` on the black `tw`×`th` canvas `dst` (openpi pastes at
+/// `int((tw - w) / 2)`, `int((th - h) / 2)`). `img` must fit.
+pub fn pad_into(img: &[u8], w: u32, h: u32, dst: &mut [u8], tw: u32, th: u32) {
+    let (w, h, tw, th) = (w as usize, h as usize, tw as usize, th as usize);
+    debug_assert!(w <= tw && h <= th && dst.len() == tw * th * 3);
+    let (top, left) = ((th - h) / 2, (tw - w) / 2);
+    dst.fill(0);
+    for y in 0..h {
+        let d = ((top + y) * tw + left) * 3;
+        dst[d..d + w * 3].copy_from_slice(&img[y * w * 3..(y + 1) * w * 3]);
+    }
+}
+
+/// openpi's `resize_with_pad(image, th, tw)` of an RGB24 frame: [`fit_size`], [`resize_bilinear`],
+/// [`pad_into`]; a frame already `tw`×`th` is returned as it is. Returns `tw·th·3` bytes.
+pub fn resize_with_pad(src: &[u8], w: u32, h: u32, tw: u32, th: u32) -> Result<Vec<u8>> {
+    check_rgb(src, w, h)?;
+    ensure!(tw > 0 && th > 0, "cannot resize a frame to {tw}x{th}");
+    if (w, h) == (tw, th) {
+        return Ok(src.to_vec());
+    }
+    let (nw, nh) = fit_size(w, h, tw, th);
+    let img = resize_bilinear(src, w, h, nw, nh)?;
+    let mut out = vec![0u8; tw as usize * th as usize * 3];
+    pad_into(&img, nw, nh, &mut out, tw, th);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::PathBuf;
+    use std::process::Command;
+
+    /// Deterministic test content: smooth ramps (where a wrong filter shows as a shifted edge)
+    /// plus pseudo-random noise (where wrong weights show at once).
+    fn frame(w: u32, h: u32, seed: u64) -> Vec<u8> {
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let mut out = Vec::with_capacity((w * h * 3) as usize);
+        for y in 0..h {
+            for x in 0..w {
+                s ^= s << 13;
+                s ^= s >> 7;
+                s ^= s << 17;
+                let noise = (s >> 56) as u32;
+                out.push(((x * 255 / w.max(1)) as u8).wrapping_add((noise % 32) as u8));
+                out.push((y * 255 / h.max(1)) as u8);
+                out.push(noise as u8);
+            }
+        }
+        out
+    }
+
+    fn openpi_python() -> PathBuf {
+        std::env::var_os("UNIMEM_OPENPI_PYTHON")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| {
+                PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv-openpi/bin/python")
+            })
+    }
+
+    /// The peer: openpi-client's own `image_tools.resize_with_pad` (Pillow BILINEAR) on the raw
+    /// frame in `inp`, the result written raw to `out`.
+    const PEER: &str = r#"
+import sys, numpy as np
+from openpi_client import image_tools
+inp, out, w, h, t = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+img = np.fromfile(inp, dtype=np.uint8).reshape(h, w, 3)
+r = image_tools.resize_with_pad(img, t, t)
+assert r.dtype == np.uint8 and r.shape == (t, t, 3), (r.dtype, r.shape)
+r.tofile(out)
+"#;
+
+    #[test]
+    fn sizes_truncate_like_openpi() {
+        assert_eq!(fit_size(848, 480, 224, 224), (224, 126));
+        assert_eq!(fit_size(640, 480, 224, 224), (224, 168));
+        assert_eq!(fit_size(1280, 720, 224, 224), (224, 126));
+        assert_eq!(fit_size(96, 72, 224, 224), (224, 168));
+        assert_eq!(fit_size(480, 848, 224, 224), (126, 224));
+        // 10000 / (10000 / 224) is 223.99999999999997 in f64, so openpi gets 223 here, and
+        // int(1 / ratio) = 0 becomes 1.
+        assert_eq!(fit_size(10_000, 1, 224, 224), (223, 1));
+    }
+
+    #[test]
+    fn same_size_is_a_copy_and_bad_frames_are_errors() {
+        let f = frame(7, 5, 1);
+        assert_eq!(resize_bilinear(&f, 7, 5, 7, 5).unwrap(), f);
+        assert_eq!(resize_with_pad(&f, 7, 5, 7, 5).unwrap(), f);
+        let e = resize_with_pad(&f[1..], 7, 5, 4, 4)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("7x5") && e.contains("104 bytes"), "{e}");
+        assert!(resize_with_pad(&f, 7, 5, 0, 4).is_err());
+        assert!(resize_bilinear(&[], 0, 5, 4, 4).is_err());
+    }
+
+    #[test]
+    fn a_flat_frame_stays_flat_and_pads_black() {
+        let f = vec![200u8; 848 * 480 * 3];
+        let o = resize_with_pad(&f, 848, 480, 224, 224).unwrap();
+        // 224x126 centred: 49 black rows above, 49 below.
+        let row = |y: usize| &o[y * 224 * 3..(y + 1) * 224 * 3];
+        assert!((0..49)
+            .chain(175..224)
+            .all(|y| row(y).iter().all(|&v| v == 0)));
+        assert!((49..175).all(|y| row(y).iter().all(|&v| v == 200)));
+    }
+
+    /// Byte-for-byte against openpi-client 0.1.2's `image_tools.resize_with_pad` (Pillow 13) on
+    /// the camera sizes the datasets hold. Tolerance: 0 (the arithmetic is Pillow's own).
+    #[test]
+    fn equals_openpi_client_resize_with_pad() {
+        let py = openpi_python();
+        assert!(
+            py.exists(),
+            "{} missing: run ./setup.sh (it creates .venv-openpi with openpi-client 0.1.2), or set UNIMEM_OPENPI_PYTHON",
+            py.display()
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let cases = [
+            (848, 480, 224),
+            (640, 480, 224),
+            (1280, 720, 224),
+            (96, 72, 224),
+            (224, 224, 224),
+            (256, 256, 224),
+            (480, 848, 224),
+            (100, 30, 224),
+            (33, 17, 8),
+        ];
+        for (i, &(w, h, t)) in cases.iter().enumerate() {
+            let f = frame(w, h, i as u64 + 1);
+            let (inp, out) = (dir.path().join("in.raw"), dir.path().join("out.raw"));
+            std::fs::write(&inp, &f).unwrap();
+            let r = Command::new(&py)
+                .args(["-c", PEER])
+                .arg(&inp)
+                .arg(&out)
+                .args([w.to_string(), h.to_string(), t.to_string()])
+                .output()
+                .unwrap();
+            assert!(
+                r.status.success(),
+                "{w}x{h}: {}",
+                String::from_utf8_lossy(&r.stderr)
+            );
+            let want = std::fs::read(&out).unwrap();
+            let got = resize_with_pad(&f, w, h, t, t).unwrap();
+            assert_eq!(got.len(), want.len(), "{w}x{h} -> {t}");
+            let (n, max) = got
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| a.abs_diff(*b))
+                .fold((0, 0), |(n, m), d| (n + (d > 0) as usize, m.max(d)));
+            assert_eq!(
+                (n, max),
+                (0, 0),
+                "{w}x{h} -> {t}: {n} bytes differ, max abs diff {max}"
+            );
+        }
+    }
+}
