@@ -4,11 +4,12 @@
 
 mod runtime_support;
 
-use std::net::SocketAddr;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use unimem::runtime::serve::{serve, ServeConfig};
 use unimem::runtime::PolicyModel;
@@ -30,15 +31,18 @@ impl Drop for Server {
 }
 
 fn start(limits: Limits) -> Server {
+    start_with(ServeConfig {
+        addr: "127.0.0.1:0".into(),
+        limits,
+        ..ServeConfig::default()
+    })
+}
+
+fn start_with(cfg: ServeConfig) -> Server {
     let model = PolicyModel::load(runtime_support::bundle(), false).unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let (tx, rx) = std::sync::mpsc::channel();
     let s2 = stop.clone();
-    let cfg = ServeConfig {
-        addr: "127.0.0.1:0".into(),
-        limits,
-        ..ServeConfig::default()
-    };
     let thread = std::thread::spawn(move || {
         serve(model, cfg, s2, |a| tx.send(a).unwrap()).unwrap();
     });
@@ -133,7 +137,10 @@ assert r["event_id"].shape == (len(meta["events"]) + 1,), r["event_id"].shape
 assert abs(float(r["event_id"].sum()) - 1.0) < 1e-4
 assert r["phase_history"].startswith("History: ")
 assert "infer_ms" in r["server_timing"]
-r2 = c.infer(obs())
+o2 = obs()
+# A 0-d string array, as prompts read from datasets often are (openpi itself calls .item()).
+o2["prompt"] = np.array(o2["prompt"])
+r2 = c.infer(o2)
 assert "prev_total_ms" in r2["server_timing"]
 c.reset()
 print("OPENPI_OK", H, D, r["phase_history"])
@@ -298,11 +305,123 @@ fn malformed_and_oversized_frames_get_error_replies() {
     // the server is still up for new clients, and answers health checks
     let (mut ws2, _) = client(s.addr);
     assert!(call(&mut ws2, &obs(3, vec![])).is_ok());
-    use std::io::{Read, Write};
     let mut h = std::net::TcpStream::connect(s.addr).unwrap();
     h.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
         .unwrap();
     let mut buf = String::new();
     let _ = h.read_to_string(&mut buf);
     assert!(buf.starts_with("HTTP/1.1 200"), "{buf}");
+}
+
+fn healthz(addr: SocketAddr) -> String {
+    let mut h = TcpStream::connect(addr).unwrap();
+    h.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    h.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut buf = String::new();
+    let _ = h.read_to_string(&mut buf);
+    buf
+}
+
+#[test]
+fn requests_without_observation_keys_are_errors_not_resets() {
+    let s = start(Limits::default());
+    let (mut ws, _) = client(s.addr);
+    let ka = |v: &Value| v.get("keyframes").and_then(|x| x.as_u64()).unwrap();
+    call(
+        &mut ws,
+        &obs(
+            0,
+            vec![("reset_cache", true.into()), ("new_keyframe", true.into())],
+        ),
+    )
+    .unwrap();
+    let r = call(&mut ws, &obs(5, vec![("new_keyframe", true.into())])).unwrap();
+    let before = ka(&r);
+    assert!(before >= 2, "{before} keyframes");
+    // The same observation under names without the `observation/` prefix.
+    let src = runtime_support::replay(0);
+    let f = &src.frames[10];
+    let img = |i: usize| {
+        Value::from(
+            NdArray::u8(
+                vec![f[i].height as usize, f[i].width as usize, 3],
+                f[i].data.clone(),
+            )
+            .unwrap(),
+        )
+    };
+    let wrong = Value::map([
+        ("image", img(0)),
+        ("wrist_image", img(1)),
+        (
+            "state",
+            Value::from(NdArray::f32(vec![src.states[10].len()], &src.states[10]).unwrap()),
+        ),
+        ("prompt", Value::from(src.task.as_str())),
+    ]);
+    let e = call(&mut ws, &wrong).unwrap_err();
+    assert!(
+        e.contains("observation/state")
+            && e.contains("observation/image")
+            && e.contains("\"state\"")
+            && e.contains("reset_cache"),
+        "{e}"
+    );
+    // An empty map and a false reset flag are no resets either.
+    let e = call(&mut ws, &Value::map(Vec::<(&str, Value)>::new())).unwrap_err();
+    assert!(e.contains("observation/state"), "{e}");
+    let e = call(&mut ws, &Value::map([("reset", Value::from(false))])).unwrap_err();
+    assert!(e.contains("observation/state"), "{e}");
+    // The memory survived all three.
+    let r = call(&mut ws, &obs(10, vec![])).unwrap();
+    assert!(
+        ka(&r) >= before,
+        "memory was reset: {} keyframes, had {before}",
+        ka(&r)
+    );
+    // Only an explicit reset resets.
+    let r = call(&mut ws, &Value::map([("reset", Value::from(true))])).unwrap();
+    assert_eq!(r.get("reset").and_then(|v| v.as_bool()), Some(true));
+    let r = call(&mut ws, &obs(10, vec![])).unwrap();
+    assert!(ka(&r) <= 1, "{} keyframes after a reset", ka(&r));
+}
+
+#[test]
+fn a_stalled_handshake_takes_a_slot_until_its_timeout() {
+    let s = start_with(ServeConfig {
+        addr: "127.0.0.1:0".into(),
+        limits: Limits {
+            handshake_timeout: Some(Duration::from_millis(1500)),
+            ..Limits::default()
+        },
+        max_clients: 1,
+        ..ServeConfig::default()
+    });
+    // Connects and never sends its upgrade request.
+    let mut stalled = TcpStream::connect(s.addr).unwrap();
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_millis(300));
+    // The only slot is taken: refused with 503 before any handshake; health checks still answered.
+    let e = wire::connect(&s.addr.to_string(), "/", Duration::from_secs(10))
+        .err()
+        .expect("a second client while the slot is taken")
+        .to_string();
+    assert!(e.contains("503") && e.contains("busy"), "{e}");
+    let h = healthz(s.addr);
+    assert!(h.starts_with("HTTP/1.1 200"), "{h}");
+    // The handshake timeout drops the stalled peer and frees the slot.
+    stalled
+        .set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    let mut b = [0u8; 64];
+    assert!(matches!(stalled.read(&mut b), Ok(0) | Err(_)));
+    let waited = t0.elapsed();
+    assert!(
+        waited >= Duration::from_millis(1000) && waited < Duration::from_secs(8),
+        "{waited:?}"
+    );
+    std::thread::sleep(Duration::from_millis(100));
+    let (mut ws, _) = client(s.addr);
+    assert!(call(&mut ws, &obs(0, vec![])).is_ok());
 }

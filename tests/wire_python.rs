@@ -16,7 +16,9 @@ use std::time::Duration;
 mod runtime_support;
 
 use unimem::robots::robosuite::SimEnvClient;
-use unimem::wire::{accept, decode, encode, Accepted, Limits, Message, NdArray, Value, WebSocket};
+use unimem::wire::{
+    self, accept, decode, encode, Accepted, Limits, Message, NdArray, Value, WebSocket,
+};
 
 fn python(var: &str, default: &str, what: &str) -> PathBuf {
     let p = std::env::var_os(var)
@@ -447,4 +449,189 @@ print("KEEPALIVE-OK")
         String::from_utf8_lossy(&out.stderr)
     );
     srv.join().unwrap();
+}
+
+fn openpi_python() -> PathBuf {
+    python(
+        "UNIMEM_OPENPI_PYTHON",
+        ".venv-openpi/bin/python",
+        "the openpi-client",
+    )
+}
+
+fn unhex(s: &str) -> Vec<u8> {
+    (0..s.len())
+        .step_by(2)
+        .map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap())
+        .collect()
+}
+
+/// numpy strings and float16 as openpi-client's msgpack_numpy packs them, decoded here; the
+/// script first checks that its own unpackb sees the values this test expects.
+#[test]
+fn e_openpi_msgpack_numpy_strings_and_f16_decode() {
+    let script = r#"
+import msgpack, numpy as np
+from openpi_client import msgpack_numpy as m
+vals = {
+    "u_arr": np.array(["a", "bcd", ""]),
+    "u_2d": np.array([["hé", "x"], ["", "ünï"]]),
+    "s_arr": np.array([b"xy", b"z"]),
+    "u_0d": np.array("pick up the box"),
+    "f2": np.array([1.0, -2.5, 65504.0, 6e-8], dtype=np.float16),
+    "f2_be": np.array([0.5], dtype=">f2"),
+    "str_scalar": np.str_("héllo"),
+    "bytes_scalar": np.bytes_(b"ab"),
+}
+back = m.unpackb(m.packb(vals))
+assert back["u_arr"].tolist() == ["a", "bcd", ""] and back["u_arr"].dtype.str == "<U3"
+assert back["u_2d"].tolist() == [["hé", "x"], ["", "ünï"]]
+assert back["s_arr"].tolist() == [b"xy", b"z"] and back["s_arr"].dtype.str == "|S2"
+assert back["u_0d"].shape == () and back["u_0d"].item() == "pick up the box"
+assert back["f2"].tolist() == [1.0, -2.5, 65504.0, 2.0**-24]
+assert back["str_scalar"] == "héllo" and back["bytes_scalar"] == b"ab"
+print(m.packb(vals).hex())
+# Scalars through pack_array itself: strict_types stops msgpack packing str/bytes subclasses natively.
+strict = {"u": np.str_("héllo"), "s": np.bytes_(b"ab"), "f2": np.float16(1.5), "u0": np.str_("")}
+print(msgpack.packb(strict, default=m.pack_array, strict_types=True).hex())
+"#;
+    let out = Command::new(openpi_python())
+        .arg("-c")
+        .arg(script)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<&str> = stdout.lines().collect();
+    let v = decode(&unhex(lines[0]), &Limits::default()).unwrap();
+    let arr = |k: &str| v.get(k).unwrap().as_ndarray().unwrap();
+    assert_eq!(arr("u_arr").strings().unwrap(), vec!["a", "bcd", ""]);
+    let u2 = arr("u_2d");
+    assert_eq!(u2.shape, vec![2, 2]);
+    assert_eq!(u2.strings().unwrap(), vec!["hé", "x", "", "ünï"]);
+    assert_eq!(
+        arr("s_arr").byte_strings().unwrap(),
+        vec![b"xy".to_vec(), b"z".to_vec()]
+    );
+    assert!(arr("s_arr").to_u8_vec().is_err());
+    assert_eq!(arr("u_0d").shape, Vec::<usize>::new());
+    assert_eq!(
+        v.get("u_0d").unwrap().text().as_deref(),
+        Some("pick up the box")
+    );
+    assert_eq!(
+        arr("f2").to_f32_vec().unwrap(),
+        vec![1.0, -2.5, 65504.0, 2f32.powi(-24)]
+    );
+    assert_eq!(arr("f2_be").to_f32_vec().unwrap(), vec![0.5]);
+    assert_eq!(
+        v.get("str_scalar").unwrap().text().as_deref(),
+        Some("héllo")
+    );
+    assert_eq!(v.get("bytes_scalar").unwrap().as_bin(), Some(&b"ab"[..]));
+
+    let g = decode(&unhex(lines[1]), &Limits::default()).unwrap();
+    assert_eq!(g.get("u").unwrap().text().as_deref(), Some("héllo"));
+    assert_eq!(
+        g.get("s").unwrap().npgeneric().unwrap(),
+        Some(Value::Bin(b"ab".to_vec()))
+    );
+    assert_eq!(g.get("f2").unwrap().as_f64(), Some(1.5));
+    assert_eq!(g.get("u0").unwrap().text().as_deref(), Some(""));
+}
+
+/// A python process killed on drop.
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// An env server on unimem_sim's own protocol.serve with a 0.2 s keepalive (ping every 0.2 s,
+/// drop after 0.2 s without a pong), against a client whose "policy step" takes 1.5 s.
+#[test]
+fn f_sim_env_client_survives_slow_steps_under_a_short_keepalive() {
+    use std::io::BufRead;
+    let py = sim_python();
+    let script = r#"
+import sys
+import numpy as np
+from unimem_sim.protocol import serve
+
+def obs(t):
+    img = np.full((8, 8, 3), t, dtype=np.uint8)
+    return {"observation/image": img, "observation/wrist_image": img,
+            "observation/state": np.full(8, t, dtype=np.float32)}
+
+class Session:
+    def __init__(self):
+        self.t = 0
+    def __call__(self, req):
+        cmd = req["cmd"]
+        if cmd == "reset":
+            self.t = 0
+            return {"obs": obs(0), "prompt": "p", "layout": "{}", "max_steps": 10, "step": 0}
+        if cmd == "step":
+            self.t += 1
+            return {"obs": obs(self.t), "step": self.t, "events": []}
+        if cmd == "score":
+            return {"success": False, "metric": 0.0, "details": "{}", "events": []}
+        return {}
+
+meta = {"protocol": "unimem-sim-env/1", "tasks": ["Fake"], "fps": 10.0, "cameras": ["a", "b"]}
+with serve(Session, "127.0.0.1", int(sys.argv[1]), meta, ping_interval=0.2, ping_timeout=0.2) as srv:
+    print("listening on", sys.argv[1], flush=True)
+    srv.serve_forever()
+"#;
+    let port = TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut child = Child(
+        Command::new(&py)
+            .arg("-c")
+            .arg(script)
+            .arg(port.to_string())
+            .current_dir(sim_dir(&py))
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut lines = std::io::BufReader::new(child.0.stdout.take().unwrap()).lines();
+    let first = lines.next().expect("the server printed nothing").unwrap();
+    assert!(first.contains("listening on"), "{first}");
+    let addr = format!("127.0.0.1:{port}");
+
+    let mut c = SimEnvClient::connect(&addr).unwrap();
+    assert_eq!(c.reset("Fake", 0, 8).unwrap().step, 0);
+    for i in 1..=2u64 {
+        // A policy step far longer than the server's ping interval + timeout.
+        thread::sleep(Duration::from_millis(1500));
+        let s = c.step(&[0.0; 7]).unwrap();
+        assert_eq!((s.step, s.obs.state[0]), (i, i as f32));
+    }
+    assert!(!c.score().unwrap().success);
+    c.close().unwrap();
+
+    // The keepalive is real: a bare socket that reads nothing for as long is dropped.
+    let mut bare = wire::connect(&addr, "/", Duration::from_secs(10)).unwrap();
+    bare.set_read_timeout(Some(Duration::from_secs(10)))
+        .unwrap();
+    assert!(matches!(bare.recv(), Ok(Message::Binary(_))));
+    thread::sleep(Duration::from_millis(1500));
+    let req = encode(&Value::map([("cmd", Value::from("score"))]));
+    let reply = bare.send_binary(&req).and_then(|_| bare.recv());
+    assert!(
+        !matches!(reply, Ok(Message::Binary(_))),
+        "the server kept a peer that never answered its pings: {reply:?}"
+    );
 }

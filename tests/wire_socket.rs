@@ -4,10 +4,10 @@
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::thread;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use unimem::wire::{
-    self, accept, connect, decode, encode, Accepted, Limits, Message, NdArray, Value, WebSocket,
+    accept, connect, decode, encode, refuse, Accepted, Limits, Message, NdArray, Value, WebSocket,
     WireError,
 };
 
@@ -255,7 +255,9 @@ fn fragmented_messages_with_interleaved_ping_from_raw_client() {
     assert_eq!(read_frame(&mut s), (true, 0x1, b"echo".to_vec()));
     s.write_all(&frame(true, 0x8, MASK, &[0x03, 0xe8, b'o', b'k']))
         .unwrap();
-    assert_eq!(read_frame(&mut s), (true, 0x8, vec![0x03, 0xe8]));
+    // The reply close echoes the code (RFC 6455 5.5.1); the reason is the replier's choice.
+    let (fin, op, p) = read_frame(&mut s);
+    assert_eq!((fin, op, &p[..2]), (true, 0x8, &[0x03, 0xe8][..]));
     let (a, b, c) = h.join().unwrap();
     assert_eq!(a, Message::Text("Hé, world".into()));
     assert_eq!(b, Message::Binary(vec![1, 2, 3]));
@@ -317,7 +319,7 @@ fn rust_client_answers_server_ping() {
             .unwrap()
             .trim()
             .to_string();
-        let acc = wire::sha1::websocket_accept(&key);
+        let acc = tungstenite::handshake::derive_accept_key(key.as_bytes());
         let resp = format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {acc}\r\n\r\n");
         let mut out = resp.into_bytes();
         out.extend(frame(true, 0x9, None, b"hb"));
@@ -459,10 +461,12 @@ fn protocol_violations_close_with_the_right_code() {
         assert_eq!(op, 0x8);
         assert_eq!(u16::from_be_bytes([p[0], p[1]]), want, "frame {bytes:02x?}");
         drop(s);
-        let r = h.join().unwrap();
-        assert!(r.is_err(), "{r:?}");
-        if want == 1007 {
-            assert!(matches!(r, Err(WireError::InvalidUtf8)));
+        match h.join().unwrap() {
+            Err(WireError::InvalidUtf8) => assert_eq!(want, 1007),
+            Err(_) => assert_ne!(want, 1007, "frame {bytes:02x?}"),
+            // A close with a code no one may send still ends the connection; it is answered 1002.
+            Ok(Message::Close(Some((1002, _)))) if bytes[0] == 0x88 => {}
+            other => panic!("frame {bytes:02x?}: expected an error, got {other:?}"),
         }
     }
 }
@@ -647,4 +651,176 @@ fn pings_are_answered_while_the_server_is_busy() {
     let (early, panicked) = h.join().unwrap();
     assert_eq!(early, Message::Binary(b"next".to_vec()));
     assert!(panicked);
+}
+
+/// A raw server that completes the handshake and returns the stream positioned after it.
+fn raw_server() -> (String, thread::JoinHandle<TcpStream>) {
+    let l = TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap().to_string();
+    let h = thread::spawn(move || {
+        let (mut s, _) = l.accept().unwrap();
+        s.set_read_timeout(Some(T)).unwrap();
+        let mut head = Vec::new();
+        let mut b = [0u8; 1];
+        while !head.ends_with(b"\r\n\r\n") {
+            s.read_exact(&mut b).unwrap();
+            head.push(b[0]);
+        }
+        let head = String::from_utf8(head).unwrap();
+        let key = head
+            .lines()
+            .find_map(|l| l.strip_prefix("Sec-WebSocket-Key: "))
+            .unwrap()
+            .trim()
+            .to_string();
+        let acc = tungstenite::handshake::derive_accept_key(key.as_bytes());
+        s.write_all(format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {acc}\r\n\r\n").as_bytes()).unwrap();
+        s
+    });
+    (addr, h)
+}
+
+/// Reads one masked client frame: (opcode, unmasked payload).
+fn read_client_frame(s: &mut TcpStream) -> (u8, Vec<u8>) {
+    let mut h = [0u8; 2];
+    s.read_exact(&mut h).unwrap();
+    assert_eq!(h[1] & 0x80, 0x80, "client frames must be masked");
+    let n = match h[1] & 0x7f {
+        126 => {
+            let mut e = [0u8; 2];
+            s.read_exact(&mut e).unwrap();
+            u16::from_be_bytes(e) as usize
+        }
+        127 => {
+            let mut e = [0u8; 8];
+            s.read_exact(&mut e).unwrap();
+            u64::from_be_bytes(e) as usize
+        }
+        n => n as usize,
+    };
+    let mut m = [0u8; 4];
+    s.read_exact(&mut m).unwrap();
+    let mut p = vec![0u8; n];
+    s.read_exact(&mut p).unwrap();
+    for (i, b) in p.iter_mut().enumerate() {
+        *b ^= m[i % 4];
+    }
+    (h[0] & 0x0f, p)
+}
+
+#[test]
+fn a_parked_client_answers_pings_and_keeps_what_arrives() {
+    let (addr, h) = raw_server();
+    let c = connect(&addr, "/", T).unwrap();
+    let mut s = h.join().unwrap();
+    // The caller "computes" (holds no socket) while the keepalive thread owns it.
+    let parked = c.keepalive();
+    for i in 0..3u8 {
+        s.write_all(&frame(true, 0x9, None, &[b'p', i])).unwrap();
+        assert_eq!(read_client_frame(&mut s), (0xA, vec![b'p', i]));
+    }
+    s.write_all(&frame(true, 0x2, None, b"while parked"))
+        .unwrap();
+    thread::sleep(Duration::from_millis(200));
+    // Getting the socket back is immediate (a wake-up, not a read timeout running out).
+    let t0 = Instant::now();
+    let mut c = parked.resume().unwrap();
+    assert!(
+        t0.elapsed() < Duration::from_millis(500),
+        "{:?}",
+        t0.elapsed()
+    );
+    c.set_read_timeout(Some(T)).unwrap();
+    assert_eq!(c.recv().unwrap(), Message::Binary(b"while parked".to_vec()));
+    // Still a working socket in both directions, with masked frames.
+    c.send_binary(b"after").unwrap();
+    assert_eq!(read_client_frame(&mut s), (0x2, b"after".to_vec()));
+    // A close that arrives while parked is the next thing `recv` reports.
+    let parked = c.keepalive();
+    s.write_all(&frame(true, 0x8, None, &[0x03, 0xe8])).unwrap();
+    assert_eq!(read_client_frame(&mut s).0, 0x8);
+    thread::sleep(Duration::from_millis(100));
+    let mut c = parked.resume().unwrap();
+    assert_eq!(
+        c.recv().unwrap(),
+        Message::Close(Some((1000, String::new())))
+    );
+    assert!(c.is_closed() && c.send_binary(b"x").is_err());
+}
+
+#[test]
+fn client_keys_and_masks_are_random() {
+    let mut keys = Vec::new();
+    let mut masks = Vec::new();
+    for _ in 0..2 {
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let h = thread::spawn(move || {
+            let (mut s, _) = l.accept().unwrap();
+            s.set_read_timeout(Some(T)).unwrap();
+            let mut head = Vec::new();
+            let mut b = [0u8; 1];
+            while !head.ends_with(b"\r\n\r\n") {
+                s.read_exact(&mut b).unwrap();
+                head.push(b[0]);
+            }
+            let head = String::from_utf8(head).unwrap();
+            let key = head
+                .lines()
+                .find_map(|l| l.strip_prefix("Sec-WebSocket-Key: "))
+                .unwrap()
+                .trim()
+                .to_string();
+            let acc = tungstenite::handshake::derive_accept_key(key.as_bytes());
+            s.write_all(format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {acc}\r\n\r\n").as_bytes()).unwrap();
+            let mut fr = [0u8; 6];
+            s.read_exact(&mut fr).unwrap();
+            (key, [fr[2], fr[3], fr[4], fr[5]])
+        });
+        let mut c = connect(&addr, "/", T).unwrap();
+        c.send_binary(b"").unwrap();
+        let (key, mask) = h.join().unwrap();
+        assert_eq!(key.len(), 24, "base64 of 16 bytes: {key}");
+        keys.push(key);
+        masks.push(mask);
+    }
+    assert_ne!(keys[0], keys[1]);
+    assert_ne!(masks[0], masks[1]);
+}
+
+#[test]
+fn silent_peer_times_out_in_the_handshake() {
+    let limits = Limits {
+        handshake_timeout: Some(Duration::from_millis(300)),
+        ..Limits::default()
+    };
+    let (addr, h) = server(limits, |a| a.is_err());
+    let t0 = Instant::now();
+    let _s = TcpStream::connect(&addr).unwrap(); // connects, never sends a byte
+    assert!(h.join().unwrap(), "accept must fail on a silent peer");
+    assert!(t0.elapsed() < Duration::from_secs(5), "{:?}", t0.elapsed());
+}
+
+#[test]
+fn refused_connections_get_503_but_health_checks_200() {
+    let refusing = |n: usize| {
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let h = thread::spawn(move || {
+            for _ in 0..n {
+                let (s, _) = l.accept().unwrap();
+                refuse(s, &Limits::default(), "the server is busy (1 clients)").unwrap();
+            }
+        });
+        (addr, h)
+    };
+    let (addr, h) = refusing(2);
+    let e = connect(&addr, "/", T)
+        .err()
+        .expect("a refused upgrade")
+        .to_string();
+    assert!(e.contains("503") && e.contains("busy"), "{e}");
+    let r = http(&addr, "GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n");
+    assert!(r.starts_with("HTTP/1.1 200 OK\r\n"), "{r}");
+    h.join().unwrap();
 }

@@ -89,4 +89,6 @@ def serve_env(host: str = "127.0.0.1", port: int = 8100):
     from .protocol import serve
 
     meta = {"protocol": PROTOCOL, "tasks": sorted(TASKS), "fps": 10, "cameras": list(CAMERAS)}
-    return serve(EnvSession, host, port, meta)
+    # The env client is one local process that blocks in its own policy step between calls; a
+    # keepalive would only add a way to drop it (the Rust client answers pings anyway).
+    return serve(EnvSession, host, port, meta, ping_interval=None)

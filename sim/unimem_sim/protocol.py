@@ -69,8 +69,11 @@ class PolicyClient:
         self._conn.__exit__(None, None, None)
 
 
-def serve(handler_factory, host: str, port: int, metadata: dict):
-    """Run an openpi-protocol server. `handler_factory()` gives a per-connection callable obs -> reply."""
+def serve(handler_factory, host: str, port: int, metadata: dict, ping_interval=20.0, ping_timeout=20.0):
+    """Run an openpi-protocol server. `handler_factory()` gives a per-connection callable obs -> reply.
+
+    `ping_interval`/`ping_timeout` are websockets' keepalive (its defaults); None turns it off.
+    """
     import http
     import traceback
 
@@ -102,4 +105,13 @@ def serve(handler_factory, host: str, port: int, metadata: dict):
             if hasattr(infer, "close"):
                 infer.close()
 
-    return ws_serve(on_conn, host, port, compression=None, max_size=None, process_request=process_request)
+    return ws_serve(
+        on_conn,
+        host,
+        port,
+        compression=None,
+        max_size=None,
+        process_request=process_request,
+        ping_interval=ping_interval,
+        ping_timeout=ping_timeout,
+    )

@@ -157,6 +157,38 @@ fn parse(req: &Value, model: &PolicyModel) -> Result<Request> {
     }
     let present = frames.iter().filter(|f| !f.is_empty()).count();
     let has_obs = present > 0 || req.get("observation/state").is_some();
+    if !has_obs && !reset {
+        // Not a reset either: most likely the client's keys are named differently (`state`,
+        // `image`), and answering as if it had reset would hide that.
+        let got: Vec<String> = req
+            .as_map()
+            .unwrap_or_default()
+            .iter()
+            .take(16)
+            .map(|(k, _)| match k.as_str() {
+                Some(k) => format!("{:?}", k.chars().take(64).collect::<String>()),
+                None => format!("<{} key>", k.kind()),
+            })
+            .collect();
+        let want: Vec<String> = p
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, c)| format!("{c} (or {})", IMAGE_ALIASES.get(i).unwrap_or(&"-")))
+            .chain(["observation/state".to_string(), "prompt".to_string()])
+            .collect();
+        bail!(
+            "the request has none of the observation keys this policy expects: {}; got [{}]{}. \
+             To only reset the memory, send reset_cache: true",
+            want.join(", "),
+            got.join(", "),
+            if req.as_map().is_some_and(|m| m.len() > got.len()) {
+                ", ..."
+            } else {
+                ""
+            }
+        );
+    }
     if !has_obs {
         return Ok(Request {
             frames,
@@ -197,13 +229,9 @@ fn parse(req: &Value, model: &PolicyModel) -> Result<Request> {
     let state = state[..p.state_dim].to_vec();
     let prompt = req
         .get("prompt")
-        .and_then(|v| v.as_str())
-        .context("the request has no prompt string")?
-        .to_string();
-    let history = req
-        .get("phase_history")
-        .and_then(|v| v.as_str())
-        .map(str::to_string);
+        .and_then(Value::text)
+        .context("the request has no prompt string")?;
+    let history = req.get("phase_history").and_then(Value::text);
     Ok(Request {
         frames,
         state,
@@ -375,6 +403,20 @@ fn serve_connection(
     let _ = ws.close(1001, "server shutting down");
 }
 
+/// Connections being turned away (503) at once; each lives at most [`REFUSAL_TIMEOUT`] plus a
+/// short linger.
+const REFUSALS_MAX: usize = 16;
+const REFUSAL_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Releases a counted slot when the connection's thread ends, panics included.
+struct Slot<'a>(&'a AtomicUsize);
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
 /// Serves until `stop` is set. `bound` gets the listening address (port 0 picks a free one).
 pub fn serve(
     model: Arc<PolicyModel>,
@@ -386,7 +428,13 @@ pub fn serve(
         TcpListener::bind(&cfg.addr).with_context(|| format!("cannot listen on {}", cfg.addr))?;
     listener.set_nonblocking(true)?;
     bound(listener.local_addr()?);
+    let mut cfg = cfg;
+    // Without a handshake timeout a silent peer would hold its slot for good.
+    cfg.limits
+        .handshake_timeout
+        .get_or_insert(Duration::from_secs(10));
     let active = Arc::new(AtomicUsize::new(0));
+    let refusing = Arc::new(AtomicUsize::new(0));
     let cfg = Arc::new(cfg);
     std::thread::scope(|scope| -> Result<()> {
         while !stop.load(Ordering::Relaxed) {
@@ -398,25 +446,46 @@ pub fn serve(
                 }
                 Err(e) => return Err(e.into()),
             };
-            stream.set_nonblocking(false)?;
+            if stream.set_nonblocking(false).is_err() {
+                continue;
+            }
+            // The slot is taken before the handshake, so a peer that connects and then stalls
+            // holds one of `max_clients` threads (until the handshake timeout), never more.
+            if active.fetch_add(1, Ordering::SeqCst) >= cfg.max_clients {
+                active.fetch_sub(1, Ordering::SeqCst);
+                // A refusal also reads the head (so the peer gets a 503 rather than a reset),
+                // under its own cap and a short timeout; beyond the cap the socket is just closed.
+                if refusing.fetch_add(1, Ordering::SeqCst) >= REFUSALS_MAX {
+                    refusing.fetch_sub(1, Ordering::SeqCst);
+                    continue;
+                }
+                let (cfg, refusing) = (cfg.clone(), refusing.clone());
+                scope.spawn(move || {
+                    let _slot = Slot(&refusing);
+                    let limits = Limits {
+                        handshake_timeout: Some(
+                            cfg.limits
+                                .handshake_timeout
+                                .map_or(REFUSAL_TIMEOUT, |t| t.min(REFUSAL_TIMEOUT)),
+                        ),
+                        ..cfg.limits.clone()
+                    };
+                    let why = format!(
+                        "the server is busy ({} clients); try again later",
+                        cfg.max_clients
+                    );
+                    let _ = wire::refuse(stream, &limits, &why);
+                });
+                continue;
+            }
             let (model, cfg, stop, active) =
                 (model.clone(), cfg.clone(), stop.clone(), active.clone());
             scope.spawn(move || {
-                let ws = match wire::accept(stream, &cfg.limits) {
-                    Ok(Accepted::Socket(ws)) => ws,
-                    _ => return, // /healthz and bad handshakes are answered inside accept
-                };
-                if active.fetch_add(1, Ordering::SeqCst) >= cfg.max_clients {
-                    let mut ws = ws;
-                    let _ = ws.send_text(&format!(
-                        "error: the server is busy ({} clients)",
-                        cfg.max_clients
-                    ));
-                    let _ = ws.close(1013, "try again later");
-                } else {
+                let _slot = Slot(&active);
+                if let Ok(Accepted::Socket(ws)) = wire::accept(stream, &cfg.limits) {
                     serve_connection(ws, model, &cfg, &stop);
                 }
-                active.fetch_sub(1, Ordering::SeqCst);
+                // /healthz and bad handshakes are answered inside accept
             });
         }
         Ok(())

@@ -1,15 +1,13 @@
-//! openpi's policy wire format, in std only: WebSocket (RFC 6455, no extensions) carrying msgpack
-//! maps, numpy arrays as tagged maps (`{b"__ndarray__": True, b"data", b"dtype", b"shape"}`).
+//! openpi's policy wire format: WebSocket (RFC 6455 via tungstenite, no extensions) carrying
+//! msgpack maps, numpy arrays as tagged maps (`{b"__ndarray__": True, b"data", b"dtype", b"shape"}`).
 
-pub mod base64;
 pub mod msgpack;
-pub mod sha1;
 pub mod websocket;
 
 use std::time::Duration;
 
 pub use msgpack::{decode, encode, NdArray, Value};
-pub use websocket::{accept, connect, Accepted, Message, Request, WebSocket};
+pub use websocket::{accept, connect, refuse, Accepted, Keepalive, Message, Request, WebSocket};
 
 /// Bounds applied to everything read from a peer.
 #[derive(Debug, Clone)]

@@ -460,6 +460,28 @@ impl Value {
         }
     }
 
+    /// Text as openpi's Python side would see it after `.item()`: a str, UTF-8 bin, a numpy
+    /// string scalar map, or a string ndarray holding exactly one element (e.g. a 0-d `<U7`
+    /// prompt, what `np.array("pick up")` packs to).
+    pub fn text(&self) -> Option<String> {
+        if let Some(s) = self.as_str() {
+            return Some(s.to_string());
+        }
+        let one = |v: Value| match v {
+            Value::Str(s) => Some(s),
+            Value::Bin(b) => String::from_utf8(b).ok(),
+            _ => None,
+        };
+        if self.is_ndarray() {
+            let a = self.as_ndarray().ok()?;
+            if a.len() != 1 || !a.dtype().ok()?.is_string() {
+                return None;
+            }
+            return a.strings().ok()?.pop();
+        }
+        one(self.npgeneric().ok()??)
+    }
+
     pub fn as_bin(&self) -> Option<&[u8]> {
         match self {
             Value::Bin(b) => Some(b),
@@ -526,6 +548,24 @@ impl Value {
             .and_then(Value::as_str)
             .ok_or_else(|| WireError::NdArray("npgeneric without a string dtype".into()))?;
         let dt = Dtype::parse(dtype)?;
+        if dt.is_string() {
+            // openpi's msgpack_numpy packs `obj.item()` (a str, or bytes without the NUL padding);
+            // unimem_sim's protocol.py packs `obj.tobytes()` (UTF-32 for `U`, padded bytes for `S`).
+            return match (dt.kind, self.get("data")) {
+                ('U', Some(Value::Str(s))) => Ok(Some(Value::Str(s.clone()))),
+                ('S', Some(Value::Str(s))) => Ok(Some(Value::Bin(s.as_bytes().to_vec()))),
+                ('U', Some(Value::Bin(b))) if b.len() == dt.size => dt.text_item(b).map(Some),
+                ('S', Some(Value::Bin(b))) if b.len() <= dt.size => dt.text_item(b).map(Some),
+                (_, Some(Value::Bin(b))) => Err(WireError::NdArray(format!(
+                    "npgeneric {dtype} has {} data bytes, expected {}",
+                    b.len(),
+                    dt.size
+                ))),
+                _ => Err(WireError::NdArray(format!(
+                    "npgeneric {dtype} without str or bin data"
+                ))),
+            };
+        }
         match self.get("data") {
             Some(Value::Bin(b)) => {
                 if b.len() != dt.size {
@@ -611,11 +651,12 @@ impl Value {
 
 // ---------------------------------------------------------------- numpy
 
-/// A numpy dtype string (`<f4`, `|u1`, `>i2`, ...) reduced to what conversion needs.
+/// A numpy dtype string (`<f4`, `|u1`, `>i2`, `<U5`, `|S3`, ...) reduced to what conversion needs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Dtype {
-    /// `f`, `i`, `u` or `b`.
+    /// `f`, `i`, `u`, `b`; or numpy's fixed-width strings: `U` (UTF-32 code units), `S` (bytes).
     pub kind: char,
+    /// Bytes per element (numpy's itemsize: four per character for `U`, so `<U5` is 20).
     pub size: usize,
     pub big_endian: bool,
 }
@@ -624,32 +665,61 @@ impl Dtype {
     pub fn parse(s: &str) -> Result<Dtype, WireError> {
         let bad = || {
             WireError::NdArray(format!(
-                "unsupported dtype {s:?} (expected e.g. <f4, <f8, |u1, <i8, |b1)"
+                "unsupported dtype {s:?} (expected e.g. <f4, <f8, |u1, <i8, |b1, <U5, |S3)"
             ))
         };
         let mut c = s.chars();
         let order = c.next().ok_or_else(bad)?;
         let kind = c.next().ok_or_else(bad)?;
-        let size: usize = c.as_str().parse().map_err(|_| bad())?;
+        let n: usize = c.as_str().parse().map_err(|_| bad())?;
         let big_endian = match order {
             '<' | '|' | '=' => cfg!(target_endian = "big") && order == '=',
             '>' => true,
             _ => return Err(bad()),
         };
-        let ok = match kind {
-            'f' => matches!(size, 2 | 4 | 8),
-            'i' | 'u' => matches!(size, 1 | 2 | 4 | 8),
-            'b' => size == 1,
-            _ => false,
+        // String widths count characters; `<U0`/`|S0` are numpy's empty-string scalars.
+        let size = match kind {
+            'f' if matches!(n, 2 | 4 | 8) => n,
+            'i' | 'u' if matches!(n, 1 | 2 | 4 | 8) => n,
+            'b' if n == 1 => n,
+            'S' => n,
+            'U' => n.checked_mul(4).ok_or_else(bad)?,
+            _ => return Err(bad()),
         };
-        if !ok {
-            return Err(bad());
-        }
         Ok(Dtype {
             kind,
             size,
             big_endian,
         })
+    }
+
+    /// `U` or `S`: elements are text, not numbers.
+    pub fn is_string(&self) -> bool {
+        matches!(self.kind, 'U' | 'S')
+    }
+
+    /// One `U` element as a Str, one `S` element as a Bin; trailing NULs are numpy's padding.
+    fn text_item(&self, b: &[u8]) -> Result<Value, WireError> {
+        if self.kind == 'S' {
+            let end = b.iter().rposition(|&x| x != 0).map_or(0, |i| i + 1);
+            return Ok(Value::Bin(b[..end].to_vec()));
+        }
+        let mut s: String = b
+            .chunks_exact(4)
+            .map(|c| {
+                let c = [c[0], c[1], c[2], c[3]];
+                let u = if self.big_endian {
+                    u32::from_be_bytes(c)
+                } else {
+                    u32::from_le_bytes(c)
+                };
+                char::from_u32(u).ok_or_else(|| {
+                    WireError::NdArray(format!("U string holds {u:#x}, not a Unicode scalar"))
+                })
+            })
+            .collect::<Result<_, _>>()?;
+        s.truncate(s.trim_end_matches('\0').len());
+        Ok(Value::Str(s))
     }
 
     fn word(&self, b: &[u8]) -> u64 {
@@ -666,7 +736,7 @@ impl Dtype {
         v
     }
 
-    /// One element (exactly `size` bytes) as a Value.
+    /// One numeric element (exactly `size` bytes) as a Value; callers rule out string kinds.
     fn scalar(&self, b: &[u8]) -> Value {
         let w = self.word(b);
         let bits = 8 * self.size as u32;
@@ -678,7 +748,7 @@ impl Dtype {
                 Decoder::int(((w << shift) as i64) >> shift)
             }
             _ => match self.size {
-                2 => Value::F32(f16_to_f32(w as u16)),
+                2 => Value::F32(half::f16::from_bits(w as u16).to_f32()),
                 4 => Value::F32(f32::from_bits(w as u32)),
                 _ => Value::F64(f64::from_bits(w)),
             },
@@ -686,23 +756,8 @@ impl Dtype {
     }
 }
 
-fn f16_to_f32(h: u16) -> f32 {
-    let sign = u32::from(h >> 15) << 31;
-    let exp = u32::from((h >> 10) & 0x1f);
-    let frac = u32::from(h & 0x3ff);
-    let bits = match (exp, frac) {
-        (0, 0) => sign,
-        (0, f) => {
-            // Subnormal: value = f * 2^-24.
-            let v = f as f32 * (1.0 / 16_777_216.0);
-            return if sign != 0 { -v } else { v };
-        }
-        (31, 0) => sign | 0x7f80_0000,
-        (31, f) => sign | 0x7fc0_0000 | (f << 13),
-        (e, f) => sign | ((e + 112) << 23) | (f << 13),
-    };
-    f32::from_bits(bits)
-}
+/// Most elements of a zero-width (`<U0`, `|S0`) array, the same bound as msgpack's element cap.
+const MAX_EMPTY_ITEMS: usize = 1 << 20;
 
 /// A numpy array as carried on the wire: C-order bytes in `dtype`.
 #[derive(Debug, Clone, PartialEq)]
@@ -716,9 +771,18 @@ impl NdArray {
     /// Checks that `dtype` is supported and `data` holds exactly product(shape) elements.
     pub fn new(dtype: String, shape: Vec<usize>, data: Vec<u8>) -> Result<NdArray, WireError> {
         let dt = Dtype::parse(&dtype)?;
-        let want = shape
+        let items = shape
             .iter()
-            .try_fold(dt.size, |acc, &d| acc.checked_mul(d))
+            .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+            .ok_or_else(|| WireError::NdArray(format!("shape {shape:?} overflows")))?;
+        // Zero-width strings take no data bytes, so the data length bounds nothing here.
+        if dt.size == 0 && items > MAX_EMPTY_ITEMS {
+            return Err(WireError::NdArray(format!(
+                "{dtype} array of shape {shape:?}: more than {MAX_EMPTY_ITEMS} zero-width items"
+            )));
+        }
+        let want = items
+            .checked_mul(dt.size)
             .ok_or_else(|| WireError::NdArray(format!("shape {shape:?} overflows")))?;
         if data.len() != want {
             return Err(WireError::NdArray(format!(
@@ -745,6 +809,74 @@ impl NdArray {
         Dtype::parse(&self.dtype)
     }
 
+    fn numeric_dtype(&self) -> Result<Dtype, WireError> {
+        let dt = self.dtype()?;
+        if dt.is_string() {
+            return Err(WireError::NdArray(format!(
+                "{} is a string array, not numbers",
+                self.dtype
+            )));
+        }
+        Ok(dt)
+    }
+
+    /// Elements of a `U` array, or of an `S` array holding UTF-8, in C order (numpy's values:
+    /// trailing NULs dropped).
+    pub fn strings(&self) -> Result<Vec<String>, WireError> {
+        self.text_items()?
+            .into_iter()
+            .enumerate()
+            .map(|(i, v)| match v {
+                Value::Str(s) => Ok(s),
+                Value::Bin(b) => String::from_utf8(b).map_err(|_| {
+                    WireError::NdArray(format!("{} element {i} is not UTF-8", self.dtype))
+                }),
+                _ => unreachable!("text_item yields Str or Bin"),
+            })
+            .collect()
+    }
+
+    /// Elements of an `S` array as bytes (numpy's values: trailing NULs dropped).
+    pub fn byte_strings(&self) -> Result<Vec<Vec<u8>>, WireError> {
+        if self.dtype()?.kind != 'S' {
+            return Err(WireError::NdArray(format!(
+                "{} is not a bytes (S) array",
+                self.dtype
+            )));
+        }
+        Ok(self
+            .text_items()?
+            .into_iter()
+            .map(|v| match v {
+                Value::Bin(b) => b,
+                _ => unreachable!("S elements are Bin"),
+            })
+            .collect())
+    }
+
+    fn text_items(&self) -> Result<Vec<Value>, WireError> {
+        let dt = self.dtype()?;
+        if !dt.is_string() {
+            return Err(WireError::NdArray(format!(
+                "{} is a numeric array, not strings",
+                self.dtype
+            )));
+        }
+        if dt.size == 0 {
+            // Zero-width items: every element is the empty string (and `chunks_exact(0)` panics).
+            let empty = if dt.kind == 'U' {
+                Value::Str(String::new())
+            } else {
+                Value::Bin(Vec::new())
+            };
+            return Ok(vec![empty; self.len()]);
+        }
+        self.data
+            .chunks_exact(dt.size)
+            .map(|b| dt.text_item(b))
+            .collect()
+    }
+
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
@@ -755,7 +887,7 @@ impl NdArray {
 
     /// Elements as f32 from any numeric dtype (ints and f8 are rounded to the nearest f32).
     pub fn to_f32_vec(&self) -> Result<Vec<f32>, WireError> {
-        let dt = self.dtype()?;
+        let dt = self.numeric_dtype()?;
         Ok(self
             .data
             .chunks_exact(dt.size)
@@ -772,7 +904,7 @@ impl NdArray {
 
     /// Elements as u8: `|u1`/`|b1` as is; other integer dtypes if every value is in 0..=255.
     pub fn to_u8_vec(&self) -> Result<Vec<u8>, WireError> {
-        let dt = self.dtype()?;
+        let dt = self.numeric_dtype()?;
         if dt.size == 1 && dt.kind != 'i' {
             return Ok(self.data.clone());
         }
@@ -1183,7 +1315,19 @@ mod tests {
         );
         assert_eq!(mk("<f4", vec![0, 3], vec![]).as_ndarray().unwrap().len(), 0);
         assert!(mk("<f4", vec![2], vec![0; 7]).as_ndarray().is_err());
-        assert!(mk("<U5", vec![1], vec![0; 20]).as_ndarray().is_err());
+        assert_eq!(
+            mk("<U5", vec![1], vec![0; 20])
+                .as_ndarray()
+                .unwrap()
+                .strings()
+                .unwrap(),
+            vec![String::new()]
+        );
+        assert!(mk("<U5", vec![1], vec![0; 20])
+            .as_ndarray()
+            .unwrap()
+            .to_f32_vec()
+            .is_err());
         assert!(mk("|O", vec![1], vec![0; 8]).as_ndarray().is_err());
         assert!(mk("<f3", vec![1], vec![0; 3]).as_ndarray().is_err());
         let neg = Value::Map(vec![
@@ -1233,5 +1377,126 @@ mod tests {
         assert!(short.npgeneric().is_err());
         assert_eq!(short.as_f64(), None);
         assert_eq!(Value::map([("x", Value::Nil)]).npgeneric().unwrap(), None);
+    }
+
+    fn nd(dtype: &str, shape: Vec<u64>, data: Vec<u8>) -> Value {
+        Value::Map(vec![
+            (Value::Bin(b"__ndarray__".to_vec()), Value::Bool(true)),
+            (Value::Bin(b"data".to_vec()), Value::Bin(data)),
+            (Value::Bin(b"dtype".to_vec()), Value::Str(dtype.into())),
+            (
+                Value::Bin(b"shape".to_vec()),
+                Value::Array(shape.into_iter().map(Value::UInt).collect()),
+            ),
+        ])
+    }
+
+    fn utf32(items: &[&str], width: usize, big: bool) -> Vec<u8> {
+        let mut out = Vec::new();
+        for s in items {
+            let mut cs: Vec<u32> = s.chars().map(u32::from).collect();
+            cs.resize(width, 0);
+            for c in cs {
+                out.extend(if big {
+                    c.to_be_bytes()
+                } else {
+                    c.to_le_bytes()
+                });
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn numpy_string_arrays() {
+        // np.array(["a", "bcd", ""]): '<U3', NUL-padded UTF-32LE.
+        let a = nd("<U3", vec![3], utf32(&["a", "bcd", ""], 3, false));
+        let a = a.as_ndarray().unwrap();
+        assert_eq!(a.strings().unwrap(), vec!["a", "bcd", ""]);
+        assert!(a.to_f32_vec().is_err() && a.to_u8_vec().is_err());
+        assert!(a.byte_strings().is_err());
+        let be = nd(">U2", vec![1], utf32(&["hé"], 2, true));
+        assert_eq!(be.as_ndarray().unwrap().strings().unwrap(), vec!["hé"]);
+        // A 0-d prompt, as np.array("pick up") packs.
+        let p = nd("<U7", vec![], utf32(&["pick up"], 7, false));
+        assert_eq!(p.text().as_deref(), Some("pick up"));
+        assert_eq!(
+            nd("<U3", vec![3], utf32(&["a", "b", "c"], 3, false)).text(),
+            None
+        );
+        // np.array([b"xy", b"z"]): '|S2'; interior NULs stay, trailing ones are padding.
+        let b = nd("|S2", vec![2], b"xyz\0".to_vec()).as_ndarray().unwrap();
+        assert_eq!(
+            b.byte_strings().unwrap(),
+            vec![b"xy".to_vec(), b"z".to_vec()]
+        );
+        assert_eq!(b.strings().unwrap(), vec!["xy", "z"]);
+        assert!(b.to_u8_vec().is_err(), "|S1-like bytes are not u8 pixels");
+        let s1 = nd("|S1", vec![2], b"a\0".to_vec()).as_ndarray().unwrap();
+        assert!(s1.to_u8_vec().is_err());
+        let nul = nd("|S3", vec![1], b"a\0b".to_vec()).as_ndarray().unwrap();
+        assert_eq!(nul.byte_strings().unwrap(), vec![b"a\0b".to_vec()]);
+        let bad_utf8 = nd("|S1", vec![1], vec![0xff]).as_ndarray().unwrap();
+        assert!(bad_utf8.strings().is_err());
+        // Not a Unicode scalar (a surrogate), a length mismatch, zero-width items.
+        let sur = nd("<U1", vec![1], 0xd800u32.to_le_bytes().to_vec());
+        assert!(sur.as_ndarray().unwrap().strings().is_err());
+        assert!(nd("<U2", vec![1], vec![0; 4]).as_ndarray().is_err());
+        let empty = nd("<U0", vec![2, 2], vec![]).as_ndarray().unwrap();
+        assert_eq!(empty.strings().unwrap(), vec![""; 4]);
+        assert!(nd("<U0", vec![1 << 40, 1 << 40], vec![])
+            .as_ndarray()
+            .is_err());
+        assert!(nd("<U0", vec![u64::MAX, 2], vec![]).as_ndarray().is_err());
+        assert!(Dtype::parse("<U99999999999999999999").is_err());
+        assert!(Dtype::parse("<U4611686018427387904").is_err());
+    }
+
+    #[test]
+    fn numpy_string_scalars() {
+        let g = |dtype: &str, data: Value| {
+            Value::Map(vec![
+                (Value::Bin(b"__npgeneric__".to_vec()), Value::Bool(true)),
+                (Value::Bin(b"data".to_vec()), data),
+                (Value::Bin(b"dtype".to_vec()), Value::Str(dtype.into())),
+            ])
+        };
+        // openpi's msgpack_numpy: obj.item().
+        let u = g("<U5", Value::Str("hello".into()));
+        assert_eq!(u.npgeneric().unwrap(), Some(Value::Str("hello".into())));
+        assert_eq!(u.text().as_deref(), Some("hello"));
+        assert_eq!(u.as_f64(), None);
+        let s = g("|S3", Value::Bin(b"ab".to_vec()));
+        assert_eq!(s.npgeneric().unwrap(), Some(Value::Bin(b"ab".to_vec())));
+        // unimem_sim's protocol.py: obj.tobytes().
+        let raw = g("<U3", Value::Bin(utf32(&["hé"], 3, false)));
+        assert_eq!(raw.text().as_deref(), Some("hé"));
+        assert!(g("<U3", Value::Bin(vec![0; 8])).npgeneric().is_err());
+        assert!(g("|S2", Value::Bin(b"abc".to_vec())).npgeneric().is_err());
+        assert!(g("<U3", Value::UInt(1)).npgeneric().is_err());
+        assert_eq!(
+            g("<U0", Value::Str(String::new())).text().as_deref(),
+            Some("")
+        );
+    }
+
+    #[test]
+    fn f16_through_half() {
+        let v = |bits: u16| {
+            nd("<f2", vec![1], bits.to_le_bytes().to_vec())
+                .as_ndarray()
+                .unwrap()
+                .to_f32_vec()
+                .unwrap()[0]
+        };
+        assert_eq!(v(0x3c00), 1.0);
+        assert_eq!(v(0xc000), -2.0);
+        assert_eq!(v(0x0001), 2f32.powi(-24)); // smallest subnormal
+        assert_eq!(v(0x8000).to_bits(), (-0.0f32).to_bits());
+        assert_eq!(v(0x7bff), 65504.0); // largest finite
+        assert_eq!(v(0xfc00), f32::NEG_INFINITY);
+        assert!(v(0x7e00).is_nan());
+        let be = nd(">f2", vec![1], vec![0x3c, 0x00]).as_ndarray().unwrap();
+        assert_eq!(be.to_f32_vec().unwrap(), vec![1.0]);
     }
 }

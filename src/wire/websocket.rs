@@ -1,24 +1,36 @@
-//! RFC 6455 WebSocket over a blocking `TcpStream`: server handshake (plus a plain `GET /healthz`),
-//! client handshake, framing with fragmentation, automatic pongs and the close handshake.
-//! No extensions: permessage-deflate is never negotiated.
+//! WebSocket over a blocking `TcpStream`, on tungstenite. What this layer adds for openpi peers:
+//! a plain-HTTP front on the same port (`GET /healthz`, clear 4xx replies, a bounded head read
+//! under a timeout, so the caller can also refuse before any handshake), close codes for what
+//! tungstenite rejects (1002 protocol, 1007 UTF-8, 1009 size), and a reader that keeps answering
+//! pings while the caller computes. No extensions: permessage-deflate is never negotiated.
 
 use std::collections::VecDeque;
-use std::io::{ErrorKind, Read, Write};
+use std::io::{Read, Write};
 use std::net::{Shutdown, SocketAddr, TcpStream, ToSocketAddrs};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::os::fd::{AsRawFd, RawFd};
+use std::os::unix::net::UnixStream;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
-use super::{base64, sha1, Limits, WireError};
+use tungstenite::client::IntoClientRequest;
+use tungstenite::error::{CapacityError, Error as TError, ProtocolError};
+use tungstenite::handshake::server as hs;
+use tungstenite::handshake::HandshakeError;
+use tungstenite::http;
+use tungstenite::protocol::frame::coding::CloseCode;
+use tungstenite::protocol::{CloseFrame, Role, WebSocketConfig};
+use tungstenite::Message as TMessage;
 
-const OP_CONT: u8 = 0x0;
-const OP_TEXT: u8 = 0x1;
-const OP_BINARY: u8 = 0x2;
-const OP_CLOSE: u8 = 0x8;
-const OP_PING: u8 = 0x9;
-const OP_PONG: u8 = 0xA;
+use super::{Limits, WireError};
 
 /// How long a failing or closing side waits for the peer's close/EOF before dropping the socket.
 const CLOSE_LINGER: Duration = Duration::from_secs(2);
+
+/// Messages kept while the caller is busy; a request/reply peer never has more than a few in
+/// flight, so more than this is a flood and reading pauses.
+const STASH_MAX: usize = 16;
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Message {
@@ -62,51 +74,28 @@ pub enum Accepted {
     Handled,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum State {
-    Open,
-    Closed,
-}
-
 pub struct WebSocket {
-    stream: TcpStream,
-    server: bool,
+    ws: tungstenite::WebSocket<TcpStream>,
     limits: Limits,
-    rbuf: Vec<u8>,
-    rpos: usize,
-    /// Opcode and bytes of a fragmented message in progress.
-    partial: Option<(u8, Vec<u8>)>,
-    close_sent: bool,
-    state: State,
-    peer_close: Option<(u16, String)>,
     request: Option<Request>,
-    /// What `answer_pings_while` received while the caller was busy, handed out by `recv` first.
+    /// Set once nothing more can be sent or received (close handshake done, failure, EOF).
+    closed: bool,
+    peer_close: Option<(u16, String)>,
+    /// What the ping-answering reader received while the caller was busy; `recv` hands it out first.
     stash: VecDeque<Result<Message, WireError>>,
 }
 
-// ---------------------------------------------------------------- randomness (masks, keys)
-
-static RNG: AtomicU64 = AtomicU64::new(0);
-
-/// splitmix64 over a counter seeded from the clock; masks need unpredictability only against
-/// cache poisoning by intermediaries, not cryptographic strength.
-fn rand_u64() -> u64 {
-    let t = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0);
-    let mut z = RNG.fetch_add(0x9E37_79B9_7F4A_7C15, Ordering::Relaxed)
-        ^ t
-        ^ u64::from(std::process::id()) << 32;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+fn config(limits: &Limits) -> WebSocketConfig {
+    // A single frame can never be larger than the message it belongs to.
+    WebSocketConfig::default()
+        .max_message_size(Some(limits.max_message))
+        .max_frame_size(Some(limits.max_message))
 }
 
 // ---------------------------------------------------------------- HTTP head
 
-/// Reads up to and including the blank line; returns (head text, bytes read past it).
-fn read_head(stream: &mut TcpStream, max: usize) -> Result<(String, Vec<u8>), WireError> {
+/// Reads up to and including the blank line; returns (head bytes, bytes read past it).
+fn read_head(stream: &mut TcpStream, max: usize) -> Result<(Vec<u8>, Vec<u8>), WireError> {
     let mut buf = Vec::with_capacity(1024);
     let mut chunk = [0u8; 2048];
     loop {
@@ -129,9 +118,7 @@ fn read_head(stream: &mut TcpStream, max: usize) -> Result<(String, Vec<u8>), Wi
                 });
             }
             let rest = buf.split_off(end);
-            let head = String::from_utf8(buf)
-                .map_err(|_| WireError::Handshake("HTTP head is not UTF-8".into()))?;
-            return Ok((head, rest));
+            return Ok((buf, rest));
         }
         if buf.len() > max {
             return Err(WireError::TooLarge {
@@ -141,25 +128,6 @@ fn read_head(stream: &mut TcpStream, max: usize) -> Result<(String, Vec<u8>), Wi
             });
         }
     }
-}
-
-/// Splits a head into its start line and headers.
-fn parse_head(head: &str) -> Result<(String, Vec<(String, String)>), WireError> {
-    let mut lines = head.split("\r\n");
-    let start = lines.next().unwrap_or("").to_string();
-    let mut headers = Vec::new();
-    for line in lines.filter(|l| !l.is_empty()) {
-        let (k, v) = line
-            .split_once(':')
-            .ok_or_else(|| WireError::Handshake(format!("malformed header line {line:?}")))?;
-        if k.is_empty() || k.contains(|c: char| c.is_ascii_whitespace()) {
-            return Err(WireError::Handshake(format!(
-                "malformed header name in {line:?}"
-            )));
-        }
-        headers.push((k.to_string(), v.trim().to_string()));
-    }
-    Ok((start, headers))
 }
 
 fn respond(stream: &mut TcpStream, status: &str, extra: &str, body: &str) {
@@ -192,17 +160,22 @@ fn linger(stream: &mut TcpStream, max: usize) {
     }
 }
 
-// ---------------------------------------------------------------- server side
+/// A parsed request head: ours for the caller, http's for tungstenite's upgrade checks.
+struct Head {
+    req: Request,
+    http: Result<http::Request<()>, String>,
+}
 
-/// Server handshake on an accepted connection. `GET /healthz` (no upgrade) is answered 200 `OK`.
-pub fn accept(mut stream: TcpStream, limits: &Limits) -> Result<Accepted, WireError> {
-    let prev_timeout = stream.read_timeout()?;
+/// Reads and parses the request head under the handshake timeout; malformed heads are answered
+/// (400/431) here.
+fn read_request(stream: &mut TcpStream, limits: &Limits) -> Result<(Head, Vec<u8>), WireError> {
     stream.set_read_timeout(limits.handshake_timeout)?;
-    let (head, rest) = match read_head(&mut stream, limits.max_header) {
+    stream.set_write_timeout(limits.handshake_timeout)?;
+    let (head, rest) = match read_head(stream, limits.max_header) {
         Ok(h) => h,
         Err(e @ WireError::TooLarge { .. }) => {
             respond(
-                &mut stream,
+                stream,
                 "431 Request Header Fields Too Large",
                 "",
                 "request head too large\n",
@@ -211,115 +184,157 @@ pub fn accept(mut stream: TcpStream, limits: &Limits) -> Result<Accepted, WireEr
         }
         Err(e) => return Err(e),
     };
-    let (start, headers) = match parse_head(&head) {
-        Ok(p) => p,
-        Err(e) => {
-            respond(&mut stream, "400 Bad Request", "", &format!("{e}\n"));
-            return Err(e);
-        }
-    };
-    let mut parts = start.split(' ');
-    let (method, target, version) = match (parts.next(), parts.next(), parts.next(), parts.next()) {
-        (Some(m), Some(t), Some(v), None) if v.starts_with("HTTP/") => {
-            (m.to_string(), t.to_string(), v.to_string())
-        }
-        _ => {
+    let mut slots = [httparse::EMPTY_HEADER; 64];
+    let mut p = httparse::Request::new(&mut slots);
+    let why = match p.parse(&head) {
+        Ok(httparse::Status::Complete(_)) => None,
+        Ok(httparse::Status::Partial) => Some("incomplete request head".to_string()),
+        Err(httparse::Error::TooManyHeaders) => {
             respond(
-                &mut stream,
-                "400 Bad Request",
+                stream,
+                "431 Request Header Fields Too Large",
                 "",
-                "malformed request line\n",
+                "too many request headers\n",
             );
-            return Err(WireError::Handshake(format!(
-                "malformed request line {start:?}"
-            )));
+            return Err(WireError::Handshake("more than 64 request headers".into()));
         }
+        Err(e) => Some(format!("malformed request head: {e}")),
     };
+    if let Some(why) = why {
+        respond(stream, "400 Bad Request", "", &format!("{why}\n"));
+        return Err(WireError::Handshake(why));
+    }
+    let (method, path) = (p.method.unwrap_or(""), p.path.unwrap_or(""));
     let req = Request {
-        method,
-        path: target,
-        headers,
+        method: method.to_string(),
+        path: path.to_string(),
+        headers: p
+            .headers
+            .iter()
+            .map(|h| {
+                (
+                    h.name.to_string(),
+                    String::from_utf8_lossy(h.value).trim().to_string(),
+                )
+            })
+            .collect(),
     };
+    let version = match p.version {
+        Some(1) => http::Version::HTTP_11,
+        _ => http::Version::HTTP_10,
+    };
+    let http = p
+        .headers
+        .iter()
+        .fold(
+            http::Request::builder()
+                .method(method)
+                .uri(path)
+                .version(version),
+            |b, h| b.header(h.name, h.value),
+        )
+        .body(())
+        .map_err(|e| format!("malformed request: {e}"));
+    Ok((Head { req, http }, rest))
+}
 
-    if !req.has_token("upgrade", "websocket") {
-        let path = req.path.split('?').next().unwrap_or("");
-        match (req.method.as_str(), path) {
-            ("GET", "/healthz") => respond(&mut stream, "200 OK", "", "OK\n"),
-            ("GET", _) => respond(
-                &mut stream,
-                "404 Not Found",
-                "",
-                "not found; this is a WebSocket server\n",
-            ),
-            _ => respond(
-                &mut stream,
-                "400 Bad Request",
-                "",
-                "expected a WebSocket upgrade or GET /healthz\n",
-            ),
-        }
+/// Answers a request that is not a WebSocket upgrade.
+fn plain_http(stream: &mut TcpStream, req: &Request) {
+    let path = req.path.split('?').next().unwrap_or("");
+    match (req.method.as_str(), path) {
+        ("GET", "/healthz") => respond(stream, "200 OK", "", "OK\n"),
+        ("GET", _) => respond(
+            stream,
+            "404 Not Found",
+            "",
+            "not found; this is a WebSocket server\n",
+        ),
+        _ => respond(
+            stream,
+            "400 Bad Request",
+            "",
+            "expected a WebSocket upgrade or GET /healthz\n",
+        ),
+    }
+}
+
+// ---------------------------------------------------------------- server side
+
+/// Server handshake on an accepted connection. `GET /healthz` (no upgrade) is answered 200 `OK`.
+/// The head is read under `limits.handshake_timeout`, so a silent peer cannot hold the thread.
+pub fn accept(mut stream: TcpStream, limits: &Limits) -> Result<Accepted, WireError> {
+    let prev = (stream.read_timeout()?, stream.write_timeout()?);
+    let (head, rest) = read_request(&mut stream, limits)?;
+    if !head.req.has_token("upgrade", "websocket") {
+        plain_http(&mut stream, &head.req);
         return Ok(Accepted::Handled);
     }
-
-    let reject = |stream: &mut TcpStream, status: &str, extra: &str, why: String| {
+    let refused = |stream: &mut TcpStream, status: &str, extra: &str, why: String| {
+        let why = format!("websocket upgrade refused: {why}");
         respond(stream, status, extra, &format!("{why}\n"));
         Err(WireError::Handshake(why))
     };
-    if req.method != "GET" || version != "HTTP/1.1" {
-        return reject(
-            &mut stream,
-            "400 Bad Request",
-            "",
-            format!(
-                "upgrade needs GET over HTTP/1.1, got {} {version}",
-                req.method
-            ),
-        );
-    }
-    if !req.has_token("connection", "upgrade") {
-        return reject(
-            &mut stream,
-            "400 Bad Request",
-            "",
-            "upgrade request without `Connection: Upgrade`".into(),
-        );
-    }
-    if req.header("sec-websocket-version").map(str::trim) != Some("13") {
-        return reject(
-            &mut stream,
-            "426 Upgrade Required",
-            "Sec-WebSocket-Version: 13\r\n",
-            format!(
-                "unsupported Sec-WebSocket-Version {:?}; expected 13",
-                req.header("sec-websocket-version")
-            ),
-        );
-    }
-    let key = match req.header("sec-websocket-key") {
-        Some(k) if base64::decode(k.trim()).map(|b| b.len()) == Some(16) => k.trim().to_string(),
-        other => {
-            return reject(
+    let http_req = match head.http {
+        Ok(r) => r,
+        Err(why) => return refused(&mut stream, "400 Bad Request", "", why),
+    };
+    let resp = match hs::create_response(&http_req) {
+        Ok(r) => r,
+        // A version mismatch gets 426 with the one we speak (RFC 6455 4.4).
+        Err(e @ TError::Protocol(ProtocolError::MissingSecWebSocketVersionHeader)) => {
+            return refused(
                 &mut stream,
-                "400 Bad Request",
-                "",
-                format!("bad Sec-WebSocket-Key {other:?}: must be base64 of 16 bytes"),
+                "426 Upgrade Required",
+                "Sec-WebSocket-Version: 13\r\n",
+                e.to_string(),
             )
         }
+        Err(e) => return refused(&mut stream, "400 Bad Request", "", e.to_string()),
     };
-    let reply = format!(
-        "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {}\r\n\r\n",
-        sha1::websocket_accept(&key)
+    // Written out rather than with `hs::write_response`, which sends http's lower-case names:
+    // legal, but this keeps the canonical spelling that naive clients compare byte for byte.
+    let accept_key = resp
+        .headers()
+        .get("sec-websocket-accept")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or_default();
+    let out = format!(
+        "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept_key}\r\n\r\n"
     );
-    stream.write_all(reply.as_bytes())?;
-    stream.set_read_timeout(prev_timeout)?;
+    stream.write_all(out.as_bytes())?;
+    stream.set_read_timeout(prev.0)?;
+    stream.set_write_timeout(prev.1)?;
     let _ = stream.set_nodelay(true);
-    Ok(Accepted::Socket(WebSocket::new(
+    let ws = tungstenite::WebSocket::from_partially_read(
         stream,
-        true,
-        limits.clone(),
         rest,
-        Some(req),
+        Role::Server,
+        Some(config(limits)),
+    );
+    Ok(Accepted::Socket(WebSocket::new(
+        ws,
+        limits.clone(),
+        Some(head.req),
     )))
+}
+
+/// Turns a connection away before any handshake: reads its head under the handshake timeout,
+/// answers `GET /healthz` 200 (the server is up, only full) and anything else 503 with `why`.
+pub fn refuse(mut stream: TcpStream, limits: &Limits, why: &str) -> Result<(), WireError> {
+    let (head, _) = read_request(&mut stream, limits)?;
+    let path = head.req.path.split('?').next().unwrap_or("");
+    if head.req.method == "GET" && path == "/healthz" && !head.req.has_token("upgrade", "websocket")
+    {
+        respond(&mut stream, "200 OK", "", "OK\n");
+    } else {
+        respond(
+            &mut stream,
+            "503 Service Unavailable",
+            "Retry-After: 1\r\n",
+            &format!("{why}\n"),
+        );
+    }
+    Ok(())
 }
 
 // ---------------------------------------------------------------- client side
@@ -352,7 +367,7 @@ pub fn connect_with_headers(
             Err(e) => last = Some(e),
         }
     }
-    let mut stream = match (stream, last) {
+    let stream = match (stream, last) {
         (Some(s), _) => s,
         (None, Some(e)) => {
             return Err(WireError::Handshake(format!(
@@ -369,104 +384,106 @@ pub fn connect_with_headers(
     stream.set_write_timeout(Some(timeout))?;
     let _ = stream.set_nodelay(true);
 
-    let key_bytes: Vec<u8> = rand_u64()
-        .to_le_bytes()
-        .into_iter()
-        .chain(rand_u64().to_le_bytes())
-        .collect();
-    let key = base64::encode(&key_bytes);
     let path = if path.is_empty() { "/" } else { path };
-    let mut req = format!(
-        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
-    );
+    let url = format!("ws://{addr}{path}");
+    let mut req = url
+        .as_str()
+        .into_client_request()
+        .map_err(|e| WireError::Handshake(format!("bad address {url:?}: {e}")))?;
     for (k, v) in headers {
-        if k.contains(['\r', '\n', ':']) || v.contains(['\r', '\n']) {
-            return Err(WireError::Handshake(format!("invalid extra header {k:?}")));
-        }
-        req.push_str(&format!("{k}: {v}\r\n"));
+        let name = http::HeaderName::from_bytes(k.as_bytes())
+            .map_err(|_| WireError::Handshake(format!("invalid extra header name {k:?}")))?;
+        let value = http::HeaderValue::from_str(v)
+            .map_err(|_| WireError::Handshake(format!("invalid value for extra header {k:?}")))?;
+        req.headers_mut().append(name, value);
     }
-    req.push_str("\r\n");
-    stream.write_all(req.as_bytes())?;
-
     let limits = Limits::default();
-    let (head, rest) = read_head(&mut stream, limits.max_header)?;
-    let (status, hdrs) = parse_head(&head)?;
-    let resp = Request {
-        method: String::new(),
-        path: String::new(),
-        headers: hdrs,
-    };
-    if status.split(' ').nth(1) != Some("101") {
-        let body = String::from_utf8_lossy(&rest[..rest.len().min(300)]).into_owned();
-        return Err(WireError::Handshake(format!(
-            "ws://{addr}{path} answered {status:?} {}",
-            body.trim()
-        )));
-    }
-    if !resp.has_token("upgrade", "websocket") || !resp.has_token("connection", "upgrade") {
-        return Err(WireError::Handshake(
-            "101 reply without Upgrade: websocket / Connection: Upgrade".into(),
-        ));
-    }
-    let want = sha1::websocket_accept(&key);
-    if resp.header("sec-websocket-accept").map(str::trim) != Some(want.as_str()) {
-        return Err(WireError::Handshake(format!(
-            "Sec-WebSocket-Accept {:?} does not match the key (expected {want:?})",
-            resp.header("sec-websocket-accept")
-        )));
-    }
-    if let Some(ext) = resp.header("sec-websocket-extensions") {
+    // The key and, later, every frame mask come from tungstenite's `rand` (an OS-seeded CSPRNG).
+    let (ws, resp) = tungstenite::client::client_with_config(req, stream, Some(config(&limits)))
+        .map_err(|e| match e {
+            HandshakeError::Interrupted(_) => {
+                WireError::Handshake(format!("{url}: no handshake reply within {timeout:?}"))
+            }
+            HandshakeError::Failure(TError::Http(r)) => {
+                let body = r.body().as_deref().unwrap_or_default();
+                let body = String::from_utf8_lossy(&body[..body.len().min(300)]).into_owned();
+                WireError::Handshake(format!("{url} answered {} {}", r.status(), body.trim()))
+            }
+            HandshakeError::Failure(TError::Protocol(
+                ProtocolError::SecWebSocketAcceptKeyMismatch,
+            )) => WireError::Handshake(format!(
+                "{url}: Sec-WebSocket-Accept does not match the key we sent"
+            )),
+            HandshakeError::Failure(TError::Io(e)) => WireError::Handshake(format!("{url}: {e}")),
+            HandshakeError::Failure(e) => WireError::Handshake(format!("{url}: {e}")),
+        })?;
+    if let Some(ext) = resp.headers().get("sec-websocket-extensions") {
         return Err(WireError::Handshake(format!(
             "server selected extensions {ext:?} that were not offered"
         )));
     }
-    stream.set_read_timeout(None)?;
-    stream.set_write_timeout(None)?;
-    Ok(WebSocket::new(stream, false, limits, rest, None))
+    ws.get_ref().set_read_timeout(None)?;
+    ws.get_ref().set_write_timeout(None)?;
+    Ok(WebSocket::new(ws, limits, None))
 }
 
-// ---------------------------------------------------------------- framing
-
-struct Header {
-    fin: bool,
-    rsv: u8,
-    opcode: u8,
-    mask: Option<[u8; 4]>,
-    len: u64,
-    head_len: usize,
-}
-
-struct SetOnDrop<'a>(&'a AtomicBool);
-
-impl Drop for SetOnDrop<'_> {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::Release);
-    }
-}
+// ---------------------------------------------------------------- the socket
 
 fn valid_close_code(c: u16) -> bool {
     matches!(c, 1000..=1003 | 1007..=1014 | 3000..=4999)
 }
 
+/// A close reason fits a control frame (125 bytes) after the 2-byte code.
+fn clip(reason: &str) -> &str {
+    let mut cut = reason.len().min(123);
+    while !reason.is_char_boundary(cut) {
+        cut -= 1;
+    }
+    &reason[..cut]
+}
+
+/// Blocks until one of `fds` is readable, or `timeout_ms` passes (errors count as a wake-up).
+fn wait_readable(fds: &[RawFd], timeout_ms: i32) {
+    let mut p: Vec<libc::pollfd> = fds
+        .iter()
+        .map(|&fd| libc::pollfd {
+            fd,
+            events: libc::POLLIN,
+            revents: 0,
+        })
+        .collect();
+    // SAFETY: `p` is a live, exclusively borrowed array of `p.len()` pollfd structs for the whole
+    // call, and poll only writes their `revents` fields.
+    unsafe {
+        libc::poll(p.as_mut_ptr(), p.len() as libc::nfds_t, timeout_ms);
+    }
+}
+
+struct WakeOnDrop<'a> {
+    stop: &'a AtomicBool,
+    tx: &'a UnixStream,
+}
+
+// On unwind too, so a panicking `work` does not leave the reader waiting for its safety timeout.
+impl Drop for WakeOnDrop<'_> {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        let _ = (&*self.tx).write_all(&[1]);
+    }
+}
+
 impl WebSocket {
     fn new(
-        stream: TcpStream,
-        server: bool,
+        ws: tungstenite::WebSocket<TcpStream>,
         limits: Limits,
-        leftover: Vec<u8>,
         request: Option<Request>,
     ) -> WebSocket {
         WebSocket {
-            stream,
-            server,
+            ws,
             limits,
-            rbuf: leftover,
-            rpos: 0,
-            partial: None,
-            close_sent: false,
-            state: State::Open,
-            peer_close: None,
             request,
+            closed: false,
+            peer_close: None,
             stash: VecDeque::new(),
         }
     }
@@ -482,99 +499,30 @@ impl WebSocket {
 
     /// Replaces the limits (e.g. a client expecting large replies raises `max_message`).
     pub fn set_limits(&mut self, limits: Limits) {
+        let l = limits.max_message;
+        self.ws.set_config(|c| {
+            c.max_message_size = Some(l);
+            c.max_frame_size = Some(l);
+        });
         self.limits = limits;
     }
 
     pub fn peer_addr(&self) -> std::io::Result<SocketAddr> {
-        self.stream.peer_addr()
+        self.ws.get_ref().peer_addr()
     }
 
     /// A timed-out `recv` leaves the connection usable: partial frames stay buffered.
     pub fn set_read_timeout(&self, t: Option<Duration>) -> std::io::Result<()> {
-        self.stream.set_read_timeout(t)
+        self.ws.get_ref().set_read_timeout(t)
     }
 
     /// A timed-out send closes the socket (a frame may be half written).
     pub fn set_write_timeout(&self, t: Option<Duration>) -> std::io::Result<()> {
-        self.stream.set_write_timeout(t)
+        self.ws.get_ref().set_write_timeout(t)
     }
 
     pub fn is_closed(&self) -> bool {
-        self.state == State::Closed
-    }
-
-    fn buffered(&self) -> usize {
-        self.rbuf.len() - self.rpos
-    }
-
-    /// Ensures at least `n` unread bytes are buffered.
-    fn fill(&mut self, n: usize) -> Result<(), WireError> {
-        if self.rpos > 0 && (self.rpos == self.rbuf.len() || self.rpos >= 1 << 20) {
-            self.rbuf.drain(..self.rpos);
-            self.rpos = 0;
-        }
-        if n > self.buffered() {
-            self.rbuf.reserve(n - self.buffered());
-        }
-        while self.buffered() < n {
-            let have = self.rbuf.len();
-            // Bounded read window: zero-filling all of a large frame on every read would be quadratic.
-            let want = (n - self.buffered()).clamp(64 << 10, 4 << 20);
-            self.rbuf.resize(have + want, 0);
-            let r = self.stream.read(&mut self.rbuf[have..]);
-            let got = *r.as_ref().unwrap_or(&0);
-            self.rbuf.truncate(have + got);
-            match r {
-                Ok(0) if self.buffered() == 0 && self.partial.is_none() => {
-                    self.state = State::Closed;
-                    return Err(WireError::Closed(None));
-                }
-                Ok(0) => {
-                    self.state = State::Closed;
-                    return Err(WireError::Io(std::io::Error::new(
-                        ErrorKind::UnexpectedEof,
-                        "connection closed mid-message",
-                    )));
-                }
-                Ok(_) => {}
-                Err(e) if e.kind() == ErrorKind::Interrupted => {}
-                Err(e) => return Err(e.into()),
-            }
-        }
-        Ok(())
-    }
-
-    fn parse_header(&mut self) -> Result<Header, WireError> {
-        self.fill(2)?;
-        let b0 = self.rbuf[self.rpos];
-        let b1 = self.rbuf[self.rpos + 1];
-        let masked = b1 & 0x80 != 0;
-        let len7 = b1 & 0x7f;
-        let ext = match len7 {
-            126 => 2,
-            127 => 8,
-            _ => 0,
-        };
-        let head_len = 2 + ext + if masked { 4 } else { 0 };
-        self.fill(head_len)?;
-        let h = &self.rbuf[self.rpos..self.rpos + head_len];
-        let len = match ext {
-            2 => u64::from(u16::from_be_bytes([h[2], h[3]])),
-            8 => u64::from_be_bytes(h[2..10].try_into().expect("8 bytes")),
-            _ => u64::from(len7),
-        };
-        let mask = masked.then(|| {
-            let m = &h[2 + ext..2 + ext + 4];
-            [m[0], m[1], m[2], m[3]]
-        });
-        Ok(Header {
-            fin: b0 & 0x80 != 0,
-            rsv: b0 & 0x70,
-            opcode: b0 & 0x0f,
-            mask,
-            len,
-            head_len,
-        })
+        self.closed
     }
 
     /// Receives the next data or close message; answers pings on the way.
@@ -582,303 +530,140 @@ impl WebSocket {
         if let Some(r) = self.stash.pop_front() {
             return r;
         }
-        self.recv_frames()
+        self.read_message()
     }
 
-    /// Runs `work` on this thread while a helper thread keeps reading: pings get pongs, and any
-    /// message (or error) that arrives is kept for the next `recv`. Python `websockets` peers ping
-    /// every 20 s and drop the connection after 20 s more without a pong, so a handler that may
-    /// compute longer than that (CPU inference) should wrap the computation in this.
-    pub fn answer_pings_while<R>(&mut self, work: impl FnOnce() -> R) -> R {
-        if self.state == State::Closed {
-            return work();
-        }
-        let prev = self.stream.read_timeout().ok().flatten();
-        let done = AtomicBool::new(false);
-        let r = std::thread::scope(|sc| {
-            let me = &mut *self;
-            let done = &done;
-            sc.spawn(move || {
-                let _ = me.stream.set_read_timeout(Some(Duration::from_millis(50)));
-                while !done.load(Ordering::Acquire) && me.state == State::Open {
-                    if me.stash.len() >= 16 {
-                        // A peer flooding a request/reply protocol; stop buffering.
-                        std::thread::sleep(Duration::from_millis(10));
-                        continue;
-                    }
-                    match me.recv_frames() {
-                        Err(e) if e.is_timeout() => {}
-                        r => me.stash.push_back(r),
-                    }
-                }
-            });
-            // Set on unwind too, so a panicking `work` does not leave the helper looping.
-            let _stop = SetOnDrop(done);
-            work()
-        });
-        let _ = self.stream.set_read_timeout(prev);
-        r
-    }
-
-    fn recv_frames(&mut self) -> Result<Message, WireError> {
-        if self.state == State::Closed {
+    fn read_message(&mut self) -> Result<Message, WireError> {
+        if self.closed {
             return Err(WireError::Closed(self.peer_close.clone()));
         }
         loop {
-            let h = self.parse_header()?;
-            if h.rsv != 0 {
-                let e = WireError::Protocol(format!(
-                    "reserved bits {:#x} set but no extension was negotiated",
-                    h.rsv
-                ));
-                return Err(self.fail(1002, "reserved bits set", e));
-            }
-            if h.len >> 63 != 0 {
-                return Err(self.fail(
-                    1002,
-                    "bad frame length",
-                    WireError::Protocol("64-bit length with the top bit set".into()),
-                ));
-            }
-            match (self.server, h.mask.is_some()) {
-                (true, false) => {
-                    return Err(self.fail(
-                        1002,
-                        "client frames must be masked",
-                        WireError::Protocol("unmasked frame from a client".into()),
-                    ))
+            // Each `read` first flushes the pong tungstenite queued for the last ping.
+            match self.ws.read() {
+                Ok(TMessage::Binary(b)) => return Ok(Message::Binary(b.into())),
+                Ok(TMessage::Text(t)) => return Ok(Message::Text(t.as_str().to_owned())),
+                Ok(TMessage::Ping(_) | TMessage::Pong(_) | TMessage::Frame(_)) => {}
+                Ok(TMessage::Close(c)) => {
+                    // Sends the close reply tungstenite queued; the server side reports the
+                    // finished handshake as an error, which is no failure here.
+                    let _ = self.ws.flush();
+                    let close = c.map(|f| (u16::from(f.code), f.reason.as_str().to_owned()));
+                    self.closed = true;
+                    self.peer_close = close.clone();
+                    // Nothing more will be sent either way; the EOF lets a lingering peer finish.
+                    let _ = self.ws.get_ref().shutdown(Shutdown::Write);
+                    return Ok(Message::Close(close));
                 }
-                (false, true) => {
-                    return Err(self.fail(
-                        1002,
-                        "server frames must not be masked",
-                        WireError::Protocol("masked frame from a server".into()),
-                    ))
-                }
-                _ => {}
-            }
-            let control = h.opcode & 0x08 != 0;
-            if control && (!h.fin || h.len > 125) {
-                return Err(self.fail(
-                    1002,
-                    "bad control frame",
-                    WireError::Protocol(format!(
-                        "control frame opcode {} fragmented or over 125 bytes",
-                        h.opcode
-                    )),
-                ));
-            }
-            match h.opcode {
-                OP_CONT if self.partial.is_none() => {
-                    return Err(self.fail(
-                        1002,
-                        "unexpected continuation",
-                        WireError::Protocol(
-                            "continuation frame with no message in progress".into(),
-                        ),
-                    ))
-                }
-                OP_TEXT | OP_BINARY if self.partial.is_some() => {
-                    return Err(self.fail(
-                        1002,
-                        "expected continuation",
-                        WireError::Protocol("new data frame inside a fragmented message".into()),
-                    ))
-                }
-                OP_CONT | OP_TEXT | OP_BINARY | OP_CLOSE | OP_PING | OP_PONG => {}
-                op => {
-                    return Err(self.fail(
-                        1002,
-                        "unknown opcode",
-                        WireError::Protocol(format!("unknown opcode {op:#x}")),
-                    ))
-                }
-            }
-            if !control {
-                let so_far = self.partial.as_ref().map_or(0, |(_, b)| b.len() as u64);
-                let size = so_far.saturating_add(h.len);
-                let limit = self.limits.max_message as u64;
-                if size > limit {
-                    let reason = format!("message of {size} bytes exceeds {limit}");
-                    return Err(self.fail(1009, &reason, WireError::MessageTooBig { size, limit }));
-                }
-            }
-            let total = h.head_len + h.len as usize;
-            self.fill(total)?;
-            let start = self.rpos + h.head_len;
-            let mut payload = self.rbuf[start..start + h.len as usize].to_vec();
-            self.rpos += total;
-            if let Some(m) = h.mask {
-                for (i, b) in payload.iter_mut().enumerate() {
-                    *b ^= m[i & 3];
-                }
-            }
-            match h.opcode {
-                OP_PING => {
-                    if !self.close_sent {
-                        self.send_frame(OP_PONG, &payload)?;
-                    }
-                }
-                OP_PONG => {}
-                OP_CLOSE => return self.on_close(&payload),
-                op => {
-                    let (op, mut data) = match self.partial.take() {
-                        Some((first, mut acc)) => {
-                            acc.extend_from_slice(&payload);
-                            (first, acc)
-                        }
-                        None => (op, payload),
-                    };
-                    if !h.fin {
-                        self.partial = Some((op, data));
-                        continue;
-                    }
-                    if op == OP_BINARY {
-                        return Ok(Message::Binary(data));
-                    }
-                    return match String::from_utf8(std::mem::take(&mut data)) {
-                        Ok(s) => Ok(Message::Text(s)),
-                        Err(_) => Err(self.fail(
-                            1007,
-                            "invalid UTF-8 in text message",
-                            WireError::InvalidUtf8,
-                        )),
-                    };
-                }
+                Err(e) => return Err(self.read_error(e)),
             }
         }
     }
 
-    fn on_close(&mut self, payload: &[u8]) -> Result<Message, WireError> {
-        let close = match payload.len() {
-            0 => None,
-            1 => {
-                return Err(self.fail(
-                    1002,
-                    "bad close frame",
-                    WireError::Protocol("close frame with a 1-byte payload".into()),
-                ))
+    fn read_error(&mut self, e: TError) -> WireError {
+        match e {
+            TError::Io(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                WireError::Io(e)
             }
-            _ => {
-                let code = u16::from_be_bytes([payload[0], payload[1]]);
-                if !valid_close_code(code) {
-                    return Err(self.fail(
-                        1002,
-                        "bad close code",
-                        WireError::Protocol(format!("invalid close code {code}")),
-                    ));
-                }
-                match std::str::from_utf8(&payload[2..]) {
-                    Ok(r) => Some((code, r.to_string())),
-                    Err(_) => {
-                        return Err(self.fail(
-                            1007,
-                            "invalid UTF-8 in close reason",
-                            WireError::InvalidUtf8,
-                        ))
-                    }
-                }
+            TError::Io(e) => {
+                self.closed = true;
+                WireError::Io(e)
             }
-        };
-        if !self.close_sent {
-            let echo = close
-                .as_ref()
-                .map(|(c, _)| c.to_be_bytes().to_vec())
-                .unwrap_or_default();
-            let _ = self.send_frame(OP_CLOSE, &echo);
-            self.close_sent = true;
+            TError::ConnectionClosed
+            | TError::AlreadyClosed
+            | TError::Protocol(ProtocolError::ResetWithoutClosingHandshake) => {
+                self.closed = true;
+                WireError::Closed(self.peer_close.clone())
+            }
+            TError::Capacity(CapacityError::MessageTooLong { size, max_size }) => {
+                let reason = format!("message of {size} bytes exceeds {max_size}");
+                self.fail(
+                    1009,
+                    &reason,
+                    WireError::MessageTooBig {
+                        size: size as u64,
+                        limit: max_size as u64,
+                    },
+                )
+            }
+            TError::Utf8(_) => self.fail(
+                1007,
+                "invalid UTF-8 in text message",
+                WireError::InvalidUtf8,
+            ),
+            TError::Protocol(p) => {
+                let msg = p.to_string();
+                self.fail(1002, &msg, WireError::Protocol(msg.clone()))
+            }
+            other => {
+                let msg = other.to_string();
+                self.fail(1002, &msg, WireError::Protocol(msg.clone()))
+            }
         }
-        // Nothing more will be sent either way; the EOF lets a lingering peer finish at once.
-        let _ = self.stream.shutdown(Shutdown::Write);
-        self.state = State::Closed;
-        self.peer_close = close.clone();
-        Ok(Message::Close(close))
     }
 
     /// Sends a close with `code`, shuts down, lingers briefly, and returns `err`.
     fn fail(&mut self, code: u16, reason: &str, err: WireError) -> WireError {
-        if !self.close_sent && self.state == State::Open {
-            let _ = self.send_close_frame(code, reason);
+        // The ping reader may have the socket non-blocking; the close and the linger must block.
+        let _ = self.ws.get_ref().set_nonblocking(false);
+        if !self.closed && self.ws.can_write() {
+            let _ = self.ws.close(Some(CloseFrame {
+                code: CloseCode::from(code),
+                reason: clip(reason).into(),
+            }));
         }
-        self.state = State::Closed;
-        let _ = self.stream.shutdown(Shutdown::Write);
+        self.closed = true;
+        let s = self.ws.get_mut();
+        let _ = s.shutdown(Shutdown::Write);
         let max = self.limits.max_message.saturating_mul(2).max(1 << 20);
-        linger(&mut self.stream, max);
+        linger(s, max);
         err
     }
 
-    fn send_close_frame(&mut self, code: u16, reason: &str) -> Result<(), WireError> {
-        let mut r = reason;
-        while r.len() > 123 {
-            let mut cut = 123;
-            while !r.is_char_boundary(cut) {
-                cut -= 1;
-            }
-            r = &r[..cut];
-        }
-        let mut p = code.to_be_bytes().to_vec();
-        p.extend_from_slice(r.as_bytes());
-        self.close_sent = true;
-        self.send_frame(OP_CLOSE, &p)
-    }
-
-    fn send_frame(&mut self, opcode: u8, payload: &[u8]) -> Result<(), WireError> {
-        let n = payload.len();
-        let mut f = Vec::with_capacity(n + 14);
-        f.push(0x80 | opcode);
-        let mbit = if self.server { 0 } else { 0x80 };
-        if n < 126 {
-            f.push(mbit | n as u8);
-        } else if n <= 0xffff {
-            f.push(mbit | 126);
-            f.extend_from_slice(&(n as u16).to_be_bytes());
-        } else {
-            f.push(mbit | 127);
-            f.extend_from_slice(&(n as u64).to_be_bytes());
-        }
-        if self.server {
-            f.extend_from_slice(payload);
-        } else {
-            let m = (rand_u64() as u32).to_ne_bytes();
-            f.extend_from_slice(&m);
-            f.extend(payload.iter().enumerate().map(|(i, b)| b ^ m[i & 3]));
-        }
-        if let Err(e) = self.stream.write_all(&f) {
-            self.state = State::Closed;
-            return Err(e.into());
-        }
-        Ok(())
-    }
-
     fn check_open(&self) -> Result<(), WireError> {
-        if self.state == State::Closed || self.close_sent {
+        if self.closed || !self.ws.can_write() {
             return Err(WireError::Closed(self.peer_close.clone()));
         }
         Ok(())
     }
 
-    pub fn send_binary(&mut self, data: &[u8]) -> Result<(), WireError> {
+    fn write(&mut self, m: TMessage) -> Result<(), WireError> {
         self.check_open()?;
-        self.send_frame(OP_BINARY, data)
+        self.ws.send(m).map_err(|e| {
+            self.closed = true;
+            match e {
+                TError::Io(e) => WireError::Io(e),
+                TError::ConnectionClosed | TError::AlreadyClosed => {
+                    WireError::Closed(self.peer_close.clone())
+                }
+                other => WireError::Protocol(other.to_string()),
+            }
+        })
+    }
+
+    pub fn send_binary(&mut self, data: &[u8]) -> Result<(), WireError> {
+        self.write(TMessage::Binary(data.to_vec().into()))
     }
 
     pub fn send_text(&mut self, text: &str) -> Result<(), WireError> {
-        self.check_open()?;
-        self.send_frame(OP_TEXT, text.as_bytes())
+        self.write(TMessage::Text(text.into()))
     }
 
     pub fn send_ping(&mut self, payload: &[u8]) -> Result<(), WireError> {
-        self.check_open()?;
         if payload.len() > 125 {
             return Err(WireError::Protocol("ping payload over 125 bytes".into()));
         }
-        self.send_frame(OP_PING, payload)
+        self.write(TMessage::Ping(payload.to_vec().into()))
     }
 
     /// Starts the close handshake and waits briefly for the peer's close (data still arriving is
     /// dropped). Closing an already closed socket is a no-op.
     pub fn close(&mut self, code: u16, reason: &str) -> Result<(), WireError> {
-        if self.state == State::Closed {
+        if self.closed {
             return Ok(());
         }
         if !valid_close_code(code) {
@@ -886,22 +671,165 @@ impl WebSocket {
                 "close code {code} may not be sent"
             )));
         }
-        self.send_close_frame(code, reason)?;
-        let prev = self.stream.read_timeout().ok().flatten();
+        let sent = self.ws.close(Some(CloseFrame {
+            code: CloseCode::from(code),
+            reason: clip(reason).into(),
+        }));
+        if let Err(e) = sent {
+            self.closed = true;
+            let _ = self.ws.get_ref().shutdown(Shutdown::Both);
+            return Err(match e {
+                TError::Io(e) => WireError::Io(e),
+                other => WireError::Protocol(other.to_string()),
+            });
+        }
+        let prev = self.ws.get_ref().read_timeout().ok().flatten();
         let deadline = Instant::now() + CLOSE_LINGER;
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() || self.stream.set_read_timeout(Some(left)).is_err() {
+            if left.is_zero() || self.ws.get_ref().set_read_timeout(Some(left)).is_err() {
                 break;
             }
-            match self.recv() {
+            match self.read_message() {
                 Ok(Message::Close(_)) | Err(_) => break,
                 Ok(_) => {}
             }
         }
-        let _ = self.stream.set_read_timeout(prev);
-        self.state = State::Closed;
-        let _ = self.stream.shutdown(Shutdown::Both);
+        let _ = self.ws.get_ref().set_read_timeout(prev);
+        self.closed = true;
+        let _ = self.ws.get_ref().shutdown(Shutdown::Both);
         Ok(())
+    }
+
+    /// Reads until `stop` is set, so pings get their pongs; messages and errors go to the stash.
+    /// The socket is non-blocking meanwhile and the wait is a poll on it and on `wake`, so the
+    /// caller gets the socket back the moment it signals, not after a read timeout.
+    fn pump(&mut self, wake: &UnixStream, stop: &AtomicBool) {
+        if self.ws.get_ref().set_nonblocking(true).is_err() {
+            return;
+        }
+        let fds = [self.ws.get_ref().as_raw_fd(), wake.as_raw_fd()];
+        while !stop.load(Ordering::Acquire) && !self.closed {
+            if self.stash.len() >= STASH_MAX {
+                // A peer flooding a request/reply protocol: stop reading until the caller is back.
+                wait_readable(&fds[1..], 1000);
+                continue;
+            }
+            match self.read_message() {
+                Err(e) if e.is_timeout() => wait_readable(&fds, 1000),
+                r => self.stash.push_back(r),
+            }
+        }
+        let _ = self.ws.get_ref().set_nonblocking(false);
+    }
+
+    /// Runs `work` on this thread while a helper thread keeps reading: pings get pongs, and any
+    /// message (or error) that arrives is kept for the next `recv`. Python `websockets` peers ping
+    /// every 20 s and drop the connection after 20 s more without a pong, so a handler that may
+    /// compute longer than that (CPU inference) should wrap the computation in this.
+    pub fn answer_pings_while<R>(&mut self, work: impl FnOnce() -> R) -> R {
+        if self.closed {
+            return work();
+        }
+        let Ok((rx, tx)) = UnixStream::pair() else {
+            // Out of descriptors: the work still runs, only without pongs meanwhile.
+            return work();
+        };
+        let stop = AtomicBool::new(false);
+        std::thread::scope(|sc| {
+            let me = &mut *self;
+            let (stop, rx) = (&stop, &rx);
+            sc.spawn(move || me.pump(rx, stop));
+            let _wake = WakeOnDrop { stop, tx: &tx };
+            work()
+        })
+    }
+
+    /// Hands the socket to a thread that answers pings until [`Keepalive::resume`] takes it back:
+    /// for a client that computes between request/reply exchanges (a policy step between env
+    /// steps) without wrapping every computation in [`WebSocket::answer_pings_while`].
+    pub fn keepalive(self) -> Keepalive {
+        if self.closed {
+            return Keepalive {
+                stop: Arc::new(AtomicBool::new(false)),
+                wake: None,
+                state: KeepaliveState::Idle(Box::new(self)),
+            };
+        }
+        let (rx, tx) = match UnixStream::pair() {
+            Ok(p) => p,
+            Err(_) => {
+                return Keepalive {
+                    stop: Arc::new(AtomicBool::new(false)),
+                    wake: None,
+                    state: KeepaliveState::Idle(Box::new(self)),
+                }
+            }
+        };
+        let stop = Arc::new(AtomicBool::new(false));
+        let s2 = stop.clone();
+        let mut ws = self;
+        let spawned = std::thread::Builder::new()
+            .name("ws-keepalive".into())
+            .spawn(move || {
+                ws.pump(&rx, &s2);
+                ws
+            });
+        Keepalive {
+            stop,
+            wake: Some(tx),
+            state: match spawned {
+                Ok(h) => KeepaliveState::Thread(h),
+                Err(e) => KeepaliveState::Lost(e.to_string()),
+            },
+        }
+    }
+}
+
+enum KeepaliveState {
+    Thread(JoinHandle<WebSocket>),
+    /// Already closed, or no wake-up pipe: nothing to answer, or no way to answer it.
+    Idle(Box<WebSocket>),
+    /// The thread could not be started; the socket went down with its closure.
+    Lost(String),
+    Taken,
+}
+
+/// A [`WebSocket`] parked in a ping-answering thread; see [`WebSocket::keepalive`].
+pub struct Keepalive {
+    stop: Arc<AtomicBool>,
+    wake: Option<UnixStream>,
+    state: KeepaliveState,
+}
+
+impl Keepalive {
+    /// Stops the thread and returns the socket; what arrived meanwhile comes first from `recv`.
+    pub fn resume(mut self) -> Result<WebSocket, WireError> {
+        self.take()
+    }
+
+    fn take(&mut self) -> Result<WebSocket, WireError> {
+        self.stop.store(true, Ordering::Release);
+        if let Some(w) = &self.wake {
+            let _ = (&*w).write_all(&[1]);
+        }
+        match std::mem::replace(&mut self.state, KeepaliveState::Taken) {
+            KeepaliveState::Thread(h) => h
+                .join()
+                .map_err(|_| WireError::Protocol("the keepalive thread panicked".into())),
+            KeepaliveState::Idle(ws) => Ok(*ws),
+            KeepaliveState::Lost(e) => Err(WireError::Io(std::io::Error::other(format!(
+                "cannot start the keepalive thread: {e}"
+            )))),
+            KeepaliveState::Taken => Err(WireError::Closed(None)),
+        }
+    }
+}
+
+impl Drop for Keepalive {
+    fn drop(&mut self) {
+        if !matches!(self.state, KeepaliveState::Taken) {
+            let _ = self.take();
+        }
     }
 }

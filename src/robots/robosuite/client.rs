@@ -5,7 +5,7 @@ use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
 
-use crate::wire::{self, Message, NdArray, Value, WebSocket};
+use crate::wire::{self, Keepalive, Limits, Message, NdArray, Value, WebSocket};
 
 pub const PROTOCOL: &str = "unimem-sim-env/1";
 
@@ -69,10 +69,15 @@ pub struct Score {
     pub events: Vec<SimEvent>,
 }
 
+/// Between calls the socket sits in a [`Keepalive`] thread that answers the server's pings, so a
+/// policy step of any length between env steps does not trip python websockets' keepalive
+/// (ping every 20 s, close after 20 s more without a pong).
 pub struct SimEnvClient {
-    ws: WebSocket,
+    ws: Option<WebSocket>,
+    parked: Option<Keepalive>,
     addr: String,
     meta: EnvMeta,
+    reply_timeout: Duration,
 }
 
 impl SimEnvClient {
@@ -90,10 +95,10 @@ impl SimEnvClient {
             .to_string();
         let ws = wire::connect(&addr, "/", connect)
             .with_context(|| format!("connecting to the sim env server at ws://{addr}"))?;
-        ws.set_read_timeout(Some(reply))?;
-        ws.set_write_timeout(Some(reply))?;
         let mut c = SimEnvClient {
-            ws,
+            ws: Some(ws),
+            parked: None,
+            reply_timeout: reply,
             addr,
             meta: EnvMeta {
                 protocol: String::new(),
@@ -102,7 +107,9 @@ impl SimEnvClient {
                 cameras: vec![],
             },
         };
-        let m = c.read_reply().context("reading the metadata frame")?;
+        let m = c.read_reply();
+        c.park();
+        let m = m.context("reading the metadata frame")?;
         c.meta = parse_meta(&m).with_context(|| format!("metadata from ws://{}", c.addr))?;
         Ok(c)
     }
@@ -111,10 +118,9 @@ impl SimEnvClient {
         &self.meta
     }
 
-    pub fn set_reply_timeout(&self, t: Duration) -> Result<()> {
-        self.ws.set_read_timeout(Some(t))?;
-        self.ws.set_write_timeout(Some(t))?;
-        Ok(())
+    /// Applies from the next call on.
+    pub fn set_reply_timeout(&mut self, t: Duration) {
+        self.reply_timeout = t;
     }
 
     /// Resets to `task` with `seed`; cameras render `camera_size` x `camera_size`.
@@ -194,35 +200,65 @@ impl SimEnvClient {
         if r.as_map().map(|m| m.is_empty()) != Some(true) {
             bail!("close reply is not an empty map: {r:?}");
         }
-        self.ws.close(1000, "").context("closing the websocket")?;
+        self.socket()?
+            .close(1000, "")
+            .context("closing the websocket")?;
         Ok(())
     }
 
+    /// The socket back from the keepalive thread, with this client's reply timeout.
+    fn socket(&mut self) -> Result<&mut WebSocket> {
+        if let Some(k) = self.parked.take() {
+            let ws = k
+                .resume()
+                .with_context(|| format!("the connection to ws://{} was lost", self.addr))?;
+            self.ws = Some(ws);
+        }
+        let t = self.reply_timeout;
+        let ws = self
+            .ws
+            .as_mut()
+            .ok_or_else(|| anyhow!("the connection to ws://{} was lost", self.addr))?;
+        ws.set_read_timeout(Some(t))?;
+        ws.set_write_timeout(Some(t))?;
+        Ok(ws)
+    }
+
+    /// Hands the socket to a keepalive thread until the next call.
+    fn park(&mut self) {
+        if let Some(ws) = self.ws.take() {
+            self.parked = Some(ws.keepalive());
+        }
+    }
+
     fn call(&mut self, req: Value) -> Result<Value> {
-        self.ws
-            .send_binary(&wire::encode(&req))
-            .with_context(|| format!("sending to ws://{}", self.addr))?;
+        let r = self.exchange(&req);
+        self.park();
+        r
+    }
+
+    fn exchange(&mut self, req: &Value) -> Result<Value> {
+        let addr = self.addr.clone();
+        self.socket()?
+            .send_binary(&wire::encode(req))
+            .with_context(|| format!("sending to ws://{addr}"))?;
         self.read_reply()
     }
 
     fn read_reply(&mut self) -> Result<Value> {
-        match self
-            .ws
+        let addr = self.addr.clone();
+        let ws = self.socket()?;
+        let limits: Limits = ws.limits().clone();
+        match ws
             .recv()
-            .with_context(|| format!("waiting for ws://{}", self.addr))?
+            .with_context(|| format!("waiting for ws://{addr}"))?
         {
-            Message::Binary(b) => {
-                Ok(wire::decode(&b, self.ws.limits()).context("decoding the reply")?)
-            }
+            Message::Binary(b) => Ok(wire::decode(&b, &limits).context("decoding the reply")?),
             Message::Text(t) => bail!(
-                "sim env server ws://{} answered with an error:\n{}",
-                self.addr,
+                "sim env server ws://{addr} answered with an error:\n{}",
                 t.trim_end()
             ),
-            Message::Close(c) => bail!(
-                "sim env server ws://{} closed the connection ({c:?})",
-                self.addr
-            ),
+            Message::Close(c) => bail!("sim env server ws://{addr} closed the connection ({c:?})"),
         }
     }
 }
