@@ -137,7 +137,7 @@ mod tests {
         if let Some(l) = large {
             buf.extend_from_slice(&l.to_be_bytes());
         }
-        buf.extend(std::iter::repeat(0xab).take(payload));
+        buf.extend(std::iter::repeat_n(0xab, payload));
     }
 
     fn check_bytes(bytes: &[u8], name: &str) -> Result<()> {
@@ -198,7 +198,7 @@ mod tests {
     #[test]
     fn random_and_truncated_box_headers_never_hang_or_panic() {
         within(60, || {
-            let mut rng = Rng(0x5eed_0f_b0c5);
+            let mut rng = Rng(0x5eed_b0c5);
             let mut oks = 0;
             for case in 0..20_000u32 {
                 let mut buf = Vec::new();
