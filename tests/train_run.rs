@@ -14,10 +14,10 @@ use unimem::train::run::{self, from_checkpoint};
 use unimem::train::{export, Bundle, Resolved, TrainConfig, TrainOptions};
 
 /// configs/tiny-cpu.yaml on a labeled copy of the xArm sample, into `run_dir`, with edits.
-fn tiny(run_dir: &Path, edit: impl FnOnce(&mut serde_yaml::Value)) -> Resolved {
+fn tiny(run_dir: &Path, edit: impl FnOnce(&mut serde_norway::Value)) -> Resolved {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let text = std::fs::read_to_string(root.join("configs/tiny-cpu.yaml")).unwrap();
-    let mut v: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+    let mut v: serde_norway::Value = serde_norway::from_str(&text).unwrap();
     v["run_dir"] = run_dir.display().to_string().into();
     v["datasets"][0]["path"] = samples_support::xarm().display().to_string().into();
     v["model"]["tokenizer"] = common::fixtures()
@@ -26,14 +26,14 @@ fn tiny(run_dir: &Path, edit: impl FnOnce(&mut serde_yaml::Value)) -> Resolved {
         .to_string()
         .into();
     edit(&mut v);
-    let text = serde_yaml::to_string(&v).unwrap();
+    let text = serde_norway::to_string(&v).unwrap();
     let path = run_dir.with_extension("yaml");
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
     std::fs::write(&path, &text).unwrap();
     TrainConfig::parse(&text, &path).unwrap()
 }
 
-fn set(v: &mut serde_yaml::Value, keys: &[&str], x: impl Into<serde_yaml::Value>) {
+fn set(v: &mut serde_norway::Value, keys: &[&str], x: impl Into<serde_norway::Value>) {
     let mut cur = v;
     for k in &keys[..keys.len() - 1] {
         cur = &mut cur[*k];
@@ -110,7 +110,7 @@ fn tiny_cpu_learns_and_the_event_head_beats_a_constant_answer() {
 #[test]
 fn resume_is_bit_identical() {
     let dir = tempfile::tempdir().unwrap();
-    let edit = |v: &mut serde_yaml::Value| {
+    let edit = |v: &mut serde_norway::Value| {
         set(v, &["steps"], 12);
         set(v, &["checkpoint", "interval"], 5);
         set(v, &["checkpoint", "keep"], 0);
@@ -206,7 +206,7 @@ fn export_load_infer_matches_the_checkpoint_and_corruption_is_refused() {
         set(
             v,
             &["eval", "holdout_episodes"],
-            serde_yaml::Value::Sequence(vec![]),
+            serde_norway::Value::Sequence(vec![]),
         );
     });
     unimem::train::train(res, &quiet()).unwrap();
@@ -383,7 +383,7 @@ fn data_parallel_workers_give_the_single_device_steps() {
     // two CPU workers, each taking one of the two micro-batches of every step, must reproduce one
     // device accumulating both, bit for bit (gradients merge in micro-batch order)
     let dir = tempfile::tempdir().unwrap();
-    let edit = |v: &mut serde_yaml::Value| {
+    let edit = |v: &mut serde_norway::Value| {
         set(v, &["steps"], 6);
         set(v, &["grad_accum"], 2);
         set(v, &["batch_size"], 4);

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use unimem::cli::xarm::{load_actions_file, run, XarmArgs, XarmCommand};
+use unimem::cli::xarm::{load_actions_file, run, XarmArgs, XarmCommand, XarmConnArgs};
 use unimem::robots::xarm::gripper::pulses_from_unit;
 use unimem::robots::xarm::protocol::reg;
 use unimem::robots::xarm::replay::{replay, ReplayAction, ReplayOptions};
@@ -151,10 +151,12 @@ fn cli_replays_an_actions_file_and_rejects_bad_rows() {
 
     let h = sim::start(SimConfig::ephemeral()).unwrap();
     let args = XarmArgs {
-        host: "127.0.0.1".into(),
-        port: h.addrs().command.port(),
-        report_port: h.addrs().real.unwrap().port(),
-        config: config_path(),
+        conn: XarmConnArgs {
+            host: "127.0.0.1".into(),
+            port: h.addrs().command.port(),
+            report_port: h.addrs().real.unwrap().port(),
+            safety: config_path(),
+        },
         command: XarmCommand::Replay {
             dataset: None,
             episode: None,

@@ -112,16 +112,8 @@ pub struct DeployArgs {
     pub robot: RobotKind,
     #[arg(long, value_name = "DIR")]
     pub bundle: PathBuf,
-    /// xArm controller address (or the simulator's).
-    #[arg(long, default_value = "127.0.0.1")]
-    pub host: String,
-    #[arg(long, default_value_t = 502)]
-    pub port: u16,
-    #[arg(long, default_value_t = 30003)]
-    pub report_port: u16,
-    /// Safety limits.
-    #[arg(long, default_value = "configs/robots/xarm6.yaml")]
-    pub safety: PathBuf,
+    #[command(flatten)]
+    pub xarm: super::xarm::XarmConnArgs,
     /// Frame source: `replay:DATASET[:EPISODE]` (a LeRobot dataset's videos). Live cameras
     /// (V4L2/RealSense) are not built into this binary.
     #[arg(long, default_value = "replay:out/labeled/xarm_tapscooppour_v21:0")]
@@ -234,10 +226,8 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
             let cams = model.cameras().to_vec();
             let mut src = replay_source(&a.camera, &cams)?;
             let task = src.task.clone();
-            let safety = Safety::new(SafetyConfig::load(&crate::train::config::resolve_path(
-                &a.safety,
-            ))?);
-            let client = super::xarm::connect_xarm(&a.host, a.port, Some(a.report_port))?;
+            let safety = Safety::new(SafetyConfig::load(&a.xarm.safety)?);
+            let client = super::xarm::connect_xarm(&a.xarm.host, a.xarm.port, Some(a.xarm.report_port))?;
             let arm = SafeArm::new(client, safety);
             let mut robot = XArmRobot::start(arm, !a.no_gripper)?;
             let mut session = Session::new(model.clone(), EncoderPath::Cached, 0)?;

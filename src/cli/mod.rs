@@ -16,6 +16,7 @@ mod label;
 pub mod samples;
 mod sim;
 mod stats;
+mod tokenizer;
 mod train;
 mod verify;
 pub mod xarm;
@@ -64,6 +65,8 @@ pub enum Command {
     Sim(sim::SimArgs),
     /// Run pi0.5 once on stored input tensors (parity checks, latency).
     Infer(infer::InferArgs),
+    /// Tokenizers for models trained from scratch: `unimem tokenizer train`.
+    Tokenizer(tokenizer::TokenizerArgs),
     /// Measure throughput against baselines run in the same process.
     Bench(bench::BenchArgs),
 }
@@ -138,6 +141,7 @@ pub fn main() -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Label(a) => label::run(a),
         Command::Infer(a) => infer::run(a),
+        Command::Tokenizer(a) => tokenizer::run(a),
         Command::Train(a) => train::run(a),
         Command::Serve(a) => deploy::run_serve(a),
         Command::Sim(a) => sim::run(a),
@@ -157,6 +161,34 @@ pub fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// clap's own consistency checks (duplicate flags, bad defaults, conflicting ids) for every
+    /// subcommand, which it otherwise runs only when that subcommand is parsed.
+    #[test]
+    fn command_line_is_consistent() {
+        super::Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn deploy_and_xarm_share_the_connection_flags() {
+        let cmd = super::Cli::command();
+        let flags = |name: &str| -> Vec<String> {
+            let sub = cmd.find_subcommand(name).unwrap();
+            sub.get_arguments()
+                .filter_map(|a| a.get_long().map(String::from))
+                .collect()
+        };
+        for f in ["host", "port", "report-port", "safety"] {
+            assert!(flags("deploy").contains(&f.to_string()), "deploy lacks --{f}");
+            assert!(flags("xarm").contains(&f.to_string()), "xarm lacks --{f}");
+        }
+        assert!(!flags("xarm").contains(&"config".to_string()));
     }
 }
 

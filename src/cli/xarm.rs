@@ -55,20 +55,30 @@ pub fn run_sim(a: &XarmSimArgs) -> Result<()> {
     crate::robots::xarm::run_simulator(cfg)
 }
 
-/// `unimem xarm --host H <command>`.
+/// How to reach an xArm6 and the limits to hold it to: the flags `unimem xarm` and
+/// `unimem deploy --robot xarm6` share, under the same names.
 #[derive(Debug, Clone, clap::Args)]
-pub struct XarmArgs {
+pub struct XarmConnArgs {
+    /// xArm controller address (or the simulator's, `unimem xarm-sim`).
     #[arg(long, default_value = "127.0.0.1")]
     pub host: String,
+    /// Command port.
     #[arg(long, default_value_t = 502)]
     pub port: u16,
     /// Report port followed by the driver: 30003 (real, 100 Hz), 30000 (real-time, 250 Hz),
     /// 30001 (normal) or 30002 (rich); the frame layout follows the port.
     #[arg(long, default_value_t = 30003)]
     pub report_port: u16,
-    /// Safety limits.
-    #[arg(long, default_value = "configs/robots/xarm6.yaml")]
-    pub config: PathBuf,
+    /// Safety limits (workspace box, speeds, watchdog, home pose).
+    #[arg(long, value_name = "FILE", default_value = "configs/robots/xarm6.yaml")]
+    pub safety: PathBuf,
+}
+
+/// `unimem xarm --host H <command>`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct XarmArgs {
+    #[command(flatten)]
+    pub conn: XarmConnArgs,
     #[command(subcommand)]
     pub command: XarmCommand,
 }
@@ -153,7 +163,7 @@ pub fn load_actions_file(path: &Path) -> Result<(Vec<ReplayAction>, f64)> {
 }
 
 fn connect(a: &XarmArgs, report: bool) -> Result<std::sync::Arc<XArmClient>> {
-    connect_xarm(&a.host, a.port, report.then_some(a.report_port))
+    connect_xarm(&a.conn.host, a.conn.port, report.then_some(a.conn.report_port))
 }
 
 /// Connects to an xArm (or `unimem xarm-sim`) with the report stream on `report_port`.
@@ -216,7 +226,7 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
             }
         }
         XarmCommand::Home => {
-            let cfg = SafetyConfig::load(&a.config)?;
+            let cfg = SafetyConfig::load(&a.conn.safety)?;
             let home = cfg.home_pose;
             let speed = cfg.home_speed;
             let arm = SafeArm::new(connect(a, true)?, Safety::new(cfg));
@@ -253,7 +263,7 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
                 (None, Some(f)) => load_actions_file(f)?,
                 _ => bail!("replay needs --dataset DIR --episode N or --actions FILE"),
             };
-            let cfg = SafetyConfig::load(&a.config)?;
+            let cfg = SafetyConfig::load(&a.conn.safety)?;
             let arm = SafeArm::new(connect(a, true)?, Safety::new(cfg));
             let stop = arm.estop_handle();
             if *realtime {
@@ -307,7 +317,7 @@ pub fn run(a: &XarmArgs, load_episode: Option<EpisodeLoader>) -> Result<()> {
                 let out = std::process::Command::new(py)
                     .arg(script)
                     .args([
-                        a.host.as_str(),
+                        a.conn.host.as_str(),
                         &n.to_string(),
                         &seconds.to_string(),
                         if *realtime { "rt" } else { "" },

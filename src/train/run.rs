@@ -122,7 +122,7 @@ fn build_net(res: &Resolved, trained: Option<&checkpoint::Loaded>, device: &Devi
         .model
         .base_checkpoint
         .as_ref()
-        .map(|p| super::config::resolve_path(p));
+        .map(|p| super::config::resolve_path(p, Some(&res.path)));
     let net = Net::build(
         &res.model,
         base.as_deref(),
@@ -196,6 +196,7 @@ pub fn setup(res: Resolved, resume: Option<&checkpoint::Loaded>, device: &Device
         norm,
         vocabulary: res.vocabulary.clone(),
         cameras: first.cameras.clone(),
+        history: first.history_format.clone(),
         state_dim: mix.state_dim(),
         action_dim: mix.action_dim(),
         fps: first.fps,

@@ -20,7 +20,7 @@ struct Trained {
 pub fn train_bundle(config: &str, dataset: &Path, dir: &Path, steps: u64) -> PathBuf {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let text = std::fs::read_to_string(root.join("configs").join(config)).unwrap();
-    let mut v: serde_yaml::Value = serde_yaml::from_str(&text).unwrap();
+    let mut v: serde_norway::Value = serde_norway::from_str(&text).unwrap();
     let run = dir.join(format!("run_{config}"));
     v["run_dir"] = run.display().to_string().into();
     v["datasets"][0]["path"] = dataset.display().to_string().into();
@@ -33,7 +33,7 @@ pub fn train_bundle(config: &str, dataset: &Path, dir: &Path, steps: u64) -> Pat
     v["optim"]["decay_steps"] = steps.into();
     v["eval"]["interval"] = 0.into();
     v["eval"]["train_episodes"] = 0.into();
-    let text = serde_yaml::to_string(&v).unwrap();
+    let text = serde_norway::to_string(&v).unwrap();
     let p = dir.join(config);
     std::fs::write(&p, &text).unwrap();
     let res = unimem::train::TrainConfig::parse(&text, &p).unwrap();
