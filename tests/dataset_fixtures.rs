@@ -123,7 +123,7 @@ fn v30_images_png_pixels_encode_frame_index() {
             }
             assert_eq!(value, row, "{cam} row {row}");
             // Camera colour: the first camera's square is yellow (R > B).
-            let sq = (row % 8) as usize;
+            let sq = row % 8;
             let (sy, sx) = (32 + 16 * (sq / 4) + 8, 16 * (sq % 4) + 8);
             let p = &rgb[(sy * 64 + sx) * 3..][..3];
             assert_eq!(

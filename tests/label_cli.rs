@@ -72,7 +72,7 @@ fn events_in_columns(out: &Path) -> BTreeMap<i64, Vec<String>> {
             phrases.len(),
             "episode {i}: label runs vs History phrases"
         );
-        per.insert(e.meta.index as i64, phrases);
+        per.insert(e.meta.index, phrases);
     }
     per
 }

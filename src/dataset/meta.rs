@@ -142,7 +142,7 @@ impl Info {
             .get("fps")
             .and_then(Value::as_f64)
             .ok_or_else(|| anyhow!("missing or non-numeric \"fps\""))?;
-        if !(fps > 0.0) {
+        if fps.is_nan() || fps <= 0.0 {
             bail!("\"fps\" must be > 0, got {fps}");
         }
         let feats = raw
@@ -495,6 +495,8 @@ fn load_tasks_v30(root: &Path) -> Result<Vec<String>> {
     dense_tasks(&path, rows)
 }
 
+/// Per camera: key, chunk and file indices, from and to timestamps (v3.0 episode columns).
+type VideoColumns = (String, Vec<i64>, Vec<i64>, Vec<f64>, Vec<f64>);
 fn load_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
     let files = parquet_io::glob_sorted(&root.join("meta/episodes"))?;
     if files.is_empty() {
@@ -519,7 +521,7 @@ fn load_episodes_v30(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
             let to = get_i64("dataset_to_index")?;
             let tasks = as_list_string_vec(&column(&b, "tasks", path)?)
                 .with_context(|| format!("{}: column tasks", path.display()))?;
-            let mut vids: Vec<(String, Vec<i64>, Vec<i64>, Vec<f64>, Vec<f64>)> = Vec::new();
+            let mut vids: Vec<VideoColumns> = Vec::new();
             if let Some(vp) = &info.video_path {
                 let _ = vp;
                 for key in &video_keys {

@@ -21,9 +21,10 @@ const BATCH: usize = 8192;
 
 /// Parsed footers by file (keyed with size and mtime so a rewritten file is re-read). v3.0 keeps
 /// many episodes in one file: without this, every episode read would parse the whole footer again.
-fn footer_cache() -> &'static Mutex<HashMap<PathBuf, (u64, SystemTime, ArrowReaderMetadata)>> {
-    static CACHE: OnceLock<Mutex<HashMap<PathBuf, (u64, SystemTime, ArrowReaderMetadata)>>> =
-        OnceLock::new();
+type FooterCache = Mutex<HashMap<PathBuf, (u64, SystemTime, ArrowReaderMetadata)>>;
+
+fn footer_cache() -> &'static FooterCache {
+    static CACHE: OnceLock<FooterCache> = OnceLock::new();
     CACHE.get_or_init(Default::default)
 }
 

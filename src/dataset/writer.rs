@@ -153,6 +153,12 @@ pub struct WriteSummary {
     pub new_features: Vec<String>,
 }
 
+/// One episode's rewritten batch, its new columns (name, dtype, width) and their stats.
+type BuiltEpisode = (
+    RecordBatch,
+    Vec<(String, &'static str, usize)>,
+    BTreeMap<String, FeatureStats>,
+);
 /// Writes `src` to `out` in the same version, adding the columns that `add` returns per episode.
 /// `add` runs in parallel; the result does not depend on the thread count.
 pub fn write_dataset<F>(
@@ -199,11 +205,7 @@ where
     let results: Vec<FileResult> = files
         .par_iter()
         .map(|(rel, eps)| -> Result<FileResult> {
-            let built: Vec<(
-                RecordBatch,
-                Vec<(String, &'static str, usize)>,
-                BTreeMap<String, FeatureStats>,
-            )> = eps
+            let built: Vec<BuiltEpisode> = eps
                 .par_iter()
                 .map(|&i| {
                     let ep = src.read_episode(i)?;
