@@ -4,11 +4,11 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use unimem::label::history::HistoryFormat;
 use unimem::model::event_head::{
     event_loss, gather_z, EventHead, EventHeadConfig, EventLossConfig, EventReduction,
 };
 use unimem::model::flow::{sample_actions, sample_noise};
-use unimem::label::history::HistoryFormat;
 use unimem::model::memory_prompt::{build_memory_prompt, memory_text};
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
 use unimem::model::prompt::{PromptBuilder, PromptConfig};

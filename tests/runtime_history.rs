@@ -56,7 +56,10 @@ fn tasks_with_custom_history(dir: &Path) -> PathBuf {
         ),
         1,
     );
-    assert!(text.contains("Done so far"), "the task file has a history: section");
+    assert!(
+        text.contains("Done so far"),
+        "the task file has a history: section"
+    );
     std::fs::write(tasks.join("TapScoopPour.yaml"), text).unwrap();
     tasks
 }
@@ -64,7 +67,9 @@ fn tasks_with_custom_history(dir: &Path) -> PathBuf {
 /// The distinct `phase_history` strings of episode `ep`, in frame order.
 fn dataset_histories(root: &Path, ep: usize) -> Vec<String> {
     let ds = unimem::dataset::Dataset::open(root).unwrap();
-    let e = ds.read_episode_columns(ep, Some(&["phase_history"])).unwrap();
+    let e = ds
+        .read_episode_columns(ep, Some(&["phase_history"]))
+        .unwrap();
     let col = e.column("phase_history").unwrap();
     let col = arrow::compute::cast(col, &arrow::datatypes::DataType::Utf8).unwrap();
     let s = col.as_string::<i32>();
@@ -126,7 +131,11 @@ fn a_custom_history_format_is_served_as_it_was_labeled() {
 
     // The runtime's memory, fed the dataset's event sequence, renders the dataset's strings.
     let rows = read_event_rows(&labeled.join("meta/events.jsonl")).unwrap();
-    let len0 = unimem::dataset::Dataset::open(&labeled).unwrap().meta.episodes[0].length;
+    let len0 = unimem::dataset::Dataset::open(&labeled)
+        .unwrap()
+        .meta
+        .episodes[0]
+        .length;
     // Events whose phrase shows up only after the episode's last frame leave no string behind.
     let mut ep0: Vec<_> = rows
         .iter()
@@ -168,11 +177,7 @@ fn a_custom_history_format_is_served_as_it_was_labeled() {
     let img = |i: usize| {
         let f = &src.frames[0][i];
         Value::from(
-            NdArray::u8(
-                vec![f.height as usize, f.width as usize, 3],
-                f.data.clone(),
-            )
-            .unwrap(),
+            NdArray::u8(vec![f.height as usize, f.width as usize, 3], f.data.clone()).unwrap(),
         )
     };
     let req = Value::map([

@@ -227,7 +227,8 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
             let mut src = replay_source(&a.camera, &cams)?;
             let task = src.task.clone();
             let safety = Safety::new(SafetyConfig::load(&a.xarm.safety)?);
-            let client = super::xarm::connect_xarm(&a.xarm.host, a.xarm.port, Some(a.xarm.report_port))?;
+            let client =
+                super::xarm::connect_xarm(&a.xarm.host, a.xarm.port, Some(a.xarm.report_port))?;
             let arm = SafeArm::new(client, safety);
             let mut robot = XArmRobot::start(arm, !a.no_gripper)?;
             let mut session = Session::new(model.clone(), EncoderPath::Cached, 0)?;

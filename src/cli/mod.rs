@@ -185,7 +185,10 @@ mod tests {
                 .collect()
         };
         for f in ["host", "port", "report-port", "safety"] {
-            assert!(flags("deploy").contains(&f.to_string()), "deploy lacks --{f}");
+            assert!(
+                flags("deploy").contains(&f.to_string()),
+                "deploy lacks --{f}"
+            );
             assert!(flags("xarm").contains(&f.to_string()), "xarm lacks --{f}");
         }
         assert!(!flags("xarm").contains(&"config".to_string()));

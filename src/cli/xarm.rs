@@ -163,7 +163,11 @@ pub fn load_actions_file(path: &Path) -> Result<(Vec<ReplayAction>, f64)> {
 }
 
 fn connect(a: &XarmArgs, report: bool) -> Result<std::sync::Arc<XArmClient>> {
-    connect_xarm(&a.conn.host, a.conn.port, report.then_some(a.conn.report_port))
+    connect_xarm(
+        &a.conn.host,
+        a.conn.port,
+        report.then_some(a.conn.report_port),
+    )
 }
 
 /// Connects to an xArm (or `unimem xarm-sim`) with the report stream on `report_port`.

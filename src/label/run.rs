@@ -202,10 +202,7 @@ fn write_labeled(
         |ep| {
             let r = &results[ep.meta.index as usize];
             let (labels, history) = if r.outcome == Outcome::Skipped {
-                (
-                    vec![-1; ep.len()],
-                    vec![format.none.clone(); ep.len()],
-                )
+                (vec![-1; ep.len()], vec![format.none.clone(); ep.len()])
             } else {
                 (r.labels.clone(), r.history.to_strings())
             };

@@ -192,7 +192,8 @@ impl Labeler {
 
     /// Parse and validate a labeler from text; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Labeler, RuleError> {
-        let f: LabelerFile = serde_norway::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
+        let f: LabelerFile =
+            serde_norway::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
         if f.signals.is_empty() {
             return Err(err(

@@ -73,12 +73,16 @@ pub fn corpus(spec: &CorpusSpec) -> Result<Vec<String>> {
             let phrases: Vec<&str> = events[..n].iter().map(|e| e.phrase.as_str()).collect();
             histories.push(format!("{}{}", h.prefix, phrases.join(&h.separator)));
         }
-        let text = task.description.clone().unwrap_or_else(|| task.name.clone());
+        let text = task
+            .description
+            .clone()
+            .unwrap_or_else(|| task.name.clone());
         push_prompts(&text, &histories);
         push_prompts(&task.name, &histories);
     }
     for ds in &spec.datasets {
-        let meta = Meta::load(ds).with_context(|| format!("{}: reading task strings", ds.display()))?;
+        let meta =
+            Meta::load(ds).with_context(|| format!("{}: reading task strings", ds.display()))?;
         for t in &meta.tasks {
             push_prompts(t, &[]);
         }
@@ -169,7 +173,10 @@ mod tests {
             .unwrap()
             .get_ids()
             .len();
-        assert!(n < "History: grabbed cup".len() / 2, "{n} tokens: no merges learned");
+        assert!(
+            n < "History: grabbed cup".len() / 2,
+            "{n} tokens: no merges learned"
+        );
     }
 
     #[test]

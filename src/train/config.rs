@@ -362,8 +362,8 @@ impl TrainConfig {
                     file.display()
                 )
             })?;
-            let mut base: serde_norway::Value =
-                serde_norway::from_str(&base_text).map_err(|e| anyhow!("{}: {e}", file.display()))?;
+            let mut base: serde_norway::Value = serde_norway::from_str(&base_text)
+                .map_err(|e| anyhow!("{}: {e}", file.display()))?;
             if let serde_norway::Value::Mapping(m) = &mut samples_v {
                 m.remove("from");
             }
@@ -430,10 +430,11 @@ impl TrainConfig {
                 tokenizer.display()
             ))
         );
-        let mut model =
-            Pi05Config::load(&resolve_path(Path::new(&cfg.model.preset), Some(path)).to_string_lossy())
-                .or_else(|_| Pi05Config::load(&cfg.model.preset))
-                .with_context(|| at("model.preset"))?;
+        let mut model = Pi05Config::load(
+            &resolve_path(Path::new(&cfg.model.preset), Some(path)).to_string_lossy(),
+        )
+        .or_else(|_| Pi05Config::load(&cfg.model.preset))
+        .with_context(|| at("model.preset"))?;
         if let Some(n) = cfg.model.max_token_len {
             model.max_token_len = n;
         }
