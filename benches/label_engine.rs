@@ -1,5 +1,7 @@
 //! Engine-only throughput: TapScoopPour on 1000 synthetic 1200-frame episodes (20 fps), one
 //! thread, no parquet. `cargo bench --bench label_engine`. Prints episodes/s and frames/s.
+// A measuring program: its report is its stdout (the lint guards the commands' closed-pipe handling).
+#![allow(clippy::print_stdout)]
 
 use std::collections::BTreeMap;
 use std::path::Path;

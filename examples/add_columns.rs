@@ -2,6 +2,8 @@
 //! for checking by hand that lerobot loads what unimem writes.
 //!
 //!   cargo run --example add_columns -- SRC OUT
+// A measuring program: its report is its stdout (the lint guards the commands' closed-pipe handling).
+#![allow(clippy::print_stdout)]
 
 use unimem::dataset::{write_dataset, ColumnData, Dataset, NewColumn, WriteOptions};
 

@@ -1,5 +1,7 @@
 //! CPU latency of pi0.5 inference (prefix into the KV cache + N Euler steps) on the flex
 //! backend, random weights. `cargo run --example pi05_latency -- [preset ...] [--iters N]`.
+// A measuring program: its report is its stdout (the lint guards the commands' closed-pipe handling).
+#![allow(clippy::print_stdout)]
 
 use std::time::Instant;
 

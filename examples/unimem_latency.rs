@@ -6,6 +6,8 @@
 //!
 //! Default: the `mid` preset with an 8-layer SigLIP (temporal blocks at 3 and 7); `--full` uses
 //! pi05_base sizes (27 SigLIP layers, blocks 3..23), meant for a GPU build.
+// A measuring program: its report is its stdout (the lint guards the commands' closed-pipe handling).
+#![allow(clippy::print_stdout)]
 
 use std::time::Instant;
 

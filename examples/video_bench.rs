@@ -1,6 +1,8 @@
 //! Sequential decode (`frames_at`) against one seek per frame (`frame_at`).
 //! Usage: cargo run --release --example video_bench [-- FILE.mp4 ...]
 //! Without files it makes test clips with the ffmpeg CLI in a temp folder.
+// A measuring program: its report is its stdout (the lint guards the commands' closed-pipe handling).
+#![allow(clippy::print_stdout)]
 
 use std::path::PathBuf;
 use std::process::Command;

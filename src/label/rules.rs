@@ -1665,7 +1665,7 @@ impl Task {
             self.events.len(),
             self.scope.order.len()
         );
-        let mut evs: Vec<&super::rules::EventDef> = self.events.values().collect();
+        let mut evs: Vec<&EventDef> = self.events.values().collect();
         evs.sort_by_key(|e| e.id);
         for e in evs {
             s.push_str(&format!("  {:>3} {:<14} \"{}\"\n", e.id, e.name, e.phrase));
