@@ -193,6 +193,75 @@ fn cli_prints_counts_and_writes_a_contact_sheet() {
     assert!(r.info().width > 224 * 4 && r.info().height > 4 * 112);
 }
 
+/// `unimem samples --sheet PATH` under a file-size limit `limit` (bytes; None: no limit).
+fn sheet_run(sheet: &std::path::Path, limit: Option<u64>) -> std::process::Output {
+    use std::os::unix::process::CommandExt;
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_unimem"));
+    cmd.args([
+        "samples",
+        "--task",
+        "TapScoopPour",
+        "--draws",
+        "2000",
+        "--sheet",
+    ])
+    .arg(sheet)
+    .arg("--dataset")
+    .arg(xarm())
+    .current_dir(root());
+    if let Some(limit) = limit {
+        // SAFETY: signal and setrlimit are async-signal-safe; nothing else runs before exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                // Writes past the limit then fail with EFBIG instead of killing the process.
+                libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+                let r = libc::rlimit {
+                    rlim_cur: limit,
+                    rlim_max: limit,
+                };
+                if libc::setrlimit(libc::RLIMIT_FSIZE, &r) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+    }
+    cmd.output().unwrap()
+}
+
+#[test]
+fn a_sheet_that_cannot_be_written_whole_is_an_error_naming_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let good = tmp.path().join("good.png");
+    let out = sheet_run(&good, None);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let size = std::fs::metadata(&good).unwrap().len();
+    assert_eq!(
+        std::fs::read(&good).unwrap()[size as usize - 8..][..4],
+        *b"IEND"
+    );
+    // Only the last bytes (the end of the image data and the IEND chunk) cannot be written: an
+    // encoder whose final flush happens on drop loses exactly this error.
+    let bad = tmp.path().join("bad.png");
+    let out = sheet_run(&bad, Some(size - 16));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "a truncated sheet was reported as written"
+    );
+    assert!(stderr.contains("bad.png"), "{stderr}");
+    // Neither a truncated sheet nor a temporary file is left.
+    let left: Vec<String> = std::fs::read_dir(tmp.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left, vec!["good.png"]);
+}
+
 #[test]
 fn frame_cache_stays_within_budget_and_evicts_least_recently_used() {
     use unimem::samples::loader::{FrameCache, FrameKey, Native};

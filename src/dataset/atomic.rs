@@ -2,39 +2,100 @@
 
 use std::ffi::CString;
 use std::fs;
-use std::io::Write;
+use std::io::{self, Write};
 use std::os::unix::ffi::OsStrExt;
+use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use anyhow::{bail, Context, Result};
 
-/// A sibling path of `dest` for staging: same folder, so the final rename stays on one filesystem.
+/// A sibling path of `dest` for staging a folder: same folder, so the final rename stays on one
+/// filesystem. The process id and a per-process counter keep stagings of the same `dest` by
+/// other calls, threads or processes apart.
 pub fn staging_path(dest: &Path, tag: &str) -> PathBuf {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, Ordering::Relaxed);
     let name = dest
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "out".into());
-    dest.with_file_name(format!(".{name}.{tag}-{}", std::process::id()))
+    dest.with_file_name(format!(".{name}.{tag}-{}-{n}", std::process::id()))
 }
 
-/// Writes `bytes` to a temporary file beside `path`, then renames it into place.
-pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+fn parent_dir(path: &Path) -> &Path {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    }
+}
+
+/// A file that replaces `dest` only when [`AtomicFile::commit`] succeeds. The bytes go to a
+/// uniquely named temporary file beside `dest` (so concurrent writers of one path never share
+/// it), which is removed if the `AtomicFile` is dropped uncommitted.
+pub struct AtomicFile {
+    tmp: tempfile::NamedTempFile,
+    dest: PathBuf,
+}
+
+impl AtomicFile {
+    /// Creates the temporary file, and `dest`'s folder when missing.
+    pub fn create(dest: &Path) -> Result<AtomicFile> {
+        let name = dest
+            .file_name()
+            .with_context(|| format!("{}: not a file path", dest.display()))?;
+        let dir = parent_dir(dest);
         fs::create_dir_all(dir)
             .with_context(|| format!("{}: cannot create folder", dir.display()))?;
+        let prefix = format!(".{}.", name.to_string_lossy());
+        let tmp = tempfile::Builder::new()
+            .prefix(&prefix)
+            .suffix(".partial")
+            // tempfile's default is 0600; outputs get the mode File::create gives (umask applies).
+            .permissions(fs::Permissions::from_mode(0o666))
+            .tempfile_in(dir)
+            .with_context(|| format!("{}: cannot create a temporary file", dest.display()))?;
+        Ok(AtomicFile {
+            tmp,
+            dest: dest.to_path_buf(),
+        })
     }
-    let tmp = staging_path(path, "tmp");
-    let res = (|| -> Result<()> {
-        let mut f = fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        fs::rename(&tmp, path)?;
-        Ok(())
-    })();
-    if res.is_err() {
-        let _ = fs::remove_file(&tmp);
+
+    /// Where the bytes go until the commit (for messages).
+    pub fn temp_path(&self) -> &Path {
+        self.tmp.path()
     }
-    res.with_context(|| format!("{}: cannot write", path.display()))
+
+    /// Syncs the file, renames it over `dest`, then syncs the folder so the rename itself
+    /// survives a crash.
+    pub fn commit(self) -> Result<()> {
+        let AtomicFile { tmp, dest } = self;
+        let what = || format!("{}: cannot write", dest.display());
+        tmp.as_file().sync_all().with_context(what)?;
+        // On failure the PersistError (and with it the temporary file) is dropped, which removes it.
+        tmp.persist(&dest).map_err(|e| e.error).with_context(what)?;
+        let dir = parent_dir(&dest);
+        fs::File::open(dir)
+            .and_then(|d| d.sync_all())
+            .with_context(|| format!("{}: cannot sync the folder", dir.display()))
+    }
+}
+
+impl Write for AtomicFile {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        self.tmp.write(buf)
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.tmp.flush()
+    }
+}
+
+/// Writes `bytes` to `path` atomically (see [`AtomicFile`]), creating its folder when missing.
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
+    let mut f = AtomicFile::create(path)?;
+    f.write_all(bytes)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    f.commit()
 }
 
 /// Checks that `out` may be written: it must not exist unless `overwrite`.
@@ -138,5 +199,98 @@ impl Drop for StagingDir {
         if !self.keep {
             let _ = fs::remove_dir_all(&self.path);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entries(d: &Path) -> Vec<String> {
+        let mut v: Vec<String> = fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn concurrent_writers_of_one_path_both_succeed_with_whole_contents() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out.bin");
+        // Large enough that a shared temporary name would interleave or lose a rename.
+        let contents = &[vec![b'a'; 256 * 1024], vec![b'b'; 300 * 1024]];
+        let start = std::sync::Barrier::new(2);
+        std::thread::scope(|s| {
+            let handles: Vec<_> = contents
+                .iter()
+                .map(|c| {
+                    let (path, start) = (&path, &start);
+                    s.spawn(move || {
+                        start.wait();
+                        for _ in 0..40 {
+                            write_file(path, c)?;
+                            let now = fs::read(path).unwrap();
+                            assert!(contents.contains(&now), "torn file of {} bytes", now.len());
+                        }
+                        anyhow::Ok(())
+                    })
+                })
+                .collect();
+            for h in handles {
+                h.join().unwrap().unwrap();
+            }
+        });
+        let last = fs::read(&path).unwrap();
+        assert!(contents.contains(&last));
+        assert_eq!(entries(dir.path()), vec!["out.bin"]);
+    }
+
+    #[test]
+    fn failed_writes_leave_no_temporary_file() {
+        let dir = tempfile::tempdir().unwrap();
+        // A folder in the way: the rename onto it fails after the bytes were written.
+        let blocked = dir.path().join("taken");
+        fs::create_dir(&blocked).unwrap();
+        fs::write(blocked.join("inside"), b"x").unwrap();
+        let err = write_file(&blocked, b"new bytes").unwrap_err();
+        assert!(format!("{err:#}").contains("taken"), "{err:#}");
+        assert_eq!(entries(dir.path()), vec!["taken"]);
+
+        // Dropped before the commit: nothing appears, not even the temporary file.
+        let path = dir.path().join("never.txt");
+        let mut f = AtomicFile::create(&path).unwrap();
+        f.write_all(b"half").unwrap();
+        assert!(f.temp_path().exists());
+        drop(f);
+        assert_eq!(entries(dir.path()), vec!["taken"]);
+    }
+
+    #[test]
+    fn replaces_the_old_file_and_keeps_the_usual_mode() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("sub/dir/f.json");
+        write_file(&path, b"one").unwrap();
+        write_file(&path, b"two").unwrap();
+        assert_eq!(fs::read(&path).unwrap(), b"two");
+        assert_eq!(entries(&dir.path().join("sub/dir")), vec!["f.json"]);
+        let plain = dir.path().join("plain");
+        fs::File::create(&plain).unwrap();
+        let mode = |p: &Path| fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&path), mode(&plain));
+    }
+
+    #[test]
+    fn staging_paths_are_unique_per_call() {
+        let dest = Path::new("/data/out");
+        let (a, b) = (staging_path(dest, "partial"), staging_path(dest, "partial"));
+        assert_ne!(a, b);
+        assert_eq!(a.parent(), dest.parent());
+        assert!(a
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .starts_with(".out.partial-"));
     }
 }

@@ -1,14 +1,23 @@
-//! Dependency-light PNG line charts for training curves.
+//! PNG line charts for training curves, drawn with plotters into an RGB buffer.
 //!
-//! Panels are stacked vertically and share the x axis (the training step). Text uses an embedded
-//! 5x7 bitmap font; lines are drawn with Bresenham and a 2x2 brush. Long series are reduced to a
-//! per-pixel-column min/max envelope while drawing, so 100k-point curves render in milliseconds.
-//! Output is deterministic: same chart, same bytes.
+//! Panels are stacked vertically and share the x axis (the training step); all text uses the
+//! embedded font (`util::font`). Each unbroken run of a series is reduced to a per-pixel-column
+//! min/max envelope before drawing, so a 100k-point curve costs about as much as the plot is wide
+//! and still shows every spike. Output is deterministic: same chart, same bytes.
+
+use std::ops::Range;
+use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use std::io::Write;
-use std::path::Path;
-use std::sync::atomic::{AtomicU64, Ordering};
+use plotters::backend::BitMapBackend;
+use plotters::coord::ranged1d::{BoldPoints, KeyPointHint, NoDefaultFormatting, ValueFormatter};
+use plotters::coord::types::RangedCoordf64;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
+use plotters_backend::{self as pb, BackendColor, BackendCoord, DrawingErrorKind};
+
+use crate::util::font;
 
 /// One curve: `(step, value)` points in drawing order. Non-finite points break the line.
 #[derive(Debug, Clone, PartialEq)]
@@ -67,392 +76,172 @@ const TEXT: Rgb = [20, 20, 20];
 const LEGEND_BG: Rgb = [250, 250, 250];
 const LEGEND_BORDER: Rgb = [160, 160, 160];
 
-// Layout, in pixels.
-const GLYPH_W: i64 = 5;
-const GLYPH_H: i64 = 7;
-const ADVANCE: i64 = GLYPH_W + 1;
-const CHART_TITLE_H: i64 = 30;
-const TOP_PAD: i64 = 8;
-const PANEL_TITLE_H: i64 = 26;
-const X_TICKS_H: i64 = 24;
-const X_LABEL_H: i64 = 16;
-const RIGHT_PAD: i64 = 24;
-const TICK_LEN: i64 = 4;
-
-/// 5x7 glyphs (plus 2 descender rows) for ASCII 32..=126; one byte per row, bit 4 is the
-/// leftmost column.
-/// Generated from the readable art in `tools/font_gen.py`.
-#[rustfmt::skip]
-const FONT: [[u8; 9]; 95] = [
-    [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00], // ' '
-    [0x04, 0x04, 0x04, 0x04, 0x04, 0x00, 0x04, 0x00, 0x00], // '!'
-    [0x0A, 0x0A, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00], // '"'
-    [0x0A, 0x0A, 0x1F, 0x0A, 0x1F, 0x0A, 0x0A, 0x00, 0x00], // '#'
-    [0x04, 0x0F, 0x14, 0x0E, 0x05, 0x1E, 0x04, 0x00, 0x00], // '$'
-    [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03, 0x00, 0x00], // '%'
-    [0x0C, 0x12, 0x14, 0x08, 0x15, 0x12, 0x0D, 0x00, 0x00], // '&'
-    [0x04, 0x04, 0x08, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00], // '\''
-    [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02, 0x00, 0x00], // '('
-    [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08, 0x00, 0x00], // ')'
-    [0x00, 0x04, 0x15, 0x0E, 0x15, 0x04, 0x00, 0x00, 0x00], // '*'
-    [0x00, 0x04, 0x04, 0x1F, 0x04, 0x04, 0x00, 0x00, 0x00], // '+'
-    [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C, 0x04, 0x08], // ','
-    [0x00, 0x00, 0x00, 0x1F, 0x00, 0x00, 0x00, 0x00, 0x00], // '-'
-    [0x00, 0x00, 0x00, 0x00, 0x00, 0x0C, 0x0C, 0x00, 0x00], // '.'
-    [0x00, 0x01, 0x02, 0x04, 0x08, 0x10, 0x00, 0x00, 0x00], // '/'
-    [0x0E, 0x11, 0x13, 0x15, 0x19, 0x11, 0x0E, 0x00, 0x00], // '0'
-    [0x04, 0x0C, 0x04, 0x04, 0x04, 0x04, 0x0E, 0x00, 0x00], // '1'
-    [0x0E, 0x11, 0x01, 0x02, 0x04, 0x08, 0x1F, 0x00, 0x00], // '2'
-    [0x1F, 0x02, 0x04, 0x02, 0x01, 0x11, 0x0E, 0x00, 0x00], // '3'
-    [0x02, 0x06, 0x0A, 0x12, 0x1F, 0x02, 0x02, 0x00, 0x00], // '4'
-    [0x1F, 0x10, 0x1E, 0x01, 0x01, 0x11, 0x0E, 0x00, 0x00], // '5'
-    [0x06, 0x08, 0x10, 0x1E, 0x11, 0x11, 0x0E, 0x00, 0x00], // '6'
-    [0x1F, 0x01, 0x02, 0x04, 0x08, 0x08, 0x08, 0x00, 0x00], // '7'
-    [0x0E, 0x11, 0x11, 0x0E, 0x11, 0x11, 0x0E, 0x00, 0x00], // '8'
-    [0x0E, 0x11, 0x11, 0x0F, 0x01, 0x02, 0x0C, 0x00, 0x00], // '9'
-    [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00, 0x00, 0x00], // ':'
-    [0x00, 0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x04, 0x08], // ';'
-    [0x02, 0x04, 0x08, 0x10, 0x08, 0x04, 0x02, 0x00, 0x00], // '<'
-    [0x00, 0x00, 0x1F, 0x00, 0x1F, 0x00, 0x00, 0x00, 0x00], // '='
-    [0x08, 0x04, 0x02, 0x01, 0x02, 0x04, 0x08, 0x00, 0x00], // '>'
-    [0x0E, 0x11, 0x01, 0x02, 0x04, 0x00, 0x04, 0x00, 0x00], // '?'
-    [0x0E, 0x11, 0x01, 0x0D, 0x15, 0x15, 0x0E, 0x00, 0x00], // '@'
-    [0x0E, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11, 0x00, 0x00], // 'A'
-    [0x1E, 0x11, 0x11, 0x1E, 0x11, 0x11, 0x1E, 0x00, 0x00], // 'B'
-    [0x0E, 0x11, 0x10, 0x10, 0x10, 0x11, 0x0E, 0x00, 0x00], // 'C'
-    [0x1C, 0x12, 0x11, 0x11, 0x11, 0x12, 0x1C, 0x00, 0x00], // 'D'
-    [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x1F, 0x00, 0x00], // 'E'
-    [0x1F, 0x10, 0x10, 0x1E, 0x10, 0x10, 0x10, 0x00, 0x00], // 'F'
-    [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F, 0x00, 0x00], // 'G'
-    [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11, 0x00, 0x00], // 'H'
-    [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E, 0x00, 0x00], // 'I'
-    [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C, 0x00, 0x00], // 'J'
-    [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11, 0x00, 0x00], // 'K'
-    [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F, 0x00, 0x00], // 'L'
-    [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11, 0x00, 0x00], // 'M'
-    [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11, 0x00, 0x00], // 'N'
-    [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E, 0x00, 0x00], // 'O'
-    [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10, 0x00, 0x00], // 'P'
-    [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D, 0x00, 0x00], // 'Q'
-    [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11, 0x00, 0x00], // 'R'
-    [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E, 0x00, 0x00], // 'S'
-    [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04, 0x00, 0x00], // 'T'
-    [0x11, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E, 0x00, 0x00], // 'U'
-    [0x11, 0x11, 0x11, 0x11, 0x11, 0x0A, 0x04, 0x00, 0x00], // 'V'
-    [0x11, 0x11, 0x11, 0x15, 0x15, 0x15, 0x0A, 0x00, 0x00], // 'W'
-    [0x11, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x11, 0x00, 0x00], // 'X'
-    [0x11, 0x11, 0x0A, 0x04, 0x04, 0x04, 0x04, 0x00, 0x00], // 'Y'
-    [0x1F, 0x01, 0x02, 0x04, 0x08, 0x10, 0x1F, 0x00, 0x00], // 'Z'
-    [0x0E, 0x08, 0x08, 0x08, 0x08, 0x08, 0x0E, 0x00, 0x00], // '['
-    [0x00, 0x10, 0x08, 0x04, 0x02, 0x01, 0x00, 0x00, 0x00], // '\\'
-    [0x0E, 0x02, 0x02, 0x02, 0x02, 0x02, 0x0E, 0x00, 0x00], // ']'
-    [0x04, 0x0A, 0x11, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00], // '^'
-    [0x00, 0x00, 0x00, 0x00, 0x00, 0x00, 0x1F, 0x00, 0x00], // '_'
-    [0x08, 0x04, 0x02, 0x00, 0x00, 0x00, 0x00, 0x00, 0x00], // '`'
-    [0x00, 0x00, 0x0E, 0x01, 0x0F, 0x11, 0x0F, 0x00, 0x00], // 'a'
-    [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x1E, 0x00, 0x00], // 'b'
-    [0x00, 0x00, 0x0E, 0x10, 0x10, 0x11, 0x0E, 0x00, 0x00], // 'c'
-    [0x01, 0x01, 0x0D, 0x13, 0x11, 0x11, 0x0F, 0x00, 0x00], // 'd'
-    [0x00, 0x00, 0x0E, 0x11, 0x1F, 0x10, 0x0E, 0x00, 0x00], // 'e'
-    [0x06, 0x09, 0x08, 0x1C, 0x08, 0x08, 0x08, 0x00, 0x00], // 'f'
-    [0x00, 0x00, 0x0F, 0x11, 0x11, 0x11, 0x0F, 0x01, 0x0E], // 'g'
-    [0x10, 0x10, 0x16, 0x19, 0x11, 0x11, 0x11, 0x00, 0x00], // 'h'
-    [0x04, 0x00, 0x0C, 0x04, 0x04, 0x04, 0x0E, 0x00, 0x00], // 'i'
-    [0x02, 0x00, 0x06, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C], // 'j'
-    [0x10, 0x10, 0x12, 0x14, 0x18, 0x14, 0x12, 0x00, 0x00], // 'k'
-    [0x0C, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E, 0x00, 0x00], // 'l'
-    [0x00, 0x00, 0x1A, 0x15, 0x15, 0x11, 0x11, 0x00, 0x00], // 'm'
-    [0x00, 0x00, 0x16, 0x19, 0x11, 0x11, 0x11, 0x00, 0x00], // 'n'
-    [0x00, 0x00, 0x0E, 0x11, 0x11, 0x11, 0x0E, 0x00, 0x00], // 'o'
-    [0x00, 0x00, 0x1E, 0x11, 0x11, 0x11, 0x1E, 0x10, 0x10], // 'p'
-    [0x00, 0x00, 0x0F, 0x11, 0x11, 0x11, 0x0F, 0x01, 0x01], // 'q'
-    [0x00, 0x00, 0x16, 0x19, 0x10, 0x10, 0x10, 0x00, 0x00], // 'r'
-    [0x00, 0x00, 0x0E, 0x10, 0x0E, 0x01, 0x1E, 0x00, 0x00], // 's'
-    [0x08, 0x08, 0x1C, 0x08, 0x08, 0x09, 0x06, 0x00, 0x00], // 't'
-    [0x00, 0x00, 0x11, 0x11, 0x11, 0x13, 0x0D, 0x00, 0x00], // 'u'
-    [0x00, 0x00, 0x11, 0x11, 0x11, 0x0A, 0x04, 0x00, 0x00], // 'v'
-    [0x00, 0x00, 0x11, 0x11, 0x15, 0x15, 0x0A, 0x00, 0x00], // 'w'
-    [0x00, 0x00, 0x11, 0x0A, 0x04, 0x0A, 0x11, 0x00, 0x00], // 'x'
-    [0x00, 0x00, 0x11, 0x11, 0x11, 0x11, 0x0F, 0x01, 0x0E], // 'y'
-    [0x00, 0x00, 0x1F, 0x02, 0x04, 0x08, 0x1F, 0x00, 0x00], // 'z'
-    [0x02, 0x04, 0x04, 0x08, 0x04, 0x04, 0x02, 0x00, 0x00], // '{'
-    [0x04, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04, 0x00, 0x00], // '|'
-    [0x08, 0x04, 0x04, 0x02, 0x04, 0x04, 0x08, 0x00, 0x00], // '}'
-    [0x00, 0x00, 0x08, 0x15, 0x02, 0x00, 0x00, 0x00, 0x00], // '~'
-];
-
-fn glyph(c: char) -> &'static [u8; 9] {
-    let code = c as u32;
-    if (32..=126).contains(&code) {
-        &FONT[(code - 32) as usize]
-    } else {
-        &FONT[('?' as u32 - 32) as usize]
-    }
+fn rgb(c: Rgb) -> RGBColor {
+    RGBColor(c[0], c[1], c[2])
 }
 
-/// Pixel width of `s` drawn at `scale` (no trailing gap).
-fn text_width(s: &str, scale: i64) -> i64 {
-    let n = s.chars().count() as i64;
-    if n == 0 {
-        0
-    } else {
-        (n * ADVANCE - 1) * scale
-    }
-}
+// Text sizes (plotters' font size, about the line height) and layout, in pixels.
+const TITLE_PX: f64 = 18.0;
+const PANEL_TITLE_PX: f64 = 15.0;
+const LABEL_PX: f64 = 12.0;
+const CHART_TITLE_H: i32 = 30;
+const TOP_PAD: i32 = 8;
+const PANEL_TITLE_H: i32 = 24;
+const X_TICKS_H: i32 = 24;
+const X_LABEL_H: i32 = 18;
+const LEFT_PAD: i32 = 6;
+const RIGHT_PAD: i32 = 24;
+const TICK_LEN: i32 = 4;
+/// Least free space between neighbouring x tick labels.
+const X_LABEL_GAP: i32 = 12;
+/// Vertical room per y tick label.
+const Y_LABEL_PITCH: i32 = 28;
 
-/// Inclusive pixel bounds of a plot area.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Rect {
-    x0: i64,
-    y0: i64,
-    x1: i64,
-    y1: i64,
-}
-
-impl Rect {
-    fn contains(&self, x: i64, y: i64) -> bool {
-        x >= self.x0 && x <= self.x1 && y >= self.y0 && y <= self.y1
-    }
-}
-
-struct Canvas {
-    w: i64,
-    h: i64,
-    px: Vec<u8>,
-    /// Marks pixels covered by series strokes, used to place legends where they hide least.
-    data: Vec<bool>,
-}
-
-impl Canvas {
-    fn new(w: u32, h: u32) -> Canvas {
-        let n = w as usize * h as usize;
-        let mut px = Vec::with_capacity(n * 3);
-        for _ in 0..n {
-            px.extend_from_slice(&BG);
-        }
-        Canvas {
-            w: w as i64,
-            h: h as i64,
-            px,
-            data: vec![false; n],
-        }
-    }
-
-    fn set(&mut self, x: i64, y: i64, c: Rgb) {
-        if x >= 0 && y >= 0 && x < self.w && y < self.h {
-            let i = (y * self.w + x) as usize * 3;
-            self.px[i..i + 3].copy_from_slice(&c);
-        }
-    }
-
-    fn fill(&mut self, x0: i64, y0: i64, x1: i64, y1: i64, c: Rgb) {
-        for y in y0.max(0)..=y1.min(self.h - 1) {
-            for x in x0.max(0)..=x1.min(self.w - 1) {
-                self.set(x, y, c);
-            }
-        }
-    }
-
-    fn outline(&mut self, r: Rect, c: Rgb) {
-        self.fill(r.x0, r.y0, r.x1, r.y0, c);
-        self.fill(r.x0, r.y1, r.x1, r.y1, c);
-        self.fill(r.x0, r.y0, r.x0, r.y1, c);
-        self.fill(r.x1, r.y0, r.x1, r.y1, c);
-    }
-
-    /// Draws `s` with its top-left corner at (x, y).
-    fn text(&mut self, x: i64, y: i64, s: &str, scale: i64, c: Rgb) {
-        for (i, ch) in s.chars().enumerate() {
-            let gx = x + i as i64 * ADVANCE * scale;
-            for (row, bits) in glyph(ch).iter().enumerate() {
-                for col in 0..GLYPH_W {
-                    if bits & (0x10 >> col) != 0 {
-                        let px = gx + col * scale;
-                        let py = y + row as i64 * scale;
-                        self.fill(px, py, px + scale - 1, py + scale - 1, c);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Draws `s` rotated 90 degrees counter-clockwise (reading bottom to top), starting at the
-    /// bottom-left corner (x, y).
-    fn text_up(&mut self, x: i64, y: i64, s: &str, scale: i64, c: Rgb) {
-        for (i, ch) in s.chars().enumerate() {
-            let base = y - i as i64 * ADVANCE * scale;
-            for (row, bits) in glyph(ch).iter().enumerate() {
-                for col in 0..GLYPH_W {
-                    if bits & (0x10 >> col) != 0 {
-                        let px = x + row as i64 * scale;
-                        let py = base - col * scale;
-                        self.fill(px, py - scale + 1, px + scale - 1, py, c);
-                    }
-                }
-            }
-        }
-    }
-
-    /// 2x2 brush clipped to the plot area; marks the data mask.
-    fn brush(&mut self, clip: Rect, x: i64, y: i64, c: Rgb) {
-        for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-            let (px, py) = (x + dx, y + dy);
-            if clip.contains(px, py) {
-                self.set(px, py, c);
-                self.data[(py * self.w + px) as usize] = true;
-            }
-        }
-    }
-
-    fn line(&mut self, clip: Rect, (x0, y0): (i64, i64), (x1, y1): (i64, i64), c: Rgb) {
-        let dx = (x1 - x0).abs();
-        let dy = -(y1 - y0).abs();
-        let sx = if x0 < x1 { 1 } else { -1 };
-        let sy = if y0 < y1 { 1 } else { -1 };
-        let (mut x, mut y, mut err) = (x0, y0, dx + dy);
-        loop {
-            self.brush(clip, x, y, c);
-            if x == x1 && y == y1 {
-                break;
-            }
-            let e2 = 2 * err;
-            if e2 >= dy {
-                err += dy;
-                x += sx;
-            }
-            if e2 <= dx {
-                err += dx;
-                y += sy;
-            }
-        }
-    }
-
-    fn data_count(&self, x0: i64, y0: i64, x1: i64, y1: i64) -> usize {
-        let mut n = 0;
-        for y in y0.max(0)..=y1.min(self.h - 1) {
-            for x in x0.max(0)..=x1.min(self.w - 1) {
-                n += self.data[(y * self.w + x) as usize] as usize;
-            }
-        }
-        n
-    }
-}
-
+/// A y axis, linear or log10, over `lo..hi` in axis units (log10 of the value on log axes).
+/// Its own key points replace plotters' log ticks, which are empty for ranges inside a decade.
 #[derive(Debug, Clone, PartialEq)]
-struct Tick {
-    /// Position in axis units (log10 of the value on log axes).
-    pos: f64,
-    label: Option<String>,
-    major: bool,
-}
-
-/// An axis range in axis units: values on linear axes, log10(value) on log axes.
-#[derive(Debug, Clone, PartialEq)]
-struct Axis {
+struct YAxis {
     lo: f64,
     hi: f64,
     log: bool,
-    ticks: Vec<Tick>,
 }
 
-impl Axis {
-    /// Axis units of a data value, or None when it cannot be shown (non-finite, or <= 0 on log).
-    fn unit(&self, v: f64) -> Option<f64> {
-        if !v.is_finite() {
-            return None;
+impl YAxis {
+    fn units(&self) -> RangedCoordf64 {
+        (self.lo..self.hi).into()
+    }
+}
+
+impl Ranged for YAxis {
+    type FormatOption = NoDefaultFormatting;
+    type ValueType = f64;
+
+    fn map(&self, v: &f64, limit: (i32, i32)) -> i32 {
+        let u = if self.log { v.log10() } else { *v };
+        self.units().map(&u, limit)
+    }
+
+    fn key_points<H: KeyPointHint>(&self, hint: H) -> Vec<f64> {
+        if !self.log {
+            return self.units().key_points(hint);
         }
+        let n = hint.bold_points();
+        let mut ticks = log_ticks(self.lo, self.hi, n);
+        // The light pass asks for more points than labels: 2..9 multiples as minor grid lines,
+        // when the decades are tall enough for them.
+        if hint.weight().allow_light_points()
+            && hint.max_num_points() > n
+            && self.hi - self.lo <= n as f64
+        {
+            ticks.extend(log_multiples(
+                self.lo,
+                self.hi,
+                &[2.0, 3.0, 4.0, 6.0, 7.0, 8.0, 9.0],
+            ));
+        }
+        ticks
+    }
+
+    fn range(&self) -> Range<f64> {
         if self.log {
-            if v > 0.0 {
-                Some(v.log10())
-            } else {
-                None
-            }
+            10f64.powf(self.lo)..10f64.powf(self.hi)
         } else {
-            Some(v)
+            self.lo..self.hi
         }
     }
-
-    /// Fraction 0..1 along the axis for a position in axis units.
-    fn frac(&self, u: f64) -> f64 {
-        (u - self.lo) / (self.hi - self.lo)
-    }
 }
 
-/// Smallest 1-2-5 step that is >= `raw`.
-fn nice_step(raw: f64) -> f64 {
-    let raw = if raw.is_finite() && raw > 0.0 {
-        raw
-    } else {
-        1.0
-    };
-    let e = raw.log10().floor();
-    let p = 10f64.powf(e);
-    for m in [1.0, 2.0, 5.0, 10.0] {
-        if m * p >= raw * (1.0 - 1e-9) {
-            return m * p;
-        }
+impl ValueFormatter<f64> for YAxis {
+    fn format_ext(&self, v: &f64) -> String {
+        // Log ticks are spaced like their own magnitude.
+        fmt_tick(*v, if self.log { v.abs() } else { self.hi - self.lo })
     }
-    10.0 * p
-}
-
-/// The 1-2-5 step nearest to `raw` (in log terms).
-fn nearest_step(raw: f64) -> f64 {
-    let up = nice_step(raw);
-    let down = nice_step(up * 0.4);
-    if down < up && (raw / down).ln() < (up / raw).ln() {
-        down
-    } else {
-        up
-    }
-}
-
-/// The next 1-2-5 step above `step`.
-fn next_step(step: f64) -> f64 {
-    nice_step(step * 1.5)
 }
 
 /// Strips trailing zeros after a decimal point ("2.50" -> "2.5", "3.0" -> "3").
-fn trim_zeros(s: String) -> String {
+fn trim_zeros(s: &str) -> String {
     if s.contains('.') {
         s.trim_end_matches('0').trim_end_matches('.').to_string()
     } else {
-        s
+        s.to_string()
     }
 }
 
-/// Decimal places needed to write multiples of `step` exactly (0.25 -> 2, 5000 -> 0).
-fn step_decimals(step: f64) -> i32 {
-    (0..15)
-        .find(|&d| {
-            let s = step * 10f64.powi(d);
-            (s - s.round()).abs() <= s.abs() * 1e-9
-        })
-        .unwrap_or(15)
-}
-
-/// Formats a tick value on a linear axis whose tick step is `step`.
-fn fmt_tick(v: f64, step: f64) -> String {
-    if v.abs() < step * 1e-6 {
-        return "0".to_string();
+/// Formats a tick value on an axis spanning about `scale`: as many decimals as that span needs,
+/// trailing zeros trimmed, exponent form for large values and tiny spans (decided by the span, so
+/// one axis does not mix "0.0001" and "5e-5"), and float noise ("0.30000000000000004", 1e-17 for
+/// zero) gone.
+fn fmt_tick(v: f64, scale: f64) -> String {
+    let scale = if scale.is_finite() && scale > 0.0 {
+        scale
+    } else {
+        v.abs().max(1.0)
+    };
+    if !v.is_finite() || v.abs() < scale * 1e-9 {
+        return if v.is_finite() {
+            "0".to_string()
+        } else {
+            v.to_string()
+        };
     }
-    let d = step_decimals(step);
+    let s_mag = scale.log10().floor() as i32;
     let mag = v.abs().log10().floor() as i32;
-    if !(-4..6).contains(&mag) {
-        let mant = v / 10f64.powi(mag);
-        let digits = (mag + d).clamp(0, 6) as usize;
-        format!("{}e{}", trim_zeros(format!("{:.*}", digits, mant)), mag)
+    if mag < 6 && s_mag >= -4 {
+        let decimals = (2 - s_mag).clamp(0, 12) as usize;
+        let s = trim_zeros(&format!("{v:.decimals$}"));
+        if s == "-0" {
+            "0".to_string()
+        } else {
+            s
+        }
     } else {
-        trim_zeros(format!("{:.*}", d as usize, v))
+        let digits = (mag - s_mag + 2).clamp(0, 6) as usize;
+        let s = format!("{v:.digits$e}");
+        let (m, e) = s.split_once('e').unwrap_or((&s, "0"));
+        format!("{}e{e}", trim_zeros(m))
     }
 }
 
-/// Formats `m * 10^k` for log-axis labels.
-fn fmt_pow(m: f64, k: i32) -> String {
-    if (-4..=5).contains(&k) {
-        trim_zeros(format!("{:.*}", (-k).max(0) as usize, m * 10f64.powi(k)))
-    } else {
-        format!("{}e{}", m, k)
+/// The values `m * 10^k` (for `m` in `mantissas`) inside `lo..hi` (log10 units), ascending.
+fn log_multiples(lo: f64, hi: f64, mantissas: &[f64]) -> Vec<f64> {
+    (lo.floor() as i32..=hi.ceil() as i32)
+        .flat_map(|k| mantissas.iter().map(move |m| m * 10f64.powi(k)))
+        .filter(|v| {
+            let u = v.log10();
+            u >= lo - 1e-9 && u <= hi + 1e-9
+        })
+        .collect()
+}
+
+/// At most `n` labelled ticks of a log axis over `lo..hi` (log10 units): the densest of decades,
+/// 1-2-5 and 1..9 multiples that fits; every k-th decade when even the decades crowd; plain
+/// linear steps when the range is too short to hold two of them.
+fn log_ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
+    let n = n.max(2);
+    let decades = log_multiples(lo, hi, &[1.0]);
+    if decades.len() > n {
+        let every = decades.len().div_ceil(n) as i64;
+        return decades
+            .into_iter()
+            .filter(|v| (v.log10().round() as i64).rem_euclid(every) == 0)
+            .collect();
     }
+    let mut best = decades;
+    for ms in [
+        &[1.0, 2.0, 5.0][..],
+        &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0],
+    ] {
+        let t = log_multiples(lo, hi, ms);
+        if t.len() > n {
+            break;
+        }
+        best = t;
+    }
+    if best.len() < 2 {
+        let values: RangedCoordf64 = (10f64.powf(lo)..10f64.powf(hi)).into();
+        return values.key_points(n);
+    }
+    best
 }
 
 /// Range of finite values, or None when there are none.
@@ -467,114 +256,39 @@ fn min_max(vals: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     out
 }
 
-/// Linear axis over `range` (data units), padded by `pad` of the span, with 1-2-5 ticks at
-/// about `target_px` apart and at least `min_gap(label)` pixels apart along `len_px`.
-fn linear_axis(
-    range: Option<(f64, f64)>,
-    pad: f64,
-    len_px: i64,
-    target_px: f64,
-    min_gap: impl Fn(&str) -> i64,
-) -> Axis {
-    let (mut lo, mut hi) = range.unwrap_or((0.0, 1.0));
+/// The shown window for data spanning `range`, padded by `pad` of the span. All-equal values get
+/// a window around them so the line sits mid-panel; no values give 0..1.
+fn window(range: Option<(f64, f64)>, pad: f64) -> (f64, f64) {
+    let (lo, hi) = range.unwrap_or((0.0, 1.0));
     if hi - lo <= lo.abs().max(hi.abs()) * 1e-12 {
-        // All-equal values: open a window around the value so the line sits mid-panel.
         let d = if lo == 0.0 { 1.0 } else { lo.abs() * 0.1 };
-        lo -= d;
-        hi += d;
+        (lo - d, hi + d)
     } else {
         let d = (hi - lo) * pad;
-        lo -= d;
-        hi += d;
-    }
-    let len = len_px.max(1) as f64;
-    let mut step = nearest_step((hi - lo) / (len / target_px).clamp(2.0, 12.0));
-    loop {
-        let ticks = linear_ticks(lo, hi, step);
-        let gap_px = len * step / (hi - lo);
-        let need = ticks
-            .iter()
-            .filter_map(|t| t.label.as_deref())
-            .map(&min_gap)
-            .max()
-            .unwrap_or(0);
-        if gap_px >= need as f64 || ticks.len() <= 2 {
-            return Axis {
-                lo,
-                hi,
-                log: false,
-                ticks,
-            };
-        }
-        step = next_step(step);
+        (lo - d, hi + d)
     }
 }
 
-fn linear_ticks(lo: f64, hi: f64, step: f64) -> Vec<Tick> {
-    let first = (lo / step).ceil() as i64;
-    let last = (hi / step).floor() as i64;
-    (first..=last)
-        .map(|i| {
-            let v = i as f64 * step;
-            Tick {
-                pos: v,
-                label: Some(fmt_tick(v, step)),
-                major: true,
-            }
-        })
-        .collect()
-}
-
-/// Log axis over positive `range` (data units) with decade ticks; labels 2 and 5 too when a
-/// decade is tall enough, and thins decade labels when they would crowd.
-fn log_axis(range: Option<(f64, f64)>, len_px: i64, min_gap_px: i64) -> Axis {
-    let (a, b) = range.unwrap_or((1.0, 10.0));
-    let (mut lo, mut hi) = (a.log10(), b.log10());
-    if hi - lo < 1e-9 {
-        lo -= 0.5;
-        hi += 0.5;
+/// The y axis of a panel whose drawable values span `range`.
+fn y_axis(range: Option<(f64, f64)>, log: bool) -> YAxis {
+    if log {
+        let (a, b) = range.unwrap_or((1.0, 10.0));
+        let (lo, hi) = (a.log10(), b.log10());
+        let (lo, hi) = if hi - lo < 1e-9 {
+            (lo - 0.5, hi + 0.5)
+        } else {
+            let d = (hi - lo) * 0.05;
+            (lo - d, hi + d)
+        };
+        YAxis { lo, hi, log }
     } else {
-        let d = (hi - lo) * 0.05;
-        lo -= d;
-        hi += d;
+        let (lo, hi) = window(range, 0.05);
+        YAxis { lo, hi, log }
     }
-    let len = len_px.max(1) as f64;
-    let decade_px = len / (hi - lo);
-    let label_every = ((min_gap_px as f64 / decade_px).ceil() as i64).max(1);
-    let minor_grid = decade_px >= 30.0;
-    let mut ticks = Vec::new();
-    for k in (lo.floor() as i64)..=(hi.ceil() as i64) {
-        let kd = k as f64;
-        if kd >= lo && kd <= hi {
-            let label = (k.rem_euclid(label_every) == 0).then(|| fmt_pow(1.0, k as i32));
-            ticks.push(Tick {
-                pos: kd,
-                label,
-                major: true,
-            });
-        }
-        if minor_grid {
-            for m in 2..=9 {
-                let pos = kd + (m as f64).log10();
-                if pos >= lo && pos <= hi {
-                    let labelled = (decade_px >= 90.0 && (m == 2 || m == 5)) || decade_px >= 400.0;
-                    let label = labelled.then(|| fmt_pow(m as f64, k as i32));
-                    ticks.push(Tick {
-                        pos,
-                        label,
-                        major: false,
-                    });
-                }
-            }
-        }
-    }
-    ticks.sort_by(|x, y| x.pos.total_cmp(&y.pos));
-    Axis {
-        lo,
-        hi,
-        log: true,
-        ticks,
-    }
+}
+
+fn drawable(panel: &Panel, x: f64, y: f64) -> bool {
+    x.is_finite() && y.is_finite() && (!panel.log_y || y > 0.0)
 }
 
 /// Legend text per series: its name, with " (no data)" when none of its points can be drawn.
@@ -583,11 +297,7 @@ fn legend_labels(panel: &Panel) -> Vec<String> {
         .series
         .iter()
         .map(|s| {
-            let drawable = s
-                .points
-                .iter()
-                .any(|&(x, y)| x.is_finite() && y.is_finite() && (!panel.log_y || y > 0.0));
-            if drawable {
+            if s.points.iter().any(|&(x, y)| drawable(panel, x, y)) {
                 s.name.clone()
             } else {
                 format!("{} (no data)", s.name)
@@ -596,17 +306,25 @@ fn legend_labels(panel: &Panel) -> Vec<String> {
         .collect()
 }
 
-fn drawable(panel: &Panel, x: f64, y: f64) -> bool {
-    x.is_finite() && y.is_finite() && (!panel.log_y || y > 0.0)
-}
-
-/// Positions of everything, computed before any pixel is drawn (and reused by tests).
+/// Everything placed before any pixel is drawn (and checked by tests).
 #[derive(Debug, Clone)]
 struct Layout {
     width: u32,
     height: u32,
-    x_axis: Axis,
-    panels: Vec<(Rect, Axis)>,
+    title_h: i32,
+    /// The shared x window, in steps.
+    x: (f64, f64),
+    x_labels: usize,
+    y_axes: Vec<YAxis>,
+    y_labels: usize,
+    /// Width of the y label area left of every plot (tick labels and the axis name), so all
+    /// panels' plots line up on the shared x axis.
+    y_area: i32,
+    plot_w: i32,
+}
+
+fn x_coord(lay: &Layout) -> RangedCoordf64 {
+    (lay.x.0..lay.x.1).into()
 }
 
 fn layout(chart: &Chart) -> Result<Layout> {
@@ -649,7 +367,7 @@ fn layout(chart: &Chart) -> Result<Layout> {
         X_LABEL_H
     };
     let hp = chart.height_per_panel as i64;
-    let height = title_h + hp * chart.panels.len() as i64 + xlabel_h;
+    let height = title_h as i64 + hp * chart.panels.len() as i64 + xlabel_h as i64;
     if height > MAX_SIDE as i64 {
         bail!(
             "chart {:?}: total height {} exceeds {}",
@@ -659,38 +377,31 @@ fn layout(chart: &Chart) -> Result<Layout> {
         );
     }
 
-    // Y axes first: their label widths set the left margin shared by all panels.
-    let y_gap = GLYPH_H + 12;
-    let plot_h = hp - PANEL_TITLE_H - X_TICKS_H;
-    let y_axes: Vec<Axis> = chart
+    let plot_h = hp as i32 - PANEL_TITLE_H - X_TICKS_H;
+    let y_labels = (plot_h / Y_LABEL_PITCH).clamp(2, 10) as usize;
+    let y_axes: Vec<YAxis> = chart
         .panels
         .iter()
         .map(|p| {
-            let vals = p
+            let ys = p
                 .series
                 .iter()
                 .flat_map(|s| s.points.iter())
                 .filter(|&&(x, y)| drawable(p, x, y))
                 .map(|&(_, y)| y);
-            let range = min_max(vals);
-            if p.log_y {
-                log_axis(range, plot_h, y_gap)
-            } else {
-                linear_axis(range, 0.05, plot_h, 40.0, |_| y_gap)
-            }
+            y_axis(min_max(ys), p.log_y)
         })
         .collect();
-    let label_w = y_axes
-        .iter()
-        .flat_map(|a| a.ticks.iter())
-        .filter_map(|t| t.label.as_deref())
-        .map(|l| text_width(l, 1))
-        .max()
-        .unwrap_or(0);
+    let mut label_w = 0;
+    for a in &y_axes {
+        for v in a.key_points(BoldPoints(y_labels)) {
+            label_w = label_w.max(font::text_size(&a.format_ext(&v), LABEL_PX)?.0 as i32);
+        }
+    }
     let has_ylabel = chart.panels.iter().any(|p| !p.y_label.is_empty());
-    let x0 = 6 + if has_ylabel { GLYPH_H + 8 } else { 0 } + label_w + TICK_LEN + 4;
-    let x1 = chart.width as i64 - 1 - RIGHT_PAD;
-    if x1 - x0 < 60 {
+    let y_area = if has_ylabel { LABEL_PX as i32 + 6 } else { 0 } + label_w + 2 * TICK_LEN + 4;
+    let plot_w = chart.width as i32 - LEFT_PAD - y_area - RIGHT_PAD;
+    if plot_w < 60 {
         bail!(
             "chart {:?}: width {} leaves no room for the plot after the tick labels",
             chart.title,
@@ -705,299 +416,425 @@ fn layout(chart: &Chart) -> Result<Layout> {
             .filter(move |&&(x, y)| drawable(p, x, y))
             .map(|&(x, _)| x)
     });
-    let x_axis = linear_axis(min_max(xs), 0.01, x1 - x0, 70.0, |l| text_width(l, 1) + 14);
-
-    let panels = y_axes
-        .into_iter()
-        .enumerate()
-        .map(|(i, a)| {
-            let top = title_h + hp * i as i64;
-            let r = Rect {
-                x0,
-                y0: top + PANEL_TITLE_H,
-                x1,
-                y1: top + hp - X_TICKS_H,
-            };
-            (r, a)
-        })
-        .collect();
-    Ok(Layout {
+    let mut lay = Layout {
         width: chart.width,
         height: height as u32,
-        x_axis,
-        panels,
-    })
-}
-
-fn px_x(r: &Rect, a: &Axis, u: f64) -> f64 {
-    r.x0 as f64 + a.frac(u) * (r.x1 - r.x0) as f64
-}
-
-fn px_y(r: &Rect, a: &Axis, u: f64) -> f64 {
-    r.y1 as f64 - a.frac(u) * (r.y1 - r.y0) as f64
-}
-
-/// Per-column envelope of one unbroken run: consecutive points landing in the same pixel
-/// column collapse into a vertical span, so drawing costs O(points + columns * rows).
-struct Stroke {
-    prev: Option<(i64, i64)>,
-    col: Option<(i64, i64, i64, i64, i64)>, // (x, first, min, max, last)
-    cols_in_run: usize,
-}
-
-impl Stroke {
-    fn new() -> Stroke {
-        Stroke {
-            prev: None,
-            col: None,
-            cols_in_run: 0,
+        title_h,
+        x: window(min_max(xs), 0.01),
+        x_labels: 2,
+        y_axes,
+        y_labels,
+        y_area,
+        plot_w,
+    };
+    // As many x labels as fit side by side with a gap.
+    for n in (2..=(plot_w / 50).clamp(2, 12) as usize).rev() {
+        lay.x_labels = n;
+        let spans = x_label_spans(&lay)?;
+        if spans.windows(2).all(|p| p[0].1 + X_LABEL_GAP <= p[1].0) {
+            break;
         }
     }
+    Ok(lay)
+}
 
-    fn push(&mut self, cv: &mut Canvas, clip: Rect, c: Rgb, x: i64, y: i64) {
-        match &mut self.col {
+fn fmt_x(lay: &Layout, v: f64) -> String {
+    fmt_tick(v, lay.x.1 - lay.x.0)
+}
+
+/// Horizontal pixel extent (relative to the plot's left edge) of each x tick label.
+fn x_label_spans(lay: &Layout) -> Result<Vec<(i32, i32)>> {
+    let coord = x_coord(lay);
+    coord
+        .key_points(BoldPoints(lay.x_labels))
+        .into_iter()
+        .map(|v| {
+            let x = coord.map(&v, (0, lay.plot_w - 1));
+            let w = font::text_size(&fmt_x(lay, v), LABEL_PX)?.0 as i32;
+            Ok((x - w / 2, x - w / 2 + w))
+        })
+        .collect()
+}
+
+/// Per-pixel-column envelope of one unbroken run of pixel points: consecutive points in the same
+/// column collapse to (first, min, max, last), which covers the pixels every segment would.
+fn envelope(points: impl IntoIterator<Item = (i32, i32)>) -> Vec<(i32, i32)> {
+    let mut out: Vec<(i32, i32)> = Vec::new();
+    let mut push = |col: (i32, i32, i32, i32, i32)| {
+        let (x, first, lo, hi, last) = col;
+        for y in [first, lo, hi, last] {
+            if out.last() != Some(&(x, y)) {
+                out.push((x, y));
+            }
+        }
+    };
+    let mut col: Option<(i32, i32, i32, i32, i32)> = None;
+    for (x, y) in points {
+        match &mut col {
             Some((cx, _, lo, hi, last)) if *cx == x => {
                 *lo = (*lo).min(y);
                 *hi = (*hi).max(y);
                 *last = y;
             }
             _ => {
-                self.flush(cv, clip, c);
-                self.col = Some((x, y, y, y, y));
+                if let Some(c) = col.take() {
+                    push(c);
+                }
+                col = Some((x, y, y, y, y));
             }
         }
     }
+    if let Some(c) = col {
+        push(c);
+    }
+    out
+}
 
-    fn flush(&mut self, cv: &mut Canvas, clip: Rect, c: Rgb) {
-        if let Some((x, first, lo, hi, last)) = self.col.take() {
-            if let Some(p) = self.prev {
-                cv.line(clip, p, (x, first), c);
-            }
-            cv.line(clip, (x, lo), (x, hi), c);
-            self.prev = Some((x, last));
-            self.cols_in_run += 1;
-        }
+/// A 2-pixel stroke as four 1-pixel paths one pixel apart: plotters fills a wider path as one
+/// outline polygon, which loses pixels where a noisy curve folds back on itself. A lone point
+/// gets a 3x3 dot so it stays visible.
+fn stroke(root: &DrawingArea<Canvas<'_>, Shift>, path: &[(i32, i32)], c: RGBColor) -> Result<()> {
+    if let [(x, y)] = path {
+        root.draw(&Rectangle::new(
+            [(x - 1, y - 1), (x + 1, y + 1)],
+            c.filled(),
+        ))?;
+        return Ok(());
+    }
+    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+        let shifted: Vec<(i32, i32)> = path.iter().map(|&(x, y)| (x + dx, y + dy)).collect();
+        root.draw(&PathElement::new(shifted, c.stroke_width(1)))?;
+    }
+    Ok(())
+}
+
+/// The legend corner that covers the fewest drawn points, in the order upper right, upper left,
+/// lower right, lower left on ties.
+fn legend_corner(
+    runs: &[Vec<Vec<(i32, i32)>>],
+    xr: &Range<i32>,
+    yr: &Range<i32>,
+) -> SeriesLabelPosition {
+    let (mx, my) = ((xr.start + xr.end) / 2, (yr.start + yr.end) / 2);
+    let count = |right: bool, lower: bool| {
+        runs.iter()
+            .flatten()
+            .flatten()
+            .filter(|&&(x, y)| (x >= mx) == right && (y >= my) == lower)
+            .count()
+    };
+    let corners = [
+        (SeriesLabelPosition::UpperRight, count(true, false)),
+        (SeriesLabelPosition::UpperLeft, count(false, false)),
+        (SeriesLabelPosition::LowerRight, count(true, true)),
+        (SeriesLabelPosition::LowerLeft, count(false, true)),
+    ];
+    // min_by_key keeps the first of equal minima, so the order above breaks ties.
+    corners
+        .into_iter()
+        .min_by_key(|c| c.1)
+        .map(|c| c.0)
+        .unwrap_or(SeriesLabelPosition::UpperRight)
+}
+
+/// plotters' bitmap backend with all text drawn by `util::font` (see there why).
+struct Canvas<'a>(BitMapBackend<'a>);
+
+type Drawing<E> = std::result::Result<(), DrawingErrorKind<E>>;
+
+fn font_error<E: std::error::Error + Send + Sync>(e: anyhow::Error) -> DrawingErrorKind<E> {
+    DrawingErrorKind::FontError(e.into())
+}
+
+impl<'a> DrawingBackend for Canvas<'a> {
+    type ErrorType = <BitMapBackend<'a> as DrawingBackend>::ErrorType;
+
+    fn get_size(&self) -> (u32, u32) {
+        self.0.get_size()
+    }
+    fn ensure_prepared(&mut self) -> Drawing<Self::ErrorType> {
+        self.0.ensure_prepared()
+    }
+    fn present(&mut self) -> Drawing<Self::ErrorType> {
+        self.0.present()
+    }
+    fn draw_pixel(&mut self, p: BackendCoord, c: BackendColor) -> Drawing<Self::ErrorType> {
+        self.0.draw_pixel(p, c)
+    }
+    fn draw_line<S: pb::BackendStyle>(
+        &mut self,
+        from: BackendCoord,
+        to: BackendCoord,
+        style: &S,
+    ) -> Drawing<Self::ErrorType> {
+        self.0.draw_line(from, to, style)
+    }
+    fn draw_rect<S: pb::BackendStyle>(
+        &mut self,
+        upper_left: BackendCoord,
+        bottom_right: BackendCoord,
+        style: &S,
+        fill: bool,
+    ) -> Drawing<Self::ErrorType> {
+        self.0.draw_rect(upper_left, bottom_right, style, fill)
+    }
+    fn draw_path<S: pb::BackendStyle, I: IntoIterator<Item = BackendCoord>>(
+        &mut self,
+        path: I,
+        style: &S,
+    ) -> Drawing<Self::ErrorType> {
+        self.0.draw_path(path, style)
+    }
+    fn draw_circle<S: pb::BackendStyle>(
+        &mut self,
+        center: BackendCoord,
+        radius: u32,
+        style: &S,
+        fill: bool,
+    ) -> Drawing<Self::ErrorType> {
+        self.0.draw_circle(center, radius, style, fill)
+    }
+    fn fill_polygon<S: pb::BackendStyle, I: IntoIterator<Item = BackendCoord>>(
+        &mut self,
+        vert: I,
+        style: &S,
+    ) -> Drawing<Self::ErrorType> {
+        self.0.fill_polygon(vert, style)
+    }
+    fn blit_bitmap(
+        &mut self,
+        pos: BackendCoord,
+        size: (u32, u32),
+        src: &[u8],
+    ) -> Drawing<Self::ErrorType> {
+        self.0.blit_bitmap(pos, size, src)
     }
 
-    /// Ends the run (at a NaN or the series end); a lone point gets a dot so it stays visible.
-    fn end(&mut self, cv: &mut Canvas, clip: Rect, c: Rgb) {
-        let lone = matches!(self.col, Some((_, _, lo, hi, _)) if lo == hi) && self.cols_in_run == 0;
-        self.flush(cv, clip, c);
-        if lone {
-            if let Some((x, y)) = self.prev {
-                for (dx, dy) in [(-1, -1), (-1, 0), (0, -1)] {
-                    cv.brush(clip, x + dx, y + dy, c);
+    fn estimate_text_size<T: pb::BackendTextStyle>(
+        &self,
+        text: &str,
+        style: &T,
+    ) -> std::result::Result<(u32, u32), DrawingErrorKind<Self::ErrorType>> {
+        font::text_size(text, style.size()).map_err(font_error)
+    }
+
+    /// Places the line box by the style's anchor and rotation, as plotters' own text does.
+    fn draw_text<T: pb::BackendTextStyle>(
+        &mut self,
+        text: &str,
+        style: &T,
+        pos: BackendCoord,
+    ) -> Drawing<Self::ErrorType> {
+        let color = style.color();
+        if color.alpha == 0.0 {
+            return Ok(());
+        }
+        let (w, h) = font::text_size(text, style.size()).map_err(font_error)?;
+        let (w, h) = (w as i32, h as i32);
+        let anchor = style.anchor();
+        let dx = match anchor.h_pos {
+            HPos::Left => 0,
+            HPos::Center => -w / 2,
+            HPos::Right => -w,
+        };
+        let dy = match anchor.v_pos {
+            VPos::Top => 0,
+            VPos::Center => -h / 2,
+            VPos::Bottom => -h,
+        };
+        let turn = style.transform();
+        let mut res = Ok(());
+        font::rasterize(text, style.size(), |x, y, cov| {
+            if res.is_ok() {
+                let (x, y) = turn.transform(x + dx, y + dy);
+                let c = BackendColor {
+                    alpha: color.alpha * f64::from(cov.clamp(0.0, 1.0)),
+                    rgb: color.rgb,
+                };
+                res = self.0.draw_pixel((pos.0 + x, pos.1 + y), c);
+            }
+        })
+        .map_err(font_error)?;
+        res
+    }
+}
+
+/// One drawn panel: its plot area in pixels (end-exclusive) and the mapping plotters used; the
+/// tests map data to pixels with it.
+#[cfg_attr(not(test), allow(dead_code))]
+struct PanelGeom {
+    xr: Range<i32>,
+    yr: Range<i32>,
+    coord: Cartesian2d<RangedCoordf64, YAxis>,
+}
+
+struct Drawn {
+    width: u32,
+    height: u32,
+    px: Vec<u8>,
+    #[cfg_attr(not(test), allow(dead_code))]
+    panels: Vec<PanelGeom>,
+}
+
+fn draw(chart: &Chart) -> Result<Drawn> {
+    let lay = layout(chart)?;
+    paint(chart, &lay).with_context(|| format!("drawing chart {:?}", chart.title))
+}
+
+fn paint(chart: &Chart, lay: &Layout) -> Result<Drawn> {
+    let (w, h) = (lay.width, lay.height);
+    let hp = chart.height_per_panel as i32;
+    let mut px = vec![0u8; w as usize * h as usize * 3];
+    let mut panels = Vec::new();
+    let label_style = font::style(LABEL_PX, TEXT)?;
+    let top_center = Pos::new(HPos::Center, VPos::Top);
+    {
+        let root = Canvas(BitMapBackend::with_buffer(&mut px, (w, h))).into_drawing_area();
+        root.fill(&rgb(BG))?;
+        if !chart.title.is_empty() {
+            let style = font::style(TITLE_PX, TEXT)?.pos(top_center);
+            root.draw_text(&chart.title, &style, (w as i32 / 2, 7))?;
+        }
+        let fx = |v: &f64| fmt_x(lay, *v);
+        for (i, (panel, ya)) in chart.panels.iter().zip(&lay.y_axes).enumerate() {
+            let area = root
+                .clone()
+                .shrink((0, lay.title_h + hp * i as i32), (w, hp));
+            let mut cc = ChartBuilder::on(&area)
+                .margin_top(PANEL_TITLE_H)
+                .margin_left(LEFT_PAD)
+                .margin_right(RIGHT_PAD)
+                .x_label_area_size(X_TICKS_H)
+                .y_label_area_size(lay.y_area)
+                .build_cartesian_2d(x_coord(lay), ya.clone())?;
+            {
+                let mut mesh = cc.configure_mesh();
+                mesh.x_labels(lay.x_labels)
+                    .y_labels(lay.y_labels)
+                    .x_label_formatter(&fx)
+                    .x_max_light_lines(0)
+                    .y_max_light_lines(if ya.log { 10 } else { 0 })
+                    .bold_line_style(rgb(GRID).stroke_width(1))
+                    .light_line_style(rgb(MINOR_GRID).stroke_width(1))
+                    .axis_style(rgb(FRAME).stroke_width(1))
+                    .label_style(label_style.clone())
+                    .set_all_tick_mark_size(TICK_LEN);
+                if !panel.y_label.is_empty() {
+                    mesh.y_desc(panel.y_label.as_str())
+                        .axis_desc_style(label_style.clone());
+                }
+                mesh.draw()?;
+            }
+            let (xr, yr) = cc.plotting_area().get_pixel_range();
+
+            // Series, in pixels: each unbroken run clamped into the plot, then enveloped.
+            let to_px = |&(x, y): &(f64, f64)| {
+                let (px, py) = cc.backend_coord(&(x, y));
+                (
+                    px.clamp(xr.start, xr.end - 1),
+                    py.clamp(yr.start, yr.end - 1),
+                )
+            };
+            let runs: Vec<Vec<Vec<(i32, i32)>>> = panel
+                .series
+                .iter()
+                .map(|s| {
+                    s.points
+                        .split(|&(x, y)| !drawable(panel, x, y))
+                        .filter(|run| !run.is_empty())
+                        .map(|run| envelope(run.iter().map(to_px)))
+                        .collect()
+                })
+                .collect();
+            for (si, series_runs) in runs.iter().enumerate() {
+                for run in series_runs {
+                    stroke(&root, run, rgb(PALETTE[si % PALETTE.len()]))?;
                 }
             }
-        }
-        *self = Stroke::new();
-    }
-}
+            // The frame joins the axis lines plotters drew just outside the plot.
+            root.draw(&Rectangle::new(
+                [(xr.start - 1, yr.start - 1), (xr.end, yr.end)],
+                rgb(FRAME).stroke_width(1),
+            ))?;
 
-fn draw_series(cv: &mut Canvas, panel: &Panel, s: &Series, c: Rgb, r: Rect, xa: &Axis, ya: &Axis) {
-    let mut stroke = Stroke::new();
-    for &(x, y) in &s.points {
-        let u = if x.is_finite() { ya.unit(y) } else { None };
-        match u {
-            Some(uy) if drawable(panel, x, y) => {
-                // Clamp guards the line loop against rounding just outside the frame.
-                let px = px_x(&r, xa, x)
-                    .round()
-                    .clamp((r.x0 - 2) as f64, (r.x1 + 2) as f64) as i64;
-                let py = px_y(&r, ya, uy)
-                    .round()
-                    .clamp((r.y0 - 2) as f64, (r.y1 + 2) as f64) as i64;
-                stroke.push(cv, r, c, px, py);
+            let mid_x = (xr.start + xr.end) / 2;
+            if !panel.title.is_empty() {
+                let style =
+                    font::style(PANEL_TITLE_PX, TEXT)?.pos(Pos::new(HPos::Center, VPos::Bottom));
+                root.draw_text(&panel.title, &style, (mid_x, yr.start - 5))?;
             }
-            _ => stroke.end(cv, r, c),
+            if runs.iter().all(|r| r.is_empty()) {
+                let style = font::style(PANEL_TITLE_PX, LEGEND_BORDER)?
+                    .pos(Pos::new(HPos::Center, VPos::Center));
+                root.draw_text("(no data)", &style, (mid_x, (yr.start + yr.end) / 2))?;
+            }
+            if !panel.series.is_empty() {
+                // Legend entries come from (empty) series on the chart context; series without
+                // drawable points get no swatch.
+                for (si, (label, series_runs)) in
+                    legend_labels(panel).into_iter().zip(&runs).enumerate()
+                {
+                    let c = rgb(PALETTE[si % PALETTE.len()]);
+                    let anno = cc.draw_series(std::iter::empty::<PathElement<(f64, f64)>>())?;
+                    anno.label(label);
+                    if !series_runs.is_empty() {
+                        anno.legend(move |(x, y)| {
+                            Rectangle::new([(x, y - 1), (x + 17, y + 1)], c.filled())
+                        });
+                    }
+                }
+                cc.configure_series_labels()
+                    .position(legend_corner(&runs, &xr, &yr))
+                    .margin(6)
+                    .legend_area_size(24)
+                    .background_style(rgb(LEGEND_BG).filled())
+                    .border_style(rgb(LEGEND_BORDER).stroke_width(1))
+                    .label_font(label_style.clone())
+                    .draw()?;
+            }
+            if i + 1 == chart.panels.len() && !chart.x_label.is_empty() {
+                let style = label_style.pos(top_center);
+                root.draw_text(
+                    &chart.x_label,
+                    &style,
+                    (mid_x, lay.title_h + hp * (i as i32 + 1) + 1),
+                )?;
+            }
+            panels.push(PanelGeom {
+                xr,
+                yr,
+                coord: cc.as_coord_spec().clone(),
+            });
         }
+        root.present()?;
     }
-    stroke.end(cv, r, c);
-}
-
-fn draw_legend(cv: &mut Canvas, panel: &Panel, r: Rect) {
-    let labels = legend_labels(panel);
-    if labels.is_empty() {
-        return;
-    }
-    let (pad, swatch, row_h) = (6, 18, GLYPH_H + 5);
-    let w = pad + swatch + 6 + labels.iter().map(|l| text_width(l, 1)).max().unwrap_or(0) + pad;
-    let h = pad + row_h * labels.len() as i64 - 5 + pad;
-    let inset = 6;
-    // Corners in preference order; the one hiding the fewest data pixels wins.
-    let corners = [
-        (r.x1 - inset - w, r.y0 + inset),
-        (r.x0 + inset, r.y0 + inset),
-        (r.x1 - inset - w, r.y1 - inset - h),
-        (r.x0 + inset, r.y1 - inset - h),
-    ];
-    let (bx, by) = corners
-        .iter()
-        .copied()
-        .min_by_key(|&(x, y)| cv.data_count(x - 2, y - 2, x + w + 2, y + h + 2))
-        .unwrap_or(corners[0]);
-    cv.fill(bx, by, bx + w, by + h, LEGEND_BG);
-    cv.outline(
-        Rect {
-            x0: bx,
-            y0: by,
-            x1: bx + w,
-            y1: by + h,
-        },
-        LEGEND_BORDER,
-    );
-    for (i, (label, s)) in labels.iter().zip(&panel.series).enumerate() {
-        let ty = by + pad + row_h * i as i64;
-        let has_data = s.points.iter().any(|&(x, y)| drawable(panel, x, y));
-        if has_data {
-            let c = PALETTE[i % PALETTE.len()];
-            cv.fill(bx + pad, ty + 2, bx + pad + swatch - 1, ty + 4, c);
-        }
-        cv.text(bx + pad + swatch + 6, ty, label, 1, TEXT);
-    }
+    Ok(Drawn {
+        width: w,
+        height: h,
+        px,
+        panels,
+    })
 }
 
 /// Renders `chart` to RGB8 pixels, row-major: returns (width, height, pixels).
 pub fn render_rgb(chart: &Chart) -> Result<(u32, u32, Vec<u8>)> {
-    let lay = layout(chart)?;
-    let mut cv = Canvas::new(lay.width, lay.height);
-    let xa = &lay.x_axis;
-
-    if !chart.title.is_empty() {
-        let tw = text_width(&chart.title, 2);
-        cv.text((cv.w - tw) / 2, 8, &chart.title, 2, TEXT);
-    }
-
-    for (pi, (panel, (r, ya))) in chart.panels.iter().zip(&lay.panels).enumerate() {
-        let r = *r;
-        // Grid first, minor under major.
-        for t in ya.ticks.iter().filter(|t| !t.major) {
-            let y = px_y(&r, ya, t.pos).round() as i64;
-            cv.fill(r.x0, y, r.x1, y, MINOR_GRID);
-        }
-        for t in ya.ticks.iter().filter(|t| t.major) {
-            let y = px_y(&r, ya, t.pos).round() as i64;
-            cv.fill(r.x0, y, r.x1, y, GRID);
-        }
-        for t in &xa.ticks {
-            let x = px_x(&r, xa, t.pos).round() as i64;
-            cv.fill(x, r.y0, x, r.y1, GRID);
-        }
-
-        for (si, s) in panel.series.iter().enumerate() {
-            draw_series(&mut cv, panel, s, PALETTE[si % PALETTE.len()], r, xa, ya);
-        }
-        cv.outline(r, FRAME);
-
-        // Y ticks and labels, right-aligned against the frame.
-        for t in &ya.ticks {
-            let y = px_y(&r, ya, t.pos).round() as i64;
-            let len = if t.major { TICK_LEN } else { TICK_LEN / 2 };
-            cv.fill(r.x0 - len, y, r.x0 - 1, y, FRAME);
-            if let Some(l) = &t.label {
-                let lx = r.x0 - TICK_LEN - 3 - text_width(l, 1);
-                cv.text(lx, y - GLYPH_H / 2, l, 1, TEXT);
-            }
-        }
-        // X ticks and labels under every panel; labels are kept inside the image.
-        for t in &xa.ticks {
-            let x = px_x(&r, xa, t.pos).round() as i64;
-            cv.fill(x, r.y1 + 1, x, r.y1 + TICK_LEN, FRAME);
-            if let Some(l) = &t.label {
-                let tw = text_width(l, 1);
-                let lx = (x - tw / 2).clamp(0, cv.w - tw);
-                cv.text(lx, r.y1 + TICK_LEN + 3, l, 1, TEXT);
-            }
-        }
-
-        if !panel.y_label.is_empty() {
-            let tw = text_width(&panel.y_label, 1);
-            let cy = (r.y0 + r.y1) / 2;
-            cv.text_up(6, (cy + tw / 2).min(r.y1), &panel.y_label, 1, TEXT);
-        }
-        if !panel.title.is_empty() {
-            let tw = text_width(&panel.title, 2);
-            let tx = (r.x0 + (r.x1 - r.x0 - tw) / 2).max(0);
-            cv.text(tx, r.y0 - 4 - GLYPH_H * 2, &panel.title, 2, TEXT);
-        }
-
-        if !panel
-            .series
-            .iter()
-            .any(|s| s.points.iter().any(|&(x, y)| drawable(panel, x, y)))
-        {
-            let msg = "(no data)";
-            let tw = text_width(msg, 2);
-            cv.text(
-                (r.x0 + r.x1 - tw) / 2,
-                (r.y0 + r.y1) / 2 - GLYPH_H,
-                msg,
-                2,
-                LEGEND_BORDER,
-            );
-        }
-        draw_legend(&mut cv, panel, r);
-
-        if pi + 1 == chart.panels.len() && !chart.x_label.is_empty() {
-            let tw = text_width(&chart.x_label, 1);
-            cv.text(
-                (r.x0 + r.x1 - tw) / 2,
-                r.y1 + X_TICKS_H - 2,
-                &chart.x_label,
-                1,
-                TEXT,
-            );
-        }
-    }
-    Ok((lay.width, lay.height, cv.px))
+    let d = draw(chart)?;
+    Ok((d.width, d.height, d.px))
 }
 
-/// Renders `chart` and encodes it as PNG bytes (fixed compression and filter, no timestamp
-/// or other ancillary chunks, so equal charts give equal bytes).
+/// Renders `chart` and encodes it as PNG bytes with the project's one encoder (fixed
+/// compression and filter, no timestamp or other ancillary chunks, so equal charts give equal
+/// bytes).
 pub fn encode_png(chart: &Chart) -> Result<Vec<u8>> {
     let (w, h, px) = render_rgb(chart)?;
     crate::dataset::reader::encode_png_rgb(&px, w, h)
         .with_context(|| format!("encoding chart {:?}", chart.title))
 }
 
-static TMP_COUNTER: AtomicU64 = AtomicU64::new(0);
-
-/// Renders `chart` to a PNG at `path`, atomically: the bytes go to a temporary file in the
-/// same folder, which is synced and then renamed over `path`. On error no temp file is left.
+/// Renders `chart` to a PNG at `path`, atomically (`dataset::atomic::write_file`).
 pub fn write_png(chart: &Chart, path: &Path) -> Result<()> {
     let bytes = encode_png(chart)?;
-    let name = path
-        .file_name()
-        .with_context(|| format!("PNG path {} has no file name", path.display()))?;
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => std::path::PathBuf::from("."),
-    };
-    let n = TMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let tmp = dir.join(format!(
-        ".{}.{}.{}.tmp",
-        name.to_string_lossy(),
-        std::process::id(),
-        n
-    ));
-    let res = (|| -> Result<()> {
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)
-            .with_context(|| format!("creating temp file {}", tmp.display()))?;
-        f.write_all(&bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
-        f.sync_all()
-            .with_context(|| format!("syncing {}", tmp.display()))?;
-        drop(f);
-        std::fs::rename(&tmp, path)
-            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
-    })();
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    res
+    crate::dataset::atomic::write_file(path, &bytes)
 }
 
 #[cfg(test)]
@@ -1055,15 +892,15 @@ mod tests {
         }
     }
 
-    fn pixel(px: &[u8], w: u32, x: i64, y: i64) -> Rgb {
-        let i = (y as usize * w as usize + x as usize) * 3;
-        [px[i], px[i + 1], px[i + 2]]
+    fn pixel(d: &Drawn, x: i32, y: i32) -> Rgb {
+        let i = (y as usize * d.width as usize + x as usize) * 3;
+        [d.px[i], d.px[i + 1], d.px[i + 2]]
     }
 
-    /// Rows (inside the frame) in column `x` that have colour `c`.
-    fn rows_with(px: &[u8], w: u32, r: &Rect, x: i64, c: Rgb) -> Vec<i64> {
-        (r.y0 + 1..r.y1)
-            .filter(|&y| pixel(px, w, x, y) == c)
+    /// Rows strictly inside panel `g`'s plot in column `x` that have colour `c`.
+    fn rows_with(d: &Drawn, g: &PanelGeom, x: i32, c: Rgb) -> Vec<i32> {
+        (g.yr.start + 1..g.yr.end - 1)
+            .filter(|&y| pixel(d, x, y) == c)
             .collect()
     }
 
@@ -1071,23 +908,22 @@ mod tests {
         px.chunks_exact(3).filter(|p| *p == c).count()
     }
 
+    fn at(g: &PanelGeom, x: f64, y: f64) -> (i32, i32) {
+        g.coord.translate(&(x, y))
+    }
+
     #[test]
     fn png_decodes_to_stated_size() {
         let chart = loss_chart();
         let (w, h, px) = render_rgb(&chart).unwrap();
         assert_eq!(w, 640);
-        assert_eq!(h as i64, CHART_TITLE_H + 2 * 240 + X_LABEL_H);
+        assert_eq!(h as i32, CHART_TITLE_H + 2 * 240 + X_LABEL_H);
         assert_eq!(px.len(), w as usize * h as usize * 3);
         let bytes = encode_png(&chart).unwrap();
-        let mut rd = png::Decoder::new(std::io::Cursor::new(bytes))
-            .read_info()
-            .unwrap();
-        let mut buf = vec![0; rd.output_buffer_size()];
-        let info = rd.next_frame(&mut buf).unwrap();
-        assert_eq!((info.width, info.height), (w, h));
-        assert_eq!(info.color_type, png::ColorType::Rgb);
-        assert_eq!(info.bit_depth, png::BitDepth::Eight);
-        assert_eq!(&buf[..info.buffer_size()], &px[..]);
+        assert_eq!(
+            crate::dataset::reader::decode_png_rgb(&bytes).unwrap(),
+            (w, h, px)
+        );
     }
 
     #[test]
@@ -1095,10 +931,46 @@ mod tests {
         let a = encode_png(&loss_chart()).unwrap();
         let b = encode_png(&loss_chart().clone()).unwrap();
         assert_eq!(a, b);
-        assert_eq!(
-            render_rgb(&loss_chart()).unwrap(),
-            render_rgb(&loss_chart()).unwrap()
+        let mut other = loss_chart();
+        other.title = "run 2".into();
+        assert_ne!(a, encode_png(&other).unwrap());
+    }
+
+    #[test]
+    fn text_is_drawn_with_the_embedded_font() {
+        let mut bare = loss_chart();
+        bare.title = String::new();
+        bare.x_label = String::new();
+        for p in &mut bare.panels {
+            p.title = String::new();
+            p.y_label = String::new();
+        }
+        // Only the title strip changes between the two, and it gets dark, anti-aliased glyphs.
+        let titled = draw(&loss_chart()).unwrap();
+        let strip = |d: &Drawn| {
+            (0..TOP_PAD)
+                .flat_map(|y| (0..d.width as i32).map(move |x| (x, y)))
+                .filter(|&(x, y)| pixel(d, x, y) != BG)
+                .count()
+        };
+        assert_eq!(strip(&draw(&bare).unwrap()), 0);
+        let title: Vec<Rgb> = (0..CHART_TITLE_H)
+            .flat_map(|y| (0..640).map(move |x| (x, y)))
+            .map(|(x, y)| pixel(&titled, x, y))
+            .filter(|&p| p != BG)
+            .collect();
+        assert!(title.len() > 60, "{} title pixels", title.len());
+        assert!(title.iter().any(|p| p[0] < 60), "no dark pixels");
+        assert!(
+            title.iter().any(|p| p[0] > 100 && p[0] < 240),
+            "not anti-aliased"
         );
+        // Names beyond ASCII render too.
+        render_rgb(&one_panel(
+            false,
+            vec![series("λ-loss", vec![(0.0, 1.0), (1.0, 2.0)])],
+        ))
+        .unwrap();
     }
 
     #[test]
@@ -1107,27 +979,26 @@ mod tests {
             false,
             vec![series("c", (0..=100).map(|i| (i as f64, 0.5)).collect())],
         );
-        let lay = layout(&chart).unwrap();
-        let (r, ya) = &lay.panels[0];
-        assert!(ya.lo < 0.5 && ya.hi > 0.5);
-        let row = px_y(r, ya, 0.5).round() as i64;
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
+        let row = at(g, 50.0, 0.5).1;
         // All-equal values get a symmetric window, so the line sits mid-panel.
         assert!(
-            (row - (r.y0 + r.y1) / 2).abs() <= 1,
-            "row {row} not mid-panel {r:?}"
+            (row - (g.yr.start + g.yr.end) / 2).abs() <= 1,
+            "row {row} not mid-panel {:?}",
+            g.yr
         );
-        let (w, _, px) = render_rgb(&chart).unwrap();
         let c = PALETTE[0];
-        let cols = r.x0 + 2..r.x1 - 1;
+        let cols = g.xr.start + 2..g.xr.end - 2;
         let n = cols.clone().count();
-        let on_row = cols.clone().filter(|&x| pixel(&px, w, x, row) == c).count();
+        let on_row = cols.clone().filter(|&x| pixel(&d, x, row) == c).count();
         assert!(
             on_row * 10 >= n * 9,
             "{on_row} of {n} columns have the colour on row {row}"
         );
         for far in [row - 4, row + 5] {
             assert_eq!(
-                cols.clone().filter(|&x| pixel(&px, w, x, far) == c).count(),
+                cols.clone().filter(|&x| pixel(&d, x, far) == c).count(),
                 0,
                 "colour on row {far}"
             );
@@ -1143,13 +1014,11 @@ mod tests {
                 (0..=200).map(|i| (i as f64, i as f64 * 0.5)).collect(),
             )],
         );
-        let lay = layout(&chart).unwrap();
-        let (r, ya) = &lay.panels[0];
-        let (w, _, px) = render_rgb(&chart).unwrap();
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
         for xv in [30.0, 100.0, 170.0] {
-            let x = px_x(r, &lay.x_axis, xv).round() as i64;
-            let want = px_y(r, ya, xv * 0.5).round() as i64;
-            let rows = rows_with(&px, w, r, x, PALETTE[0]);
+            let (x, want) = at(g, xv, xv * 0.5);
+            let rows = rows_with(&d, g, x, PALETTE[0]);
             assert!(!rows.is_empty(), "no colour in column {x}");
             assert!(
                 rows.iter().all(|&y| (y - want).abs() <= 3),
@@ -1176,20 +1045,20 @@ mod tests {
         );
         let chart = one_panel(false, vec![series("gappy", pts), empty]);
         let lay = layout(&chart).unwrap();
-        let (r, ya) = &lay.panels[0];
+        let ya = &lay.y_axes[0];
         assert!(ya.lo.is_finite() && ya.hi.is_finite() && ya.lo < 1.0 && ya.hi > 1.0);
-        let (w, _, px) = render_rgb(&chart).unwrap();
-        let row = px_y(r, ya, 1.0).round() as i64;
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
         for xv in [20.0, 85.0] {
-            let x = px_x(r, &lay.x_axis, xv).round() as i64;
+            let (x, row) = at(g, xv, 1.0);
             assert!(
-                rows_with(&px, w, r, x, PALETTE[0]).contains(&row),
+                rows_with(&d, g, x, PALETTE[0]).contains(&row),
                 "line missing at x={xv}"
             );
         }
-        let gap = px_x(r, &lay.x_axis, 50.0).round() as i64;
+        let gap = at(g, 50.0, 1.0).0;
         assert!(
-            rows_with(&px, w, r, gap, PALETTE[0]).is_empty(),
+            rows_with(&d, g, gap, PALETTE[0]).is_empty(),
             "line drawn through the NaN gap"
         );
         assert_eq!(
@@ -1197,7 +1066,7 @@ mod tests {
             vec!["gappy".to_string(), "ghost (no data)".to_string()]
         );
         assert_eq!(
-            count_colour(&px, PALETTE[1]),
+            count_colour(&d.px, PALETTE[1]),
             0,
             "a series without data left pixels"
         );
@@ -1213,8 +1082,9 @@ mod tests {
             ],
         );
         let (_, _, px) = render_rgb(&chart).unwrap();
-        for c in PALETTE {
-            assert_eq!(count_colour(&px, c), 0);
+        // (Not the grey palette entry: anti-aliased text may hit it.)
+        for c in &PALETTE[..2] {
+            assert_eq!(count_colour(&px, *c), 0);
         }
         assert_eq!(
             legend_labels(&chart.panels[0]),
@@ -1236,26 +1106,44 @@ mod tests {
             .collect();
         let chart = one_panel(true, vec![series("loss", pts)]);
         let lay = layout(&chart).unwrap();
-        let (r, ya) = &lay.panels[0];
+        let ya = &lay.y_axes[0];
         assert!(
             ya.log && ya.lo < 0.0 && ya.lo > -0.5 && ya.hi > 2.0 && ya.hi < 2.5,
             "{ya:?}"
         );
-        let majors: Vec<f64> = ya.ticks.iter().filter(|t| t.major).map(|t| t.pos).collect();
-        assert_eq!(majors, vec![0.0, 1.0, 2.0]);
-        let (w, _, px) = render_rgb(&chart).unwrap();
-        let gap = px_x(r, &lay.x_axis, 50.0).round() as i64;
+        assert_eq!(
+            ya.key_points(BoldPoints(lay.y_labels)),
+            vec![1.0, 10.0, 100.0]
+        );
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
+        let gap = at(g, 50.0, 1.0).0;
         assert!(
-            rows_with(&px, w, r, gap, PALETTE[0]).is_empty(),
+            rows_with(&d, g, gap, PALETTE[0]).is_empty(),
             "non-positive values were drawn"
         );
-        let x = px_x(r, &lay.x_axis, 25.0).round() as i64;
-        let want = px_y(r, ya, 0.5).round() as i64;
-        let rows = rows_with(&px, w, r, x, PALETTE[0]);
+        let (x, want) = at(g, 25.0, 10f64.powf(0.5));
+        let rows = rows_with(&d, g, x, PALETTE[0]);
         assert!(
             !rows.is_empty() && rows.iter().all(|&y| (y - want).abs() <= 3),
             "rows {rows:?}, want ~{want}"
         );
+        // Decades this tall get unlabelled 2..9 grid lines; a linear panel gets none.
+        let minor_rows = |d: &Drawn| {
+            let g = &d.panels[0];
+            g.yr.clone()
+                .filter(|&y| {
+                    let n =
+                        g.xr.clone()
+                            .filter(|&x| pixel(d, x, y) == MINOR_GRID)
+                            .count();
+                    n * 2 > g.xr.len()
+                })
+                .count()
+        };
+        assert!(minor_rows(&d) >= 10, "{} minor grid rows", minor_rows(&d));
+        let linear = one_panel(false, vec![series("v", vec![(0.0, 1.0), (1.0, 100.0)])]);
+        assert_eq!(minor_rows(&draw(&linear).unwrap()), 0);
     }
 
     #[test]
@@ -1266,13 +1154,13 @@ mod tests {
                 vec![series("k", vec![(0.0, v), (1.0, v)])],
             ))
             .unwrap();
-            let a = &lay.panels[0].1;
+            let a = &lay.y_axes[0];
             assert!(
                 a.lo < v && a.hi > v && a.lo.is_finite() && a.hi.is_finite(),
                 "{v}: {a:?}"
             );
             assert!(
-                a.ticks.iter().filter(|t| t.label.is_some()).count() >= 2,
+                a.key_points(BoldPoints(lay.y_labels)).len() >= 2,
                 "{v}: {a:?}"
             );
         }
@@ -1281,12 +1169,13 @@ mod tests {
             vec![series("k", vec![(0.0, 3.0), (1.0, 3.0)])],
         ))
         .unwrap();
-        let a = &lay.panels[0].1;
+        let a = &lay.y_axes[0];
         assert!(a.lo < 3f64.log10() && a.hi > 3f64.log10());
+        assert!(a.key_points(BoldPoints(lay.y_labels)).len() >= 2, "{a:?}");
         // A single x value also gets a window.
-        assert!(lay.x_axis.lo < 0.0 && lay.x_axis.hi > 1.0);
+        assert!(lay.x.0 < 0.0 && lay.x.1 > 1.0);
         let lay = layout(&one_panel(false, vec![series("k", vec![(7.0, 1.0)])])).unwrap();
-        assert!(lay.x_axis.lo < 7.0 && lay.x_axis.hi > 7.0);
+        assert!(lay.x.0 < 7.0 && lay.x.1 > 7.0);
     }
 
     #[test]
@@ -1316,13 +1205,6 @@ mod tests {
             .contains("total height"));
     }
 
-    fn scratch_dir(tag: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("unimem_plot_{}_{}", tag, std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        std::fs::create_dir_all(&d).unwrap();
-        d
-    }
-
     fn entries(d: &Path) -> Vec<String> {
         let mut v: Vec<String> = std::fs::read_dir(d)
             .unwrap()
@@ -1334,30 +1216,27 @@ mod tests {
 
     #[test]
     fn write_png_is_atomic_and_leaves_no_temp() {
-        let d = scratch_dir("atomic");
-        let path = d.join("curves.png");
+        let d = tempfile::tempdir().unwrap();
+        let path = d.path().join("curves.png");
         write_png(&loss_chart(), &path).unwrap();
         let first = std::fs::read(&path).unwrap();
         let mut other = loss_chart();
         other.title = "second".into();
         write_png(&other, &path).unwrap();
-        assert_eq!(entries(&d), vec!["curves.png"]);
+        assert_eq!(entries(d.path()), vec!["curves.png"]);
         let second = std::fs::read(&path).unwrap();
         assert_ne!(first, second);
         assert_eq!(second, encode_png(&other).unwrap());
-        let rd = png::Decoder::new(std::fs::File::open(&path).unwrap())
-            .read_info()
-            .unwrap();
-        assert_eq!(rd.info().width, 640);
 
         // Failures leave the old file untouched and no temp behind.
         let mut bad = loss_chart();
         bad.panels.clear();
         assert!(write_png(&bad, &path).is_err());
-        assert!(write_png(&loss_chart(), &d.join("missing").join("x.png")).is_err());
-        assert_eq!(entries(&d), vec!["curves.png"]);
+        std::fs::create_dir(d.path().join("taken")).unwrap();
+        let err = write_png(&loss_chart(), &d.path().join("taken")).unwrap_err();
+        assert!(format!("{err:#}").contains("taken"), "{err:#}");
+        assert_eq!(entries(d.path()), vec!["curves.png", "taken"]);
         assert_eq!(std::fs::read(&path).unwrap(), second);
-        std::fs::remove_dir_all(&d).unwrap();
     }
 
     #[test]
@@ -1381,36 +1260,43 @@ mod tests {
             false,
             vec![series("noisy", noisy), series("spikes", spikes)],
         );
-        let lay = layout(&chart).unwrap();
-        let (r, ya) = &lay.panels[0];
-        let (w, _, px) = render_rgb(&chart).unwrap();
-        assert!(count_colour(&px, PALETTE[0]) > 0);
-        let col = |i: usize| px_x(r, &lay.x_axis, i as f64).round() as i64;
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
+        assert!(count_colour(&d.px, PALETTE[0]) > 0);
+        let col = |i: usize| at(g, i as f64, 0.0).0;
         let spike = (40..60)
             .map(|k| k * 1000 + 500)
             .find(|&i| col(i - 5) == col(i) && col(i + 5) == col(i))
             .unwrap();
         let x = col(spike);
-        let rows = rows_with(&px, w, r, x, PALETTE[1]);
-        let (top, bottom) = (
-            px_y(r, ya, 1.0).round() as i64,
-            px_y(r, ya, 0.0).round() as i64,
-        );
+        let rows = rows_with(&d, g, x, PALETTE[1]);
+        let (top, bottom) = (at(g, 0.0, 1.0).1, at(g, 0.0, 0.0).1);
         assert!(
             rows.contains(&top) && rows.contains(&bottom),
             "{rows:?} vs {top}..{bottom}"
         );
         // The span is solid except where the other series was drawn over it.
-        let covered = (top..=bottom)
-            .filter(|&y| pixel(&px, w, x, y) != BG)
-            .count();
-        assert_eq!(covered as i64, bottom - top + 1);
-        // Between spikes the line stays on the zero row.
-        let quiet = rows_with(&px, w, r, x + 2, PALETTE[1]);
+        let covered = (top..=bottom).filter(|&y| pixel(&d, x, y) != BG).count();
+        assert_eq!(covered as i32, bottom - top + 1);
+        // Past the 2-pixel stroke of the spike and before the next one, the line stays on the
+        // zero row.
+        let between = x + 2;
+        assert!(between < col(spike + 1000));
+        let quiet = rows_with(&d, g, between, PALETTE[1]);
         assert!(
             !quiet.is_empty() && quiet.iter().all(|&y| (y - bottom).abs() <= 1),
             "{quiet:?}"
         );
+    }
+
+    #[test]
+    fn envelope_keeps_first_extremes_and_last_per_column() {
+        let pts = [(0, 5), (0, 9), (0, 1), (0, 4), (1, 4), (2, 7), (2, 7)];
+        assert_eq!(
+            envelope(pts),
+            vec![(0, 5), (0, 1), (0, 9), (0, 4), (1, 4), (2, 7)]
+        );
+        assert_eq!(envelope([(3, 3)]), vec![(3, 3)]);
     }
 
     #[test]
@@ -1423,18 +1309,34 @@ mod tests {
                 (0..=100).map(|i| (i as f64, i as f64)).collect(),
             )],
         );
-        let lay = layout(&chart).unwrap();
-        let r = lay.panels[0].0;
-        let (w, _, px) = render_rgb(&chart).unwrap();
-        let (mx, my) = ((r.x0 + r.x1) / 2, (r.y0 + r.y1) / 2);
-        let count = |xs: std::ops::Range<i64>, ys: std::ops::Range<i64>| {
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
+        let (mx, my) = ((g.xr.start + g.xr.end) / 2, (g.yr.start + g.yr.end) / 2);
+        let count = |xs: Range<i32>, ys: Range<i32>| {
             ys.flat_map(|y| xs.clone().map(move |x| (x, y)))
-                .filter(|&(x, y)| pixel(&px, w, x, y) == LEGEND_BG)
+                .filter(|&(x, y)| pixel(&d, x, y) == LEGEND_BG)
                 .count()
         };
-        assert!(count(r.x0..mx, r.y0..my) > 100);
-        assert_eq!(count(mx..r.x1, r.y0..my), 0);
-        assert_eq!(count(r.x0..mx, my..r.y1), 0);
+        assert!(count(g.xr.start..mx, g.yr.start..my) > 100);
+        assert_eq!(count(mx..g.xr.end, g.yr.start..my), 0);
+        assert_eq!(count(g.xr.start..mx, my..g.yr.end), 0);
+        // A falling ramp moves it to the upper right.
+        let chart = one_panel(
+            false,
+            vec![series(
+                "fall",
+                (0..=100).map(|i| (i as f64, -(i as f64))).collect(),
+            )],
+        );
+        let d = draw(&chart).unwrap();
+        let g = &d.panels[0];
+        let count = |xs: Range<i32>, ys: Range<i32>| {
+            ys.flat_map(|y| xs.clone().map(move |x| (x, y)))
+                .filter(|&(x, y)| pixel(&d, x, y) == LEGEND_BG)
+                .count()
+        };
+        assert!(count(mx..g.xr.end, g.yr.start..my) > 100);
+        assert_eq!(count(g.xr.start..mx, g.yr.start..my), 0);
     }
 
     #[test]
@@ -1450,99 +1352,58 @@ mod tests {
                 }
             }
             let lay = layout(&c).unwrap();
-            let r = lay.panels[0].0;
-            let spans: Vec<(i64, i64)> = lay
-                .x_axis
-                .ticks
-                .iter()
-                .filter_map(|t| {
-                    t.label.as_ref().map(|l| {
-                        (
-                            px_x(&r, &lay.x_axis, t.pos).round() as i64,
-                            text_width(l, 1),
-                        )
-                    })
-                })
-                .map(|(x, tw)| (x - tw / 2, x - tw / 2 + tw))
-                .collect();
+            let spans = x_label_spans(&lay).unwrap();
             assert!(spans.len() >= 2, "width {width}: {spans:?}");
             assert!(
                 spans.windows(2).all(|p| p[0].1 + 4 < p[1].0),
                 "width {width}: {spans:?}"
             );
+            if width >= 640 {
+                assert!(spans.len() >= 4, "width {width}: {spans:?}");
+            }
+            render_rgb(&c).unwrap();
         }
     }
 
     #[test]
-    fn tick_steps_and_labels() {
-        assert_eq!(nice_step(0.23), 0.5);
-        assert_eq!(nice_step(1.0), 1.0);
-        assert_eq!(nice_step(3.0), 5.0);
-        assert_eq!(nice_step(7.0), 10.0);
-        assert!((nice_step(0.0012) - 0.002).abs() < 1e-15);
-        assert_eq!(nearest_step(1.3), 1.0);
-        assert_eq!(nearest_step(1.5), 2.0);
-        assert_eq!(nearest_step(3.5), 5.0);
-        assert_eq!(nearest_step(7.5), 10.0);
-        assert_eq!(nearest_step(1.0), 1.0);
-        assert_eq!(fmt_tick(0.1 + 0.2, 0.1), "0.3");
-        assert_eq!(fmt_tick(20000.0, 5000.0), "20000");
-        assert_eq!(fmt_tick(-0.0, 0.5), "0");
-        assert_eq!(fmt_tick(1e-17, 0.2), "0");
-        assert_eq!(fmt_tick(2.5e-5, 5e-6), "2.5e-5");
-        assert_eq!(fmt_tick(1.5e7, 5e6), "1.5e7");
-        assert_eq!(fmt_tick(-1.25, 0.25), "-1.25");
-        assert_eq!(fmt_tick(7.5, 2.5), "7.5");
-        assert_eq!(fmt_tick(0.0003, 0.0001), "0.0003");
-        assert_eq!(step_decimals(5000.0), 0);
-        assert_eq!(fmt_pow(1.0, -2), "0.01");
-        assert_eq!(fmt_pow(5.0, 0), "5");
-        assert_eq!(fmt_pow(1.0, 7), "1e7");
-        assert_eq!(fmt_pow(2.0, -6), "2e-6");
-        let a = linear_axis(Some((0.0, 1.0)), 0.05, 300, 40.0, |_| 19);
-        let pos: Vec<f64> = a.ticks.iter().map(|t| t.pos).collect();
-        assert_eq!(pos.len(), 6);
-        assert!(
-            pos.iter()
-                .enumerate()
-                .all(|(i, &p)| (p - 0.2 * i as f64).abs() < 1e-12),
-            "{pos:?}"
-        );
-        // Many decades: labels thinned so they stay apart.
-        let a = log_axis(Some((1e-12, 1e12)), 150, 19);
-        let labelled: Vec<f64> = a
-            .ticks
-            .iter()
-            .filter(|t| t.label.is_some())
-            .map(|t| t.pos)
-            .collect();
-        assert!(labelled.len() >= 2);
-        let px_per_unit = 150.0 / (a.hi - a.lo);
-        assert!(
-            labelled
-                .windows(2)
-                .all(|p| (p[1] - p[0]) * px_per_unit >= 19.0),
-            "{labelled:?}"
-        );
-    }
+    fn tick_labels_and_log_ticks() {
+        assert_eq!(fmt_tick(0.1 + 0.2, 1.0), "0.3");
+        assert_eq!(fmt_tick(0.05, 1.0), "0.05");
+        assert_eq!(fmt_tick(20000.0, 50000.0), "20000");
+        assert_eq!(fmt_tick(-0.0, 2.0), "0");
+        assert_eq!(fmt_tick(1e-17, 1.0), "0");
+        assert_eq!(fmt_tick(-1e-5, 1.0), "0");
+        assert_eq!(fmt_tick(2.5e-5, 1e-5), "2.5e-5");
+        assert_eq!(fmt_tick(1.5e7, 5e7), "1.5e7");
+        assert_eq!(fmt_tick(2.45e9, 5e8), "2.45e9");
+        assert_eq!(fmt_tick(-1.25, 3.0), "-1.25");
+        assert_eq!(fmt_tick(0.0003, 0.001), "0.0003");
+        assert_eq!(fmt_tick(5e-5, 2e-4), "0.00005");
+        // Log labels are spaced like their own magnitude.
+        assert_eq!(fmt_tick(0.01, 0.01), "0.01");
+        assert_eq!(fmt_tick(100.0, 100.0), "100");
+        assert_eq!(fmt_tick(1e7, 1e7), "1e7");
+        assert_eq!(fmt_tick(2e-6, 2e-6), "2e-6");
 
-    #[test]
-    fn glyphs_cover_printable_ascii() {
-        assert_eq!(glyph(' '), &[0; 9]);
-        for c in '!'..='~' {
-            assert!(glyph(c).iter().any(|&b| b != 0), "glyph {c:?} is blank");
-            assert!(
-                glyph(c).iter().all(|&b| b < 0x20),
-                "glyph {c:?} wider than 5"
-            );
-        }
-        let mut seen = std::collections::HashSet::new();
-        for c in '!'..='~' {
-            assert!(seen.insert(*glyph(c)), "glyph {c:?} duplicates another");
-        }
-        assert_eq!(glyph('λ'), glyph('?'));
-        // Non-ASCII names render (as '?') rather than failing.
-        let chart = one_panel(false, vec![series("λ-loss", vec![(0.0, 1.0), (1.0, 2.0)])]);
-        render_rgb(&chart).unwrap();
+        let l = |a: f64, b: f64| (a.log10(), b.log10());
+        let (lo, hi) = l(0.5, 250.0);
+        assert_eq!(log_ticks(lo, hi, 5), vec![1.0, 10.0, 100.0]);
+        assert_eq!(
+            log_ticks(lo, hi, 10),
+            vec![0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0]
+        );
+        // Inside one decade: 1..9 multiples.
+        let (lo, hi) = l(0.5, 0.9);
+        assert_eq!(log_ticks(lo, hi, 5).len(), 5);
+        // Too short for two multiples: plain linear steps, inside the range.
+        let (lo, hi) = l(0.51, 0.52);
+        let t = log_ticks(lo, hi, 5);
+        assert!(
+            t.len() >= 2 && t.iter().all(|&v| (0.51..=0.52).contains(&v)),
+            "{t:?}"
+        );
+        // Many decades: every k-th, at most n.
+        let t = log_ticks(-12.0, 12.0, 5);
+        assert_eq!(t, vec![1e-10, 1e-5, 1.0, 1e5, 1e10]);
     }
 }

@@ -8,7 +8,7 @@
 //! clock-based ones under the format's LZ4 framing.
 
 use std::collections::HashMap;
-use std::io::{BufWriter, Write as _};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context as _, Result};
@@ -23,12 +23,14 @@ use rerun::log::{Chunk, ChunkBatcherConfig, ChunkId, LogMsg, RowId};
 use rerun::sink::MemorySinkStorage;
 use rerun::{RecordingStream, RecordingStreamBuilder};
 
+use crate::dataset::atomic::AtomicFile;
+
 /// Nanosecond part of every id: a fixed instant (2026-01-01T00:00:00Z), so ids still read as times.
 const ID_EPOCH_NS: u64 = 1_767_225_600_000_000_000;
 
 pub struct RrdFile {
     storage: MemorySinkStorage,
-    encoder: Option<Encoder<BufWriter<std::fs::File>>>,
+    encoder: Option<Encoder<BufWriter<AtomicFile>>>,
     tmp: PathBuf,
     dest: PathBuf,
     blueprint_id: StoreId,
@@ -60,12 +62,8 @@ impl RrdFile {
             .context("starting the recording")?;
         // The wall-clock time of this run is not part of the data.
         rec.set_log_time_enabled(false);
-        let name = dest
-            .file_name()
-            .ok_or_else(|| anyhow!("{}: not a file path", dest.display()))?;
-        let tmp = dest.with_file_name(format!(".{}.partial", name.to_string_lossy()));
-        let file =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let file = AtomicFile::create(dest)?;
+        let tmp = file.temp_path().to_path_buf();
         let encoder = Encoder::new_eager(
             CrateVersion::LOCAL,
             EncodingOptions::PROTOBUF_COMPRESSED,
@@ -108,15 +106,13 @@ impl RrdFile {
         let mut enc = self.encoder.take().expect("encoder present until finish");
         enc.finish()
             .with_context(|| format!("writing {}", self.tmp.display()))?;
-        let mut w = enc
+        let file = enc
             .into_inner()
+            .with_context(|| format!("writing {}", self.tmp.display()))?
+            .into_inner()
+            .map_err(|e| e.into_error())
             .with_context(|| format!("writing {}", self.tmp.display()))?;
-        w.flush()
-            .with_context(|| format!("writing {}", self.tmp.display()))?;
-        drop(w);
-        std::fs::rename(&self.tmp, &self.dest).with_context(|| {
-            format!("renaming {} to {}", self.tmp.display(), self.dest.display())
-        })?;
+        file.commit()?;
         Ok(std::fs::metadata(&self.dest)
             .with_context(|| format!("reading {}", self.dest.display()))?
             .len())
@@ -253,14 +249,6 @@ impl RrdFile {
         r.next()
             .ok_or_else(|| anyhow!("blueprint chunk from IPC: empty"))?
             .map_err(|e| anyhow!("blueprint chunk from IPC: {e}"))
-    }
-}
-
-impl Drop for RrdFile {
-    fn drop(&mut self) {
-        if self.encoder.is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
     }
 }
 
