@@ -21,7 +21,7 @@ use unimem::model::checkpoint::{load_pi05, save_pi05, KeyLayout, LoadOptions, St
 use unimem::model::flow::sample_noise;
 use unimem::model::infer::infer_map;
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
-use unimem::model::tensor_io::{read_tensors, write_tensors, HostTensor, TensorMap};
+use unimem::util::tensor_io::{read_tensors, write_tensors, HostTensor, TensorMap};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()

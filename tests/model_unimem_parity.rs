@@ -14,10 +14,10 @@ use unimem::model::event_head::{EventHead, EventHeadConfig, EventLossConfig};
 use unimem::model::flow::sample_noise;
 use unimem::model::infer::inputs_from_map;
 use unimem::model::pi05::{synthetic_inputs, Pi05Config};
-use unimem::model::tensor_io::{read_tensors, write_tensors, HostTensor, TensorMap};
 use unimem::model::unimem::joint_loss;
 use unimem::model::video::{video_prefix, VideoConfig};
 use unimem::model::weights::Weights;
+use unimem::util::tensor_io::{read_tensors, write_tensors, HostTensor, TensorMap};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf()

@@ -9,9 +9,10 @@ use std::path::{Path, PathBuf};
 
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::SeedableRng;
+use unimem::policy::Bundle;
 use unimem::train::checkpoint;
 use unimem::train::run::{self, from_checkpoint};
-use unimem::train::{export, Bundle, Resolved, TrainConfig, TrainOptions};
+use unimem::train::{export, Resolved, TrainConfig, TrainOptions};
 
 /// configs/tiny-cpu.yaml on a labeled copy of the xArm sample, into `run_dir`, with edits.
 fn tiny(run_dir: &Path, edit: impl FnOnce(&mut serde_norway::Value)) -> Resolved {
@@ -238,7 +239,7 @@ fn export_load_infer_matches_the_checkpoint_and_corruption_is_refused() {
     let noise: Vec<f32> = (0..shape.iter().product::<usize>())
         .map(|_| rand::Rng::random_range(&mut rng, -1.0f32..1.0))
         .collect();
-    let run_one = |net: &unimem::train::Net| {
+    let run_one = |net: &unimem::policy::Net| {
         let n = Tensor::<3>::from_data(TensorData::new(noise.clone(), shape), &cpu);
         let (a, p) = net.infer(&prep_b.inputs, n, &cpu).unwrap();
         (

@@ -212,10 +212,8 @@ fn run_label(a: BenchArgs) -> Result<()> {
         let r = lrun::label_dataset(&ds, &task, &labeler, &opts, &|| {})?;
         Ok(r.summary.found.values().sum::<usize>())
     })?;
-    let tmp = crate::dataset::atomic::staging_path(
-        &std::env::temp_dir().join("unimem-bench-label"),
-        "out",
-    );
+    let tmp =
+        crate::util::atomic::staging_path(&std::env::temp_dir().join("unimem-bench-label"), "out");
     let wopts = lrun::LabelRunOptions {
         out: Some(tmp.clone()),
         overwrite: true,

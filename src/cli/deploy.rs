@@ -288,7 +288,7 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
         }
     };
     if let Some(p) = &a.report {
-        crate::dataset::atomic::write_file(p, report_json.as_bytes())?;
+        crate::util::atomic::write_file(p, report_json.as_bytes())?;
     }
     write!(super::stdout(), "{text}")?;
     Ok(())

@@ -134,7 +134,7 @@ pub struct ExportArgs {
 
 pub fn run_export(a: ExportArgs) -> Result<()> {
     let out = crate::train::export(&a.checkpoint, &a.out, a.overwrite)?;
-    let b = crate::train::Bundle::load(&out, &burn::tensor::Device::flex())?;
+    let b = crate::policy::Bundle::load(&out, &burn::tensor::Device::flex())?;
     eprintln!(
         "wrote {} (step {}, {} events, K = {}, {} camera(s)); verified by loading it back",
         out.display(),

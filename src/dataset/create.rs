@@ -29,12 +29,12 @@ use arrow::datatypes::{DataType, Field, Fields, Schema, SchemaRef};
 use rayon::prelude::*;
 use serde_json::{json, Map, Value};
 
-use super::atomic::{self, StagingDir};
 use super::meta::{Feature, Version};
 use super::parquet_io::ParquetSink;
 use super::reader::{numeric_values, Dataset};
 use super::stats::{self, FeatureStats};
 use super::writer::{huggingface_metadata, python_json_line, stats_columns, ColumnData};
+use crate::util::atomic::{self, StagingDir};
 
 /// Columns every LeRobot dataset has; the writer fills them.
 pub const DEFAULT_FEATURES: [(&str, &str); 5] = [
@@ -1259,7 +1259,7 @@ fn png_column(f: &Frames, sep: &str) -> Result<ArrayRef> {
     let pngs: Vec<Vec<u8>> = (0..f.frames)
         .into_par_iter()
         .map(|i| {
-            super::reader::encode_png_rgb(
+            crate::util::png::encode_png_rgb(
                 &f.data[i * size..(i + 1) * size],
                 f.width as u32,
                 f.height as u32,

@@ -19,7 +19,7 @@ use serde_json::{Map, Value};
 use super::create::{CreateOptions, CreateSummary, DatasetWriter, Frames, VideoCodec};
 use super::meta::Version;
 use super::writer::ColumnData;
-use crate::model::tensor_io::{read_tensors_with_metadata, HostData, HostTensor};
+use crate::util::tensor_io::{read_tensors_with_metadata, HostData, HostTensor};
 
 pub const RAW_FORMAT: &str = "unimem-raw/1";
 

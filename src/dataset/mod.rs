@@ -1,7 +1,6 @@
 //! LeRobot datasets on disk, v2.1 and v3.0: metadata, streaming per-episode reads, same-version
 //! writes of new datasets and of added columns, statistics and video frames.
 
-pub mod atomic;
 pub mod bench;
 pub mod create;
 pub mod image;

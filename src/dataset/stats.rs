@@ -352,7 +352,7 @@ pub fn write_json_pretty(path: &Path, v: &Value) -> Result<()> {
     let fmt = serde_json::ser::PrettyFormatter::with_indent(b"    ");
     let mut ser = serde_json::Serializer::with_formatter(&mut buf, fmt);
     serde::Serialize::serialize(v, &mut ser)?;
-    super::atomic::write_file(path, &buf)
+    crate::util::atomic::write_file(path, &buf)
 }
 
 #[cfg(test)]

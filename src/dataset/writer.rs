@@ -17,11 +17,11 @@ use arrow::datatypes::{DataType, Field, Schema};
 use rayon::prelude::*;
 use serde_json::{json, Map, Value};
 
-use super::atomic::{self, StagingDir};
 use super::meta::{Feature, Version};
 use super::parquet_io::{self, ParquetSink};
 use super::reader::{numeric_values, Dataset, Episode};
 use super::stats::{self, FeatureStats, QUANTILES};
+use crate::util::atomic::{self, StagingDir};
 
 /// Values of a new per-frame column for one episode.
 #[derive(Clone, Debug, PartialEq)]

@@ -89,7 +89,7 @@ pub fn label_dataset(
         bail!("--episodes/--shard label a subset, which cannot be written as a LeRobot dataset yet: use them with --no-write or --truth");
     }
     if let Some(out) = &opts.out {
-        crate::dataset::atomic::check_output(out, opts.overwrite)?;
+        crate::util::atomic::check_output(out, opts.overwrite)?;
     }
     let present = feature_names(ds);
     let wanted: Vec<String> = labeler

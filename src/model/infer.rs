@@ -10,7 +10,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::checkpoint::{load_pi05, LoadOptions};
 use super::flow::{flow_loss, sample_actions};
 use super::pi05::{inputs_from_host, Pi05, Pi05Config, Pi05Inputs};
-use super::tensor_io::{get, host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
+use crate::util::tensor_io::{
+    get, host_tensor, read_tensors, write_tensors, HostTensor, TensorMap,
+};
 
 /// Adds an output tensor; a failed read names the output instead of writing an empty tensor.
 fn put<const D: usize>(out: &mut TensorMap, name: String, t: Tensor<D>) -> Result<()> {

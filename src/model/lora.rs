@@ -25,8 +25,8 @@ use super::checkpoint::{EXPERT_PREFIX, LLM_PREFIX};
 use super::gemma::GemmaBlock;
 use super::layers::Linear;
 use super::pi05::Pi05;
-use super::tensor_io::{host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
 use super::weights::normal;
+use crate::util::tensor_io::{host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
 
 /// Targets in a Gemma block: `q`, `kv` (= k and v), `k`, `v`, `o`, `gate`, `up`, `down`.
 pub const ALL_TARGETS: [&str; 6] = ["q", "kv", "o", "gate", "up", "down"];

@@ -17,7 +17,6 @@ pub use checkpoint::{load_pi05, save_pi05, KeyLayout, KeyMapError, LoadOptions, 
 pub use flow::{flow_loss, sample_actions, sample_actions_uncached, FlowConfig};
 pub use pi05::{Pi05, Pi05Config, Pi05Inputs};
 pub mod infer;
-pub mod tensor_io;
 pub mod tokenizer;
 
 // UniMem additions (issue 7)

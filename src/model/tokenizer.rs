@@ -129,7 +129,7 @@ pub fn train_to_file(spec: &CorpusSpec, vocab_size: usize, out: &Path) -> Result
     let json = tok
         .to_string(true)
         .map_err(|e| anyhow!("serializing the tokenizer: {e}"))?;
-    crate::dataset::atomic::write_file(out, format!("{json}\n").as_bytes())?;
+    crate::util::atomic::write_file(out, format!("{json}\n").as_bytes())?;
     Ok(tok.get_vocab_size(true))
 }
 

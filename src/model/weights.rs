@@ -12,7 +12,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::layers::{GemmaRmsNorm, LayerNorm, Linear};
-use super::tensor_io::host_f32;
+use crate::util::tensor_io::host_f32;
 
 /// What a parameter is; decides the random init and the transposition on load/save.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -5,7 +5,7 @@
 use serde::Serialize;
 
 use crate::label::history::HistoryFormat;
-use crate::train::export::EventEntry;
+use crate::policy::bundle::EventEntry;
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Decision {
@@ -62,7 +62,7 @@ impl Memory {
     /// Decides on one call's probabilities `[num_events + 1]` (null last) and updates the History.
     pub fn observe(&mut self, probs: &[f32]) -> Decision {
         let c = self.num_events.min(probs.len().saturating_sub(1));
-        let best = crate::train::eval::argmax(&probs[..c]).map(|k| (k as i64, probs[k]));
+        let best = crate::util::argmax(&probs[..c]).map(|k| (k as i64, probs[k]));
         let p_null = probs.last().copied().unwrap_or(0.0);
         let mut accepted = None;
         if let Some((id, p)) = best {

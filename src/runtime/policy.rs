@@ -22,10 +22,10 @@ use crate::model::cache::{KeyframeCache, SlideMode};
 use crate::model::event_head::gather_z;
 use crate::model::flow::{euler_times, sample_noise};
 use crate::model::video::prefix_from_tower;
+use crate::policy::net::HostInputs;
+use crate::policy::preprocess::SampleIn;
+use crate::policy::Bundle;
 use crate::samples::rng::hash3;
-use crate::train::net::HostInputs;
-use crate::train::preprocess::SampleIn;
-use crate::train::Bundle;
 
 /// A loaded bundle on a device. Sessions share it.
 pub struct PolicyModel {
@@ -223,7 +223,7 @@ impl Session {
         task: &str,
         history: Option<&str>,
         state: &[f32],
-    ) -> Result<(HostInputs, crate::train::preprocess::PromptInfo)> {
+    ) -> Result<(HostInputs, crate::policy::preprocess::PromptInfo)> {
         let ncams = self.ncams();
         let images: Vec<Vec<&[u8]>> = (0..ncams)
             .map(|c| slots.iter().map(|s| s[c].as_slice()).collect())

@@ -147,7 +147,7 @@ pub fn write_sheet(
             }
         }
     }
-    let png = crate::dataset::reader::encode_png_rgb(&px, w as u32, h as u32)
+    let png = crate::util::png::encode_png_rgb(&px, w as u32, h as u32)
         .with_context(|| format!("{}: encoding PNG", path.display()))?;
-    crate::dataset::atomic::write_file(path, &png)
+    crate::util::atomic::write_file(path, &png)
 }

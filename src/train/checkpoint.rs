@@ -7,21 +7,15 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
-use super::preprocess::Norm;
-use crate::model::tensor_io::{read_tensors, write_tensors, TensorMap};
+use crate::policy::preprocess::Norm;
+use crate::util::hash::{hash_file, FileHash};
+use crate::util::tensor_io::{read_tensors, write_tensors, TensorMap};
 
 pub const FORMAT: &str = "unimem-train-checkpoint/1";
 pub const TRAINABLE: &str = "trainable.safetensors";
 pub const OPTIMIZER: &str = "optimizer.safetensors";
 pub const STATE: &str = "state.json";
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct FileHash {
-    pub sha256: String,
-    pub bytes: u64,
-}
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct State {
@@ -51,19 +45,6 @@ pub struct State {
     pub files: std::collections::BTreeMap<String, FileHash>,
 }
 
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    let d = Sha256::digest(bytes);
-    d.iter().map(|b| format!("{b:02x}")).collect()
-}
-
-pub fn hash_file(path: &Path) -> Result<FileHash> {
-    let b = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(FileHash {
-        sha256: sha256_hex(&b),
-        bytes: b.len() as u64,
-    })
-}
-
 pub fn step_dir(run: &Path, step: u64) -> PathBuf {
     run.join("checkpoints").join(format!("step_{step:08}"))
 }
@@ -78,7 +59,7 @@ pub fn save(
     let dest = step_dir(run, state.step);
     let parent = dest.parent().expect("step dir has a parent");
     std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    let staging = crate::dataset::atomic::StagingDir::new(&dest)?;
+    let staging = crate::util::atomic::StagingDir::new(&dest)?;
     let tp = staging.path.join(TRAINABLE);
     let op = staging.path.join(OPTIMIZER);
     write_tensors(&tp, trainable)?;

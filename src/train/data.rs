@@ -7,9 +7,9 @@ use std::sync::Arc;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 
 use super::config::Resolved;
-use super::net::HostInputs;
-use super::preprocess::{Norm, Preprocess, PromptInfo, SampleIn};
 use crate::dataset::Dataset;
+use crate::policy::net::HostInputs;
+use crate::policy::preprocess::{Norm, Preprocess, PromptInfo, SampleIn};
 use crate::samples::rng::unit_f64;
 use crate::samples::{plan_at, plan_draw, Batch, Loader, SampleIndex, SamplePlan, SamplesConfig};
 

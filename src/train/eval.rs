@@ -6,8 +6,9 @@ use burn::tensor::Device;
 use serde::Serialize;
 
 use super::data::{prepare, Mixture};
-use super::net::Net;
-use super::preprocess::Preprocess;
+use crate::policy::net::Net;
+use crate::policy::preprocess::Preprocess;
+use crate::util::argmax;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct ClassScore {
@@ -39,11 +40,6 @@ pub struct EventEval {
     /// event frames, and event decisions on null frames.
     pub gated_event_recall: f64,
     pub gated_false_alarms: usize,
-}
-
-/// Index of the largest value (the first one on ties); `None` for an empty slice.
-pub fn argmax(v: &[f32]) -> Option<usize> {
-    (0..v.len()).max_by(|&a, &b| v[a].total_cmp(&v[b]).then(b.cmp(&a)))
 }
 
 pub fn score(

@@ -9,7 +9,7 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Gradients, Tensor, TensorData};
 
 use super::config::OptimConfig;
-use crate::model::tensor_io::{host_f32, host_tensor, HostTensor, TensorMap};
+use crate::util::tensor_io::{host_f32, host_tensor, HostTensor, TensorMap};
 
 /// optax `warmup_cosine_decay_schedule(init = peak/(warmup+1), peak, warmup, decay_steps, end)`,
 /// evaluated at the 0-based optimizer step.

@@ -827,14 +827,14 @@ pub fn render_rgb(chart: &Chart) -> Result<(u32, u32, Vec<u8>)> {
 /// bytes).
 pub fn encode_png(chart: &Chart) -> Result<Vec<u8>> {
     let (w, h, px) = render_rgb(chart)?;
-    crate::dataset::reader::encode_png_rgb(&px, w, h)
+    crate::util::png::encode_png_rgb(&px, w, h)
         .with_context(|| format!("encoding chart {:?}", chart.title))
 }
 
-/// Renders `chart` to a PNG at `path`, atomically (`dataset::atomic::write_file`).
+/// Renders `chart` to a PNG at `path`, atomically (`util::atomic::write_file`).
 pub fn write_png(chart: &Chart, path: &Path) -> Result<()> {
     let bytes = encode_png(chart)?;
-    crate::dataset::atomic::write_file(path, &bytes)
+    crate::util::atomic::write_file(path, &bytes)
 }
 
 #[cfg(test)]
@@ -921,7 +921,7 @@ mod tests {
         assert_eq!(px.len(), w as usize * h as usize * 3);
         let bytes = encode_png(&chart).unwrap();
         assert_eq!(
-            crate::dataset::reader::decode_png_rgb(&bytes).unwrap(),
+            crate::util::png::decode_png_rgb(&bytes).unwrap(),
             (w, h, px)
         );
     }

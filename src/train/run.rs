@@ -13,18 +13,19 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use super::checkpoint::{self, sha256_hex, State};
+use super::checkpoint::{self, State};
 use super::config::{Resolved, TrainConfig};
 use super::data::{prepare, Mixture, Prefetch};
 use super::eval::{evaluate, EventEval};
-use super::net::{Net, HEAD_PATH};
 use super::optim::{load_trainable, trainable_values, AdamW, GradAccum};
-use super::preprocess::{Norm, Preprocess};
 use crate::model::flow::sample_noise;
 use crate::model::prompt::PromptBuilder;
-use crate::model::tensor_io::host_f32;
 use crate::model::unimem::joint_loss;
+use crate::policy::net::{Net, HEAD_PATH};
+use crate::policy::preprocess::{Norm, Preprocess};
 use crate::samples::rng::hash3;
+use crate::util::hash::sha256_hex;
+use crate::util::tensor_io::host_f32;
 
 /// The event confidence threshold of the reference's runtime (strict `>`).
 pub const EVENT_THRESHOLD: f32 = 0.8;
@@ -289,7 +290,7 @@ fn micro_step_on(
     let mut correct = 0;
     for (i, &lab) in prep.labels.iter().enumerate() {
         let row = &logits[i * nc..(i + 1) * nc];
-        let pred = super::eval::argmax(row).unwrap_or(0);
+        let pred = crate::util::argmax(row).unwrap_or(0);
         let truth = if lab < 0 { nc - 1 } else { lab as usize };
         correct += (pred == truth) as usize;
     }
@@ -392,7 +393,7 @@ fn rewrite_metrics(path: &Path, keep_upto: u64) -> Result<()> {
             kept.push('\n');
         }
     }
-    crate::dataset::atomic::write_file(path, kept.as_bytes())
+    crate::util::atomic::write_file(path, kept.as_bytes())
 }
 
 fn progress(total: u64, start: u64, quiet: bool) -> indicatif::ProgressBar {
@@ -669,7 +670,7 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
             }
             let dir = run_dir.join("eval");
             std::fs::create_dir_all(&dir)?;
-            crate::dataset::atomic::write_file(
+            crate::util::atomic::write_file(
                 &dir.join(format!("step_{:08}.json", s.step)),
                 serde_json::to_string_pretty(&ev)?.as_bytes(),
             )?;

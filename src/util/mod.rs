@@ -1,6 +1,11 @@
-//! Small shared helpers: progress bars and locating the bundled data.
+//! Small shared helpers of every stage: progress bars, locating the bundled data, atomic writes,
+//! PNG, SHA-256 and tensor files. Imports nothing of the stages.
 
+pub mod atomic;
 pub mod font;
+pub mod hash;
+pub mod png;
+pub mod tensor_io;
 
 use std::path::PathBuf;
 
@@ -59,4 +64,9 @@ pub fn interrupt_flag() -> &'static std::sync::atomic::AtomicBool {
         }
     });
     &INTERRUPTED
+}
+
+/// Index of the largest value (the first one on ties); `None` for an empty slice.
+pub fn argmax(v: &[f32]) -> Option<usize> {
+    (0..v.len()).max_by(|&a, &b| v[a].total_cmp(&v[b]).then(b.cmp(&a)))
 }

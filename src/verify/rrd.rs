@@ -23,7 +23,7 @@ use rerun::log::{Chunk, ChunkBatcherConfig, ChunkId, LogMsg, RowId};
 use rerun::sink::MemorySinkStorage;
 use rerun::{RecordingStream, RecordingStreamBuilder};
 
-use crate::dataset::atomic::AtomicFile;
+use crate::util::atomic::AtomicFile;
 
 /// Nanosecond part of every id: a fixed instant (2026-01-01T00:00:00Z), so ids still read as times.
 const ID_EPOCH_NS: u64 = 1_767_225_600_000_000_000;
