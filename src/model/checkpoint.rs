@@ -15,13 +15,6 @@ use safetensors::{Dtype, SafeTensors};
 use super::pi05::{Pi05, Pi05Config};
 use super::weights::{ParamSpec, Weights};
 
-pub const VISION_PREFIX: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
-pub const PROJ_PREFIX: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
-pub const LLM_PREFIX: &str = "paligemma_with_expert.paligemma.model.language_model";
-pub const EXPERT_PREFIX: &str = "paligemma_with_expert.gemma_expert.model";
-/// Top-level projections (`action_in_proj`, `action_out_proj`, `time_mlp_in`, `time_mlp_out`).
-pub const TOP_PREFIX: &str = "";
-
 /// `(openpi key, alternative stored key)`: the tied embedding is often stored only as lm_head.
 pub const ALIASES: &[(&str, &str)] = &[(
     "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight",

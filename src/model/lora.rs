@@ -21,10 +21,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{EXPERT_PREFIX, LLM_PREFIX};
 use super::gemma::GemmaBlock;
 use super::layers::Linear;
-use super::pi05::Pi05;
+use super::pi05::{Pi05, EXPERT_PREFIX, LLM_PREFIX};
 use super::weights::normal;
 use crate::util::tensor_io::{host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
 

@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod device;
 pub mod expert;
 pub mod flow;
+pub mod flow_time;
 pub mod gemma;
 pub mod layers;
 pub mod normalize;
@@ -14,7 +15,8 @@ pub mod siglip;
 pub mod weights;
 
 pub use checkpoint::{load_pi05, save_pi05, KeyLayout, KeyMapError, LoadOptions, StoreDtype};
-pub use flow::{flow_loss, sample_actions, sample_actions_uncached, FlowConfig};
+pub use flow::{flow_loss, sample_actions, sample_actions_uncached};
+pub use flow_time::FlowConfig;
 pub use pi05::{Pi05, Pi05Config, Pi05Inputs};
 pub mod infer;
 pub mod tokenizer;

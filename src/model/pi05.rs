@@ -7,13 +7,20 @@ use burn::module::Module;
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{EXPERT_PREFIX, LLM_PREFIX, PROJ_PREFIX, TOP_PREFIX, VISION_PREFIX};
 use super::expert::{ActionExpert, ExpertConfig};
-use super::flow::FlowConfig;
+use super::flow_time::FlowConfig;
 use super::gemma::{Gemma, GemmaConfig};
 use super::layers::{attention, bool_tensor3, merge_heads, Rope};
 use super::siglip::{Siglip, SiglipConfig};
 use super::weights::{ParamSpec, Specs, Weights};
+
+// openpi parameter-name prefixes of the three towers: the names checkpoints are stored under.
+pub const VISION_PREFIX: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+pub const PROJ_PREFIX: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+pub const LLM_PREFIX: &str = "paligemma_with_expert.paligemma.model.language_model";
+pub const EXPERT_PREFIX: &str = "paligemma_with_expert.gemma_expert.model";
+/// Top-level projections (`action_in_proj`, `action_out_proj`, `time_mlp_in`, `time_mlp_out`).
+pub const TOP_PREFIX: &str = "";
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pi05Config {
