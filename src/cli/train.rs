@@ -91,6 +91,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         res.cfg.batch_size,
         res.cfg.grad_accum
     );
+    if !a.quiet {
+        for (key, p) in &res.files {
+            eprintln!("  {key}: {}", p.display());
+        }
+    }
     let s = run::train(res, &opts)?;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     eprintln!(

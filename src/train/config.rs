@@ -250,6 +250,9 @@ pub struct Resolved {
     /// (id, name, phrase) of the task's events, by id.
     pub vocabulary: Vec<(i64, String, String)>,
     pub tokenizer: PathBuf,
+    /// Every file or folder the config named, as resolved (`key`, path), so a run can say which
+    /// ones it used.
+    pub files: Vec<(String, PathBuf)>,
 }
 
 /// Merges `over` into `base` (maps key by key, anything else replaced).
@@ -346,6 +349,12 @@ impl TrainConfig {
             at("optim: clip_norm and head_lr_multiplier must be >= 0")
         );
 
+        let mut files: Vec<(String, PathBuf)> = cfg
+            .datasets
+            .iter()
+            .enumerate()
+            .map(|(i, d)| (format!("datasets[{i}]"), resolve_path(&d.path, Some(path))))
+            .collect();
         // sample settings: `from:` file, then the overrides
         let mut samples_v = cfg.samples.clone();
         let mut origin = format!("{} (samples:)", path.display());
@@ -355,6 +364,7 @@ impl TrainConfig {
             .map(PathBuf::from)
         {
             let file = resolve_path(&from, Some(path));
+            files.push(("samples.from".to_string(), file.clone()));
             let base_text = std::fs::read_to_string(&file).with_context(|| {
                 format!(
                     "{}: samples.from: cannot read {}",
@@ -422,6 +432,8 @@ impl TrainConfig {
 
         // model
         let tokenizer = resolve_path(&cfg.model.tokenizer, Some(path));
+        files.push(("task".to_string(), task.path.clone()));
+        files.push(("model.tokenizer".to_string(), tokenizer.clone()));
         ensure!(
             tokenizer.is_file(),
             "{}",
@@ -494,6 +506,67 @@ impl TrainConfig {
             head,
             vocabulary,
             tokenizer,
+            files,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paths_resolve_against_the_working_directory_then_the_config_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dir.path().join("sub/run.yaml");
+        std::fs::create_dir_all(cfg.parent().unwrap()).unwrap();
+        std::fs::write(dir.path().join("sub/tok.json"), "{}").unwrap();
+        // Beside the config file.
+        assert_eq!(
+            resolve_path(Path::new("tok.json"), Some(&cfg)),
+            dir.path().join("sub/tok.json")
+        );
+        // The working directory (tests run in the repository root) wins where both exist.
+        assert_eq!(
+            resolve_path(Path::new("configs/tiny-cpu.yaml"), Some(&cfg)),
+            PathBuf::from("configs/tiny-cpu.yaml")
+        );
+        // Found nowhere: the path as given, for the caller's error; never the build clone's copy.
+        assert_eq!(
+            resolve_path(Path::new("nowhere/tok.json"), Some(&cfg)),
+            PathBuf::from("nowhere/tok.json")
+        );
+        assert_eq!(
+            resolve_path(Path::new("tok.json"), None),
+            PathBuf::from("tok.json")
+        );
+    }
+
+    #[test]
+    fn a_config_lists_the_files_it_resolved() {
+        let p = Path::new("configs/tiny-cpu.yaml");
+        let text = std::fs::read_to_string(p).unwrap();
+        let res = TrainConfig::parse(&text, p).unwrap();
+        let get = |k: &str| {
+            res.files
+                .iter()
+                .find(|(key, _)| key == k)
+                .map(|(_, f)| f.clone())
+        };
+        assert_eq!(
+            get("model.tokenizer"),
+            Some(PathBuf::from(
+                "configs/tokenizers/unimem-tasks.tokenizer.json"
+            ))
+        );
+        assert_eq!(
+            get("samples.from"),
+            Some(PathBuf::from("configs/samples/TapScoopPour.yaml"))
+        );
+        assert_eq!(get("task"), Some(PathBuf::from("tasks/TapScoopPour.yaml")));
+        assert_eq!(
+            get("datasets[0]"),
+            Some(PathBuf::from("out/labeled/xarm_tapscooppour_v21"))
+        );
     }
 }
