@@ -653,30 +653,34 @@ fn pings_are_answered_while_the_server_is_busy() {
     assert!(panicked);
 }
 
+/// Accepts one connection on `l` and completes its WebSocket handshake by hand; returns the stream
+/// positioned after it and the client's `Sec-WebSocket-Key`.
+fn accept_handshake(l: &TcpListener) -> (TcpStream, String) {
+    let (mut s, _) = l.accept().unwrap();
+    s.set_read_timeout(Some(T)).unwrap();
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        s.read_exact(&mut b).unwrap();
+        head.push(b[0]);
+    }
+    let head = String::from_utf8(head).unwrap();
+    let key = head
+        .lines()
+        .find_map(|l| l.strip_prefix("Sec-WebSocket-Key: "))
+        .unwrap()
+        .trim()
+        .to_string();
+    let acc = tungstenite::handshake::derive_accept_key(key.as_bytes());
+    s.write_all(format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {acc}\r\n\r\n").as_bytes()).unwrap();
+    (s, key)
+}
+
 /// A raw server that completes the handshake and returns the stream positioned after it.
 fn raw_server() -> (String, thread::JoinHandle<TcpStream>) {
     let l = TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = l.local_addr().unwrap().to_string();
-    let h = thread::spawn(move || {
-        let (mut s, _) = l.accept().unwrap();
-        s.set_read_timeout(Some(T)).unwrap();
-        let mut head = Vec::new();
-        let mut b = [0u8; 1];
-        while !head.ends_with(b"\r\n\r\n") {
-            s.read_exact(&mut b).unwrap();
-            head.push(b[0]);
-        }
-        let head = String::from_utf8(head).unwrap();
-        let key = head
-            .lines()
-            .find_map(|l| l.strip_prefix("Sec-WebSocket-Key: "))
-            .unwrap()
-            .trim()
-            .to_string();
-        let acc = tungstenite::handshake::derive_accept_key(key.as_bytes());
-        s.write_all(format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {acc}\r\n\r\n").as_bytes()).unwrap();
-        s
-    });
+    let h = thread::spawn(move || accept_handshake(&l).0);
     (addr, h)
 }
 
@@ -756,23 +760,7 @@ fn client_keys_and_masks_are_random() {
         let l = TcpListener::bind("127.0.0.1:0").unwrap();
         let addr = l.local_addr().unwrap().to_string();
         let h = thread::spawn(move || {
-            let (mut s, _) = l.accept().unwrap();
-            s.set_read_timeout(Some(T)).unwrap();
-            let mut head = Vec::new();
-            let mut b = [0u8; 1];
-            while !head.ends_with(b"\r\n\r\n") {
-                s.read_exact(&mut b).unwrap();
-                head.push(b[0]);
-            }
-            let head = String::from_utf8(head).unwrap();
-            let key = head
-                .lines()
-                .find_map(|l| l.strip_prefix("Sec-WebSocket-Key: "))
-                .unwrap()
-                .trim()
-                .to_string();
-            let acc = tungstenite::handshake::derive_accept_key(key.as_bytes());
-            s.write_all(format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {acc}\r\n\r\n").as_bytes()).unwrap();
+            let (mut s, key) = accept_handshake(&l);
             let mut fr = [0u8; 6];
             s.read_exact(&mut fr).unwrap();
             (key, [fr[2], fr[3], fr[4], fr[5]])
