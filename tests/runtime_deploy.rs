@@ -155,6 +155,7 @@ fn robosuite_episodes_run_and_are_scored() {
         replan: 5,
         max_steps: Some(20),
         quiet: true,
+        ..SimOptions::default()
     };
     let eps = run_sim(model, &env.addr, &o).unwrap();
     assert_eq!(eps.len(), 2);
@@ -164,6 +165,15 @@ fn robosuite_episodes_run_and_are_scored() {
         assert_eq!(e.calls, 4);
         assert!(e.metric.is_finite() && e.details.starts_with('{'), "{e:?}");
         assert!(e.history.starts_with("History: "));
+        // the true events keep their frames; the match counts them against the accepted ones
+        assert!(
+            e.env_events.iter().all(|t| (0..20).contains(&t.frame)),
+            "{e:?}"
+        );
+        let m = &e.event_match;
+        assert_eq!(m.true_positives + m.false_positives, e.policy_events.len());
+        assert!(m.true_positives + m.false_negatives <= e.env_events.len());
+        assert!(e.rerun.is_none());
     }
     // a task the server does not have
     let model = PolicyModel::load(&bundle, false).unwrap();

@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 
 use crate::robots::xarm::{SafeArm, Safety, SafetyConfig};
 use crate::runtime::deploy::{self, percentile, DeployOptions};
-use crate::runtime::robots::{run_sim, SimOptions, XArmRobot};
+use crate::runtime::robots::{run_sim, SimOptions, SimReport, XArmRobot};
 use crate::runtime::rtc::RtcConfig;
 use crate::runtime::serve::{serve, ServeConfig};
 use crate::runtime::source::ReplaySource;
@@ -102,11 +102,14 @@ unimem xarm-sim &                                            # the simulator fir
 unimem deploy --robot xarm6 --bundle out/bundles/tiny-cpu --steps 200\n  \
 unimem deploy --robot xarm6 --bundle B --host 192.168.1.208 --camera replay:DATASET:3 --rtc\n  \
 sim/.venv/bin/python -m unimem_sim serve-env --port 8100 &\n  \
-unimem deploy --robot robosuite --bundle B --task UpDown --episodes 5\n\n\
+unimem deploy --robot robosuite --bundle B --task UpDown --episodes 5\n  \
+unimem deploy --robot robosuite --bundle B --task UpDown --episodes 20 --report r.json --rerun runs/\n\n\
 xarm6: the real-time loop (actions at the dataset rate, interpolated to --servo-hz, the next chunk \
 computed while the current one executes) through the safety layer of configs/robots/xarm6.yaml; \
 Ctrl-C or any fault stops the arm. robosuite: the same memory loop on the sim tasks, scored with \
-each task's rules.")]
+each task's rules; the policy's accepted events are matched to the env's true events \
+(--event-tolerance) for precision and recall, and --rerun DIR records the first episodes. \
+See docs/deploy.md.")]
 pub struct DeployArgs {
     #[arg(long, value_enum)]
     pub robot: RobotKind,
@@ -137,9 +140,15 @@ pub struct DeployArgs {
     pub rtc_max_guidance: f64,
     #[arg(long)]
     pub no_gripper: bool,
-    /// Log History, events and latency to this Rerun file.
-    #[arg(long, value_name = "FILE.rrd")]
+    /// Rerun recordings. xarm6: one file (FILE.rrd) with the History, events and latency.
+    /// robosuite: a folder that gets DIR/episode_NNN.rrd for the first --rerun-episodes episodes
+    /// (both cameras, actions, event probabilities, accepted events, History, score; timeline
+    /// `step`). Open with `rerun DIR/episode_000.rrd`.
+    #[arg(long, value_name = "FILE.rrd|DIR")]
     pub rerun: Option<PathBuf>,
+    /// robosuite: how many episodes (the first ones) --rerun records.
+    #[arg(long, value_name = "N", default_value_t = 2)]
+    pub rerun_episodes: usize,
     /// robosuite: the sim env server (`python -m unimem_sim serve-env`).
     #[arg(long, default_value = "127.0.0.1:8100")]
     pub sim: String,
@@ -155,7 +164,14 @@ pub struct DeployArgs {
     /// robosuite: env steps per episode (default: the task's).
     #[arg(long)]
     pub max_steps: Option<u64>,
-    /// Write the report (JSON) here.
+    /// robosuite: an accepted event is a hit if a true event of the same name (the env's own,
+    /// from privileged state) lies within ±N env steps of the call that accepted it. Calls come
+    /// only every --execution-horizon steps, and the env's grab and place come 7-12 steps after
+    /// the labels' gripper close and open (docs/deploy.md), so a small N is strict.
+    #[arg(long, value_name = "N", default_value_t = 2)]
+    pub event_tolerance: usize,
+    /// Write the report (JSON) here. robosuite: {task, bundle, seed, episodes, event_tolerance,
+    /// summary (success, event precision/recall, episodes without events), rollouts}.
     #[arg(long, value_name = "FILE")]
     pub report: Option<PathBuf>,
     /// `cpu`, or `cuda:N` in a build with `--features cuda`.
@@ -177,6 +193,73 @@ fn replay_source(spec: &str, cameras: &[String]) -> Result<ReplaySource> {
         .with_context(|| format!("--camera {spec}"))
 }
 
+fn rate(r: Option<f64>) -> String {
+    r.map_or_else(|| "n/a".into(), |v| format!("{:.1} %", 100.0 * v))
+}
+
+/// The human summary of a robosuite run.
+fn sim_summary(text: &mut String, r: &SimReport) -> Result<()> {
+    let s = &r.summary;
+    writeln!(
+        text,
+        "{}: success {}/{} ({}), mean metric {}, {} per policy call",
+        r.task,
+        s.successes,
+        r.episodes,
+        rate(s.success_rate),
+        s.mean_metric
+            .map_or_else(|| "n/a".into(), |m| format!("{m:.3}")),
+        s.mean_call_ms
+            .map_or_else(|| "n/a".into(), |m| format!("{m:.1} ms"))
+    )?;
+    writeln!(
+        text,
+        "events (within {} steps of the env's): precision {}, recall {} ({} hits, {} false, {} missed)",
+        r.event_tolerance,
+        rate(s.event_precision),
+        rate(s.event_recall),
+        s.true_positives,
+        s.false_positives,
+        s.false_negatives
+    )?;
+    if s.episodes_without_events > 0 {
+        writeln!(
+            text,
+            "memory never filled (no accepted event) in {} of {} episodes",
+            s.episodes_without_events, r.episodes
+        )?;
+    }
+    for e in &r.rollouts {
+        let m = &e.event_match;
+        writeln!(
+            text,
+            "  episode {} seed {}: success {} metric {:.3}; env events [{}]; policy [{}]; {} hits {} false {} missed; {}",
+            e.episode,
+            e.seed,
+            e.success,
+            e.metric,
+            e.env_events
+                .iter()
+                .map(|v| format!("{}@{}", v.event, v.frame))
+                .collect::<Vec<_>>()
+                .join(", "),
+            e.policy_events
+                .iter()
+                .map(|v| format!("{}@{}", v.phrase, v.step))
+                .collect::<Vec<_>>()
+                .join(", "),
+            m.true_positives,
+            m.false_positives,
+            m.false_negatives,
+            e.history
+        )?;
+        if let Some(p) = &e.rerun {
+            writeln!(text, "    recording: {}", p.display())?;
+        }
+    }
+    Ok(())
+}
+
 pub fn run_deploy(a: DeployArgs) -> Result<()> {
     let model = PolicyModel::load_on(&a.bundle, a.rtc, &a.device)?;
     // The summary is printed after the report file is written: a reader that closes stdout
@@ -195,32 +278,15 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
                 camera_size: a.camera_size,
                 replan: a.execution_horizon,
                 max_steps: a.max_steps,
+                event_tolerance: a.event_tolerance,
+                rerun: a.rerun.clone(),
+                rerun_episodes: a.rerun_episodes,
                 quiet: a.quiet,
             };
             let eps = run_sim(model, &a.sim, &opts)?;
-            let n = eps.len().max(1) as f64;
-            let succ = eps.iter().filter(|e| e.success).count();
-            writeln!(
-                text,
-                "{task}: success {succ}/{} ({:.1} %), mean metric {:.3}, {:.1} ms per policy call",
-                eps.len(),
-                100.0 * succ as f64 / n,
-                eps.iter().map(|e| e.metric).sum::<f64>() / n,
-                eps.iter().map(|e| e.mean_call_ms).sum::<f64>() / n
-            )?;
-            for e in &eps {
-                writeln!(
-                    text,
-                    "  episode {} seed {}: success {} metric {:.3}; env events [{}]; {}",
-                    e.episode,
-                    e.seed,
-                    e.success,
-                    e.metric,
-                    e.env_events.join(", "),
-                    e.history
-                )?;
-            }
-            serde_json::to_string_pretty(&eps)?
+            let report = SimReport::new(&a.bundle, &opts, eps);
+            sim_summary(&mut text, &report)?;
+            serde_json::to_string_pretty(&report)?
         }
         RobotKind::Xarm6 => {
             let cams = model.cameras().to_vec();

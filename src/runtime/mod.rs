@@ -5,6 +5,7 @@
 //! Depends on `train` (export bundles), `model`, `samples` and, for robots, `robots` and `wire`.
 
 pub mod deploy;
+pub mod events;
 pub mod image;
 pub mod memory;
 pub mod policy;

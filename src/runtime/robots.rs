@@ -1,16 +1,20 @@
 //! The runtime's robots: the xArm6 driver (behind its safety layer) as a [`Robot`] for the
 //! real-time loop, and the robosuite tasks through the sim env server, scored per episode.
 
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{ensure, Context, Result};
 use serde::Serialize;
 
-use super::deploy::{EventLog, Robot};
+use super::deploy::Robot;
+use super::events::{match_events, EventMatch};
 use super::image::Frame;
-use super::policy::{EncoderPath, Observation, PolicyModel, Session};
+use super::policy::{EncoderPath, Observation, PolicyModel, Session, StepOut};
+use crate::policy::bundle::PolicyFile;
 use crate::robots::robosuite::{Image, SimEnvClient};
 use crate::robots::xarm::{gripper, Mode, SafeArm};
+use crate::util::atomic::AtomicFile;
 
 /// xArm6 in servo mode. State and actions in the UniMem xArm layout: x, y, z (mm), roll, pitch,
 /// yaw (deg)[, gripper 0 open .. 1 closed].
@@ -106,7 +110,52 @@ pub struct SimOptions {
     pub replan: usize,
     /// Cap on env steps per episode (default: the task's own).
     pub max_steps: Option<u64>,
+    /// Control steps a policy event may sit from a true event of its name and still match it.
+    pub event_tolerance: usize,
+    /// Folder for one Rerun recording per episode, `episode_NNN.rrd`.
+    pub rerun: Option<PathBuf>,
+    /// How many episodes (the first ones) get a recording.
+    pub rerun_episodes: usize,
     pub quiet: bool,
+}
+
+impl Default for SimOptions {
+    fn default() -> SimOptions {
+        SimOptions {
+            task: String::new(),
+            episodes: 1,
+            seed: 0,
+            camera_size: 128,
+            replan: 5,
+            max_steps: None,
+            event_tolerance: 2,
+            rerun: None,
+            rerun_episodes: 2,
+            quiet: false,
+        }
+    }
+}
+
+/// A true event of a rollout: the env's tracking from privileged state (`envs.Progress`), at
+/// the env step (0-based) whose action produced it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrueEvent {
+    pub event: String,
+    pub frame: i64,
+}
+
+/// An event the policy's memory accepted, at the step of the call that accepted it.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimPolicyEvent {
+    pub step: usize,
+    pub id: i64,
+    /// The bundle's short name (`grab`).
+    pub name: String,
+    /// The History phrase (`grabbed box`): the sim names its events by these.
+    pub phrase: String,
+    pub p: f32,
+    /// The History after this event.
+    pub history: String,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -117,13 +166,113 @@ pub struct SimEpisode {
     pub success: bool,
     pub metric: f64,
     pub details: String,
-    /// Events the env tracked (ground truth).
-    pub env_events: Vec<String>,
+    /// Events the env tracked (ground truth), every one, including those the task does not
+    /// label (PlateRecall's set-aside "placed box").
+    pub env_events: Vec<TrueEvent>,
     /// Events the policy's memory accepted.
-    pub policy_events: Vec<EventLog>,
+    pub policy_events: Vec<SimPolicyEvent>,
+    /// `policy_events` against the `env_events` in the policy's vocabulary.
+    pub event_match: EventMatch,
     pub history: String,
     pub calls: usize,
     pub mean_call_ms: f64,
+    /// This episode's Rerun recording, when one was written.
+    pub rerun: Option<PathBuf>,
+}
+
+/// Totals over a run's episodes. Rates are `None` where their denominator is 0.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimSummary {
+    pub successes: usize,
+    pub success_rate: Option<f64>,
+    pub mean_metric: Option<f64>,
+    pub true_positives: usize,
+    pub false_positives: usize,
+    pub false_negatives: usize,
+    /// Pooled over the episodes: tp / (tp + fp).
+    pub event_precision: Option<f64>,
+    /// Pooled over the episodes: tp / (tp + fn).
+    pub event_recall: Option<f64>,
+    /// Episodes in which the memory never filled (no accepted event).
+    pub episodes_without_events: usize,
+    /// Over all policy calls of the run.
+    pub mean_call_ms: Option<f64>,
+}
+
+impl SimSummary {
+    pub fn of(eps: &[SimEpisode]) -> SimSummary {
+        let n = eps.len();
+        let mean = |sum: f64, den: usize| (den > 0).then(|| sum / den as f64);
+        let successes = eps.iter().filter(|e| e.success).count();
+        let m = eps
+            .iter()
+            .fold(EventMatch::default(), |acc, e| acc.add(&e.event_match));
+        let calls: usize = eps.iter().map(|e| e.calls).sum();
+        SimSummary {
+            successes,
+            success_rate: mean(successes as f64, n),
+            mean_metric: mean(eps.iter().map(|e| e.metric).sum(), n),
+            true_positives: m.true_positives,
+            false_positives: m.false_positives,
+            false_negatives: m.false_negatives,
+            event_precision: m.precision,
+            event_recall: m.recall,
+            episodes_without_events: eps.iter().filter(|e| e.policy_events.is_empty()).count(),
+            mean_call_ms: mean(
+                eps.iter().map(|e| e.mean_call_ms * e.calls as f64).sum(),
+                calls,
+            ),
+        }
+    }
+}
+
+/// What `unimem deploy --robot robosuite --report FILE` writes.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimReport {
+    pub task: String,
+    pub bundle: String,
+    /// Seed of episode 0; episode i uses seed + i.
+    pub seed: i64,
+    pub episodes: usize,
+    pub event_tolerance: usize,
+    pub summary: SimSummary,
+    pub rollouts: Vec<SimEpisode>,
+}
+
+impl SimReport {
+    pub fn new(bundle: &Path, opts: &SimOptions, rollouts: Vec<SimEpisode>) -> SimReport {
+        SimReport {
+            task: opts.task.clone(),
+            bundle: bundle.display().to_string(),
+            seed: opts.seed,
+            episodes: rollouts.len(),
+            event_tolerance: opts.event_tolerance,
+            summary: SimSummary::of(&rollouts),
+            rollouts,
+        }
+    }
+}
+
+/// Scores accepted events against the true ones. The sim names events by the reference LIBERO
+/// phrases, so policy events are compared by their phrase, and only true events whose name is a
+/// phrase of the policy's vocabulary count (the env tracks some the task does not label).
+pub fn score_events(
+    policy: &PolicyFile,
+    accepted: &[SimPolicyEvent],
+    truth: &[TrueEvent],
+    tolerance: usize,
+) -> EventMatch {
+    let known = |n: &str| policy.events.iter().any(|e| e.phrase == n);
+    let t: Vec<(usize, &str)> = truth
+        .iter()
+        .filter(|e| known(&e.event))
+        .map(|e| (e.frame.max(0) as usize, e.event.as_str()))
+        .collect();
+    let p: Vec<(usize, &str)> = accepted
+        .iter()
+        .map(|e| (e.step, e.phrase.as_str()))
+        .collect();
+    match_events(&p, &t, tolerance)
 }
 
 fn frame(i: &Image) -> Frame {
@@ -134,8 +283,170 @@ fn frame(i: &Image) -> Frame {
     }
 }
 
+const ACTION_NAMES: [&str; 7] = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"];
+
+fn entity(parts: &[&str]) -> rerun::EntityPath {
+    rerun::EntityPath::new(
+        parts
+            .iter()
+            .map(|p| rerun::EntityPathPart::new(*p))
+            .collect(),
+    )
+}
+
+/// One episode's Rerun recording on a `step` timeline (env steps). It goes to a temporary file
+/// beside `DIR/episode_NNN.rrd` and is renamed into place by [`EpisodeRecording::finish`]; a
+/// recording dropped unfinished (an error) leaves nothing behind.
+struct EpisodeRecording {
+    rec: rerun::RecordingStream,
+    file: AtomicFile,
+    dest: PathBuf,
+}
+
+impl EpisodeRecording {
+    fn create(dir: &Path, ep: usize, policy: &PolicyFile) -> Result<EpisodeRecording> {
+        let dest = dir.join(format!("episode_{ep:03}.rrd"));
+        let file = AtomicFile::create(&dest)?;
+        let rec = rerun::RecordingStreamBuilder::new("unimem_deploy")
+            .save(file.temp_path())
+            .with_context(|| format!("creating {}", dest.display()))?;
+        rec.log_static(
+            "action",
+            &rerun::SeriesLines::new().with_names(ACTION_NAMES),
+        )?;
+        for e in &policy.events {
+            rec.log_static(
+                entity(&["policy", "p", &e.name]),
+                &rerun::SeriesLines::new().with_names([format!("{} ({})", e.name, e.phrase)]),
+            )?;
+        }
+        rec.log_static(
+            entity(&["policy", "p", "null"]),
+            &rerun::SeriesLines::new().with_names(["null"]),
+        )?;
+        rec.set_time_sequence("step", 0);
+        rec.log("policy/history", &rerun::TextDocument::new("History: none"))?;
+        Ok(EpisodeRecording { rec, file, dest })
+    }
+
+    /// Both cameras of the observation at `step` (before action `step`).
+    fn observation(&self, step: u64, obs: &crate::robots::robosuite::Obs) -> Result<()> {
+        self.rec.set_time_sequence("step", step as i64);
+        for (path, img) in [
+            ("camera/agentview", &obs.image),
+            ("camera/wrist", &obs.wrist_image),
+        ] {
+            self.rec.log(
+                path,
+                &rerun::Image::from_rgb24(img.data.clone(), [img.width as u32, img.height as u32]),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The action executed at `step` (as sent, clipped to [-1, 1]).
+    fn action(&self, step: u64, a: &[f32]) -> Result<()> {
+        self.rec.set_time_sequence("step", step as i64);
+        self.rec.log(
+            "action",
+            &rerun::Scalars::new(a.iter().map(|&x| f64::from(x))),
+        )?;
+        Ok(())
+    }
+
+    /// One policy call at `step`: every event's probability and null's; an accepted event and
+    /// the History after it.
+    fn call(
+        &self,
+        step: u64,
+        policy: &PolicyFile,
+        res: &StepOut,
+        accepted: Option<&SimPolicyEvent>,
+    ) -> Result<()> {
+        self.rec.set_time_sequence("step", step as i64);
+        for e in &policy.events {
+            if let Some(&p) = usize::try_from(e.id).ok().and_then(|i| res.probs.get(i)) {
+                self.rec.log(
+                    entity(&["policy", "p", &e.name]),
+                    &rerun::Scalars::new([f64::from(p)]),
+                )?;
+            }
+        }
+        self.rec.log(
+            entity(&["policy", "p", "null"]),
+            &rerun::Scalars::new([f64::from(res.decision.p_null)]),
+        )?;
+        if let Some(a) = accepted {
+            self.rec.log(
+                "policy/events",
+                &rerun::TextLog::new(format!("{} ({}) p {:.3}", a.name, a.phrase, a.p))
+                    .with_level(rerun::TextLogLevel::INFO),
+            )?;
+            self.rec.log(
+                "policy/history",
+                &rerun::TextDocument::new(a.history.clone()),
+            )?;
+        }
+        Ok(())
+    }
+
+    /// The true events at their frames, the score at the last step; then the file is renamed
+    /// into place.
+    fn finish(self, ep: &SimEpisode, policy: &PolicyFile) -> Result<PathBuf> {
+        let rec = &self.rec;
+        for e in &ep.env_events {
+            rec.set_time_sequence("step", e.frame);
+            let counted = policy.events.iter().any(|x| x.phrase == e.event);
+            let text = if counted {
+                e.event.clone()
+            } else {
+                format!("{} (not in the policy's vocabulary, not scored)", e.event)
+            };
+            rec.log(
+                "env/events",
+                &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::INFO),
+            )?;
+        }
+        rec.set_time_sequence("step", ep.steps as i64);
+        rec.log(
+            "result/success",
+            &rerun::Scalars::new([if ep.success { 1.0 } else { 0.0 }]),
+        )?;
+        rec.log("result/metric", &rerun::Scalars::new([ep.metric]))?;
+        let m = &ep.event_match;
+        let rate = |r: Option<f64>| r.map_or("n/a".to_string(), |v| format!("{v:.3}"));
+        rec.log(
+            "result/summary",
+            &rerun::TextLog::new(format!(
+                "success {} metric {:.3}; events tp {} fp {} fn {} (precision {}, recall {}); {}",
+                ep.success,
+                ep.metric,
+                m.true_positives,
+                m.false_positives,
+                m.false_negatives,
+                rate(m.precision),
+                rate(m.recall),
+                ep.history
+            ))
+            .with_level(rerun::TextLogLevel::INFO),
+        )?;
+        rec.log(
+            "result/details",
+            &rerun::TextDocument::new(ep.details.clone()),
+        )?;
+        let EpisodeRecording { rec, file, dest } = self;
+        rec.flush_blocking()
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", dest.display()))?;
+        // the last handle: dropping it ends the file sink, which writes the footer
+        drop(rec);
+        file.commit()?;
+        Ok(dest)
+    }
+}
+
 /// Runs `episodes` rollouts of a robosuite task through `python -m unimem_sim serve-env` at
-/// `addr`, with the memory loop in this process, and scores each with the task's own rules.
+/// `addr`, with the memory loop in this process, and scores each with the task's own rules and
+/// its accepted events against the env's true ones.
 pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result<Vec<SimEpisode>> {
     let mut env = SimEnvClient::connect(addr).with_context(|| format!("connecting to the sim env server at {addr} (start it with `sim/.venv/bin/python -m unimem_sim serve-env`)"))?;
     ensure!(
@@ -160,6 +471,10 @@ pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result
     let mut session = Session::new(model.clone(), EncoderPath::Cached, 0)?;
     for ep in 0..opts.episodes {
         let seed = opts.seed + ep as i64;
+        let rrd = match &opts.rerun {
+            Some(dir) if ep < opts.rerun_episodes => Some(EpisodeRecording::create(dir, ep, p)?),
+            _ => None,
+        };
         let r = env.reset(&opts.task, seed, opts.camera_size)?;
         session.reset()?;
         let max = opts.max_steps.map_or(r.max_steps, |m| m.min(r.max_steps));
@@ -168,6 +483,9 @@ pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result
         let mut calls = 0usize;
         let mut ms = 0.0;
         let mut events = Vec::new();
+        if let Some(rrd) = &rrd {
+            rrd.observation(0, &obs)?;
+        }
         while step < max {
             let o = Observation {
                 frames: vec![frame(&obs.image), frame(&obs.wrist_image)],
@@ -179,51 +497,79 @@ pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result
                 .with_context(|| format!("episode {ep}, step {step}"))?;
             calls += 1;
             ms += res.timing.total_ms;
-            if let Some(id) = res.decision.accepted {
-                let name = p.event_name(id).to_string();
-                if !opts.quiet {
-                    eprintln!(
-                        "episode {ep} step {step}: event {name} -> {}",
-                        session.memory.history_string()
-                    );
-                }
-                events.push(EventLog {
+            let accepted = res.decision.accepted.map(|id| {
+                let e = p.events.iter().find(|e| e.id == id);
+                SimPolicyEvent {
                     step: step as usize,
                     id,
-                    name,
+                    name: p.event_name(id).to_string(),
+                    phrase: e.map_or(String::new(), |e| e.phrase.clone()),
                     p: res.decision.best.map_or(0.0, |b| b.1),
                     history: session.memory.history_string(),
-                });
+                }
+            });
+            if let Some(rrd) = &rrd {
+                rrd.call(step, p, &res, accepted.as_ref())?;
+            }
+            if let Some(e) = accepted {
+                if !opts.quiet {
+                    eprintln!(
+                        "episode {ep} step {step}: event {} (p {:.2}) -> {}",
+                        e.name, e.p, e.history
+                    );
+                }
+                events.push(e);
             }
             for a in res.actions.chunks(p.action_dim).take(opts.replan.max(1)) {
                 if step >= max {
                     break;
                 }
                 let clipped: Vec<f32> = a.iter().map(|x| x.clamp(-1.0, 1.0)).collect();
+                if let Some(rrd) = &rrd {
+                    rrd.action(step, &clipped)?;
+                }
                 obs = env.step(&clipped)?.obs;
                 step += 1;
+                if let Some(rrd) = &rrd {
+                    rrd.observation(step, &obs)?;
+                }
             }
         }
         let sc = env.score()?;
+        let env_events: Vec<TrueEvent> = sc
+            .events
+            .iter()
+            .map(|e| TrueEvent {
+                event: e.event.clone(),
+                frame: e.frame,
+            })
+            .collect();
+        let event_match = score_events(p, &events, &env_events, opts.event_tolerance);
         if !opts.quiet {
             eprintln!(
-                "episode {ep} (seed {seed}): success {} metric {:.3} after {step} steps",
-                sc.success, sc.metric
+                "episode {ep} (seed {seed}): success {} metric {:.3} after {step} steps; events tp {} fp {} fn {}",
+                sc.success, sc.metric, event_match.true_positives, event_match.false_positives, event_match.false_negatives
             );
         }
-        out.push(SimEpisode {
+        let mut e = SimEpisode {
             episode: ep,
             seed,
             steps: step,
             success: sc.success,
             metric: sc.metric,
             details: sc.details,
-            env_events: sc.events.iter().map(|e| e.event.clone()).collect(),
+            env_events,
             policy_events: events,
+            event_match,
             history: session.memory.history_string(),
             calls,
             mean_call_ms: ms / calls.max(1) as f64,
-        });
+            rerun: None,
+        };
+        if let Some(rrd) = rrd {
+            e.rerun = Some(rrd.finish(&e, p)?);
+        }
+        out.push(e);
     }
     let _ = env.close();
     Ok(out)
