@@ -1,5 +1,6 @@
 //! pi0.5 safetensors checkpoints: the openpi PyTorch key layout and lerobot's `model.`-prefixed
-//! one, F32/BF16/F16/F64 on disk, f32 in memory.
+//! one, F32/BF16/F16/F64 on disk. Files are memory-mapped; F32, BF16 and F16 tensors stay in
+//! their stored dtype (zero-copy views of the map), F64 becomes f32.
 //!
 //! The key table: every parameter is named by its openpi key (`Pi05Config::specs`), built from
 //! the prefixes below; a layout maps an openpi key to the stored one; `ALIASES` lists other
@@ -8,8 +9,8 @@
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
-use burn::tensor::Device;
+use anyhow::{bail, ensure, Context, Result};
+use burn::tensor::{AllocationProperty, Bytes, DType, Device, TensorData};
 use safetensors::{Dtype, SafeTensors};
 
 use super::pi05::{Pi05, Pi05Config};
@@ -165,31 +166,73 @@ pub fn glob_match(pat: &str, s: &str) -> bool {
     true
 }
 
-fn to_f32(dtype: Dtype, bytes: &[u8]) -> Option<Vec<f32>> {
-    Some(match dtype {
-        Dtype::F32 => bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-        Dtype::BF16 => bytes
-            .chunks_exact(2)
-            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        Dtype::F16 => bytes
-            .chunks_exact(2)
-            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        Dtype::F64 => bytes
+/// The dtype a stored float tensor keeps in memory; F64 is narrowed to f32 on load.
+fn held_dtype(dtype: Dtype) -> Option<DType> {
+    match dtype {
+        Dtype::F32 => Some(DType::F32),
+        Dtype::BF16 => Some(DType::BF16),
+        Dtype::F16 => Some(DType::F16),
+        Dtype::F64 => Some(DType::F32),
+        _ => None,
+    }
+}
+
+/// Host data of one stored tensor in the dtype it keeps in memory (F32, BF16 and F16 as
+/// stored, F64 as f32). With `mapped` (the whole file, memory-mapped) the data is a zero-copy
+/// view of the file when its offset suits the element type; otherwise the bytes are copied.
+fn tensor_data(
+    view: &safetensors::tensor::TensorView<'_>,
+    mapped: Option<&bytes::Bytes>,
+) -> Option<TensorData> {
+    let held = held_dtype(view.dtype())?;
+    let shape = view.shape().to_vec();
+    let raw = view.data();
+    if view.dtype() == Dtype::F64 {
+        let v: Vec<f32> = raw
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]) as f32)
-            .collect(),
-        _ => return None,
-    })
+            .collect();
+        return Some(TensorData::new(v, shape));
+    }
+    let elem = held.size();
+    if let Some(file) = mapped {
+        let at = raw.as_ptr() as usize - file.as_ptr() as usize;
+        // the map starts on a page boundary, so the address alignment is the offset's
+        if (raw.as_ptr() as usize).is_multiple_of(elem) {
+            let view = file.slice(at..at + raw.len());
+            let bytes = Bytes::from_shared(view, AllocationProperty::File);
+            return Some(TensorData::from_bytes(bytes, shape, held));
+        }
+    }
+    Some(TensorData::from_bytes_vec(raw.to_vec(), shape, held))
 }
 
 /// Reads the tensors named by `specs` from safetensors bytes; all key problems in one error.
+/// The tensors keep their stored dtype (bf16 stays bf16; see [`Weights::stored`]); the bytes
+/// are copied. [`read_weights`] memory-maps a file instead.
 pub fn read_weights_from_bytes(
     bytes: &[u8],
+    name: &str,
+    specs: &[ParamSpec],
+    opts: &LoadOptions,
+) -> Result<(Weights, LoadReport)> {
+    read_weights_impl(bytes, None, name, specs, opts)
+}
+
+/// Like [`read_weights_from_bytes`] on a memory-mapped file ([`map_file`]): the tensors are
+/// zero-copy views of the map (which they keep alive), so the file's pages are the weights.
+pub fn read_weights_mapped(
+    file: &bytes::Bytes,
+    name: &str,
+    specs: &[ParamSpec],
+    opts: &LoadOptions,
+) -> Result<(Weights, LoadReport)> {
+    read_weights_impl(file, Some(file), name, specs, opts)
+}
+
+fn read_weights_impl(
+    bytes: &[u8],
+    mapped: Option<&bytes::Bytes>,
     name: &str,
     specs: &[ParamSpec],
     opts: &LoadOptions,
@@ -246,8 +289,10 @@ pub fn read_weights_from_bytes(
                 .push((key.clone(), view.shape().to_vec(), spec.shape.clone()));
             continue;
         }
-        match to_f32(view.dtype(), view.data()) {
-            Some(data) => w.insert(spec.key.clone(), spec.shape.clone(), data),
+        match tensor_data(&view, mapped) {
+            Some(data) => {
+                w.stored.insert(spec.key.clone(), data);
+            }
             None => err
                 .bad_dtype
                 .push((key.clone(), format!("{:?}", view.dtype()))),
@@ -274,14 +319,34 @@ pub fn read_weights_from_bytes(
     Ok((w, report))
 }
 
+/// The file memory-mapped read-only, as shared bytes that tensors can borrow from.
+///
+/// The file must not be changed while it is mapped (a truncated or rewritten checkpoint under a
+/// running model is undefined behaviour, as with every memory-mapped loader): write new
+/// checkpoints to a new file and rename it into place.
+pub fn map_file(path: &Path) -> Result<bytes::Bytes> {
+    struct Map(memmap2::Mmap);
+    impl AsRef<[u8]> for Map {
+        fn as_ref(&self) -> &[u8] {
+            &self.0
+        }
+    }
+    let f = std::fs::File::open(path)
+        .with_context(|| format!("reading checkpoint {}", path.display()))?;
+    // SAFETY: read-only map of a file we do not write; see the contract above.
+    let map = unsafe { memmap2::Mmap::map(&f) }
+        .with_context(|| format!("memory-mapping checkpoint {}", path.display()))?;
+    Ok(bytes::Bytes::from_owner(Map(map)))
+}
+
+/// Reads a checkpoint through a memory map ([`read_weights_mapped`]).
 pub fn read_weights(
     path: &Path,
     specs: &[ParamSpec],
     opts: &LoadOptions,
 ) -> Result<(Weights, LoadReport)> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("reading checkpoint {}", path.display()))?;
-    read_weights_from_bytes(&bytes, &path.display().to_string(), specs, opts)
+    let file = map_file(path)?;
+    read_weights_mapped(&file, &path.display().to_string(), specs, opts)
 }
 
 /// Loads a pi0.5 model; key problems are one [`KeyMapError`] listing every key.
@@ -316,6 +381,29 @@ pub fn weights_to_bytes(
         };
         bufs.insert(layout.stored_key(k), (shape.clone(), bytes));
     }
+    for (k, data) in &w.stored {
+        let shape = data.shape().to_vec();
+        let bytes: Vec<u8> = match (dtype, data.dtype()) {
+            (StoreDtype::F32, DType::F32) | (StoreDtype::BF16, DType::BF16) => {
+                data.as_bytes().to_vec()
+            }
+            _ => {
+                let v = data
+                    .clone()
+                    .convert::<f32>()
+                    .try_into_vec::<f32>()
+                    .map_err(|e| anyhow::anyhow!("tensor {k}: {e:?}"))?;
+                match dtype {
+                    StoreDtype::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    StoreDtype::BF16 => v
+                        .iter()
+                        .flat_map(|x| half::bf16::from_f32(*x).to_le_bytes())
+                        .collect(),
+                }
+            }
+        };
+        bufs.insert(layout.stored_key(k), (shape, bytes));
+    }
     let st_dtype = match dtype {
         StoreDtype::F32 => Dtype::F32,
         StoreDtype::BF16 => Dtype::BF16,
@@ -337,13 +425,110 @@ pub fn save_weights(path: &Path, w: &Weights, layout: KeyLayout, dtype: StoreDty
 pub fn save_pi05(model: &Pi05, path: &Path, layout: KeyLayout, dtype: StoreDtype) -> Result<()> {
     let w = model.export()?;
     let expected = model.cfg.specs().len();
-    if w.map.len() != expected {
+    if w.len() != expected {
         bail!(
             "export produced {} tensors, the key table has {expected}",
-            w.map.len()
+            w.len()
         );
     }
     save_weights(path, &w, layout, dtype)
+}
+
+/// Values generated per piece by [`write_random_checkpoint`] (and the pieces in flight at once).
+const RANDOM_PIECE: usize = 1 << 20;
+const RANDOM_PIECES_IN_FLIGHT: usize = 16;
+
+/// Writes the seeded random init of `specs` ([`Weights::random`], the values of
+/// `Pi05::random(cfg, seed)`) as a safetensors checkpoint in `layout` and `dtype`, tensor by
+/// tensor, without holding the weights: memory stays at a few pieces of 1 Mi values, so a
+/// full-size pi0.5 (3.4 B parameters) can be written on a small machine. Pieces are generated
+/// in parallel; the file is the same for any thread count. Returns the bytes written.
+pub fn write_random_checkpoint(
+    path: &Path,
+    specs: &[ParamSpec],
+    seed: u64,
+    layout: KeyLayout,
+    dtype: StoreDtype,
+) -> Result<u64> {
+    write_random_checkpoint_in(path, specs, seed, layout, dtype, RANDOM_PIECE)
+}
+
+/// [`write_random_checkpoint`] with the piece size as a parameter (tests use small pieces).
+pub fn write_random_checkpoint_in(
+    path: &Path,
+    specs: &[ParamSpec],
+    seed: u64,
+    layout: KeyLayout,
+    dtype: StoreDtype,
+    piece: usize,
+) -> Result<u64> {
+    use rayon::prelude::*;
+    use std::io::Write;
+    ensure!(piece > 0, "piece size must be > 0");
+    let (name, width) = match dtype {
+        StoreDtype::F32 => ("F32", 4usize),
+        StoreDtype::BF16 => ("BF16", 2usize),
+    };
+    // the tensors in key order, as safetensors' own writer lays out one-dtype files
+    let mut order: Vec<(String, &ParamSpec)> = specs
+        .iter()
+        .map(|s| (layout.stored_key(&s.key), s))
+        .collect();
+    order.sort_by(|a, b| a.0.cmp(&b.0));
+    for w in order.windows(2) {
+        ensure!(w[0].0 != w[1].0, "duplicate key {}", w[0].0);
+    }
+    let mut header = serde_json::Map::new();
+    let mut at = 0usize;
+    for (key, spec) in &order {
+        let end = at + spec.numel() * width;
+        header.insert(
+            key.clone(),
+            serde_json::json!({"dtype": name, "shape": spec.shape, "data_offsets": [at, end]}),
+        );
+        at = end;
+    }
+    let mut text = serde_json::to_string(&header)?;
+    // the data starts 8-byte aligned (safetensors pads the header with spaces)
+    while (8 + text.len()) % 8 != 0 {
+        text.push(' ');
+    }
+    let tmp = path.with_extension("safetensors.partial");
+    let write = || -> Result<u64> {
+        let f = std::fs::File::create(&tmp)?;
+        let mut out = std::io::BufWriter::with_capacity(1 << 22, f);
+        out.write_all(&(text.len() as u64).to_le_bytes())?;
+        out.write_all(text.as_bytes())?;
+        for (_, spec) in &order {
+            let n = spec.numel();
+            let starts: Vec<usize> = (0..n).step_by(piece).collect();
+            for group in starts.chunks(RANDOM_PIECES_IN_FLIGHT) {
+                let bufs: Vec<Vec<u8>> = group
+                    .par_iter()
+                    .map(|&start| {
+                        let mut v = vec![0f32; piece.min(n - start)];
+                        super::weights::random_values(spec, seed, start, &mut v);
+                        match dtype {
+                            StoreDtype::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                            StoreDtype::BF16 => v
+                                .iter()
+                                .flat_map(|x| half::bf16::from_f32(*x).to_le_bytes())
+                                .collect(),
+                        }
+                    })
+                    .collect();
+                for b in bufs {
+                    out.write_all(&b)?;
+                }
+            }
+        }
+        out.flush()?;
+        Ok(8 + text.len() as u64 + at as u64)
+    };
+    let n = write().with_context(|| format!("writing checkpoint {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(n)
 }
 
 #[cfg(test)]

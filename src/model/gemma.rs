@@ -4,10 +4,10 @@
 
 use anyhow::{ensure, Result};
 use burn::module::{Module, Param};
-use burn::tensor::{Device, Int, Tensor};
+use burn::tensor::{DType, Device, Int, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::layers::{gelu_tanh, split_heads, GemmaRmsNorm, Linear, Rope};
+use super::layers::{cast_to, gelu_tanh, split_heads, GemmaRmsNorm, Linear, Rope};
 use super::weights::{ParamKind, Specs, Weights};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -198,7 +198,12 @@ pub struct GemmaLayer {
 
 #[derive(Module, Debug)]
 pub struct Gemma {
+    /// `[vocab, width]`, in the compute dtype or narrower (then `embed_compute` is set).
     pub embed: Param<Tensor<2>>,
+    /// Dtype the looked-up rows are cast to when the table is stored narrower (bf16 table, f32
+    /// compute); `None` = the table's dtype.
+    #[module(skip)]
+    pub embed_compute: Option<DType>,
     pub layers: Vec<GemmaLayer>,
     pub norm: GemmaRmsNorm,
     #[module(skip)]
@@ -213,11 +218,12 @@ impl Gemma {
         device: &Device,
     ) -> Result<Self> {
         cfg.validate()?;
-        let embed = Param::from_tensor(w.tensor_compute::<2>(
+        let (embed, embed_compute) = w.tensor_stored::<2>(
             &format!("{prefix}.embed_tokens.weight"),
             [cfg.vocab, cfg.width],
             device,
-        )?);
+        )?;
+        let embed = Param::from_tensor(embed);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
             let l = format!("{prefix}.layers.{i}");
@@ -235,6 +241,7 @@ impl Gemma {
         let norm = w.rms(&format!("{prefix}.norm"), cfg.width, cfg.eps, device)?;
         Ok(Self {
             embed,
+            embed_compute,
             layers,
             norm,
             cfg: cfg.clone(),
@@ -257,10 +264,11 @@ impl Gemma {
     pub fn embed_tokens(&self, ids: Tensor<2, Int>) -> Tensor<3> {
         let [b, l] = ids.dims();
         let w = self.cfg.width;
-        self.embed
-            .val()
-            .select(0, ids.reshape([b * l]))
-            .reshape([b, l, w])
-            .mul_scalar((w as f32).sqrt())
+        let rows = self.embed.val().select(0, ids.reshape([b * l]));
+        let rows = match self.embed_compute {
+            Some(dt) => cast_to(rows, dt),
+            None => rows,
+        };
+        rows.reshape([b, l, w]).mul_scalar((w as f32).sqrt())
     }
 }

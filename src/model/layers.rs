@@ -15,16 +15,40 @@ pub const MASK_VALUE: f32 = -2.381_976_3e38;
 #[derive(Module, Debug)]
 pub struct Linear {
     pub weight: Param<Tensor<2>>,
+    /// In the compute dtype.
     pub bias: Option<Param<Tensor<1>>>,
+    /// Compute dtype when it differs from the stored weight's (a bf16 checkpoint kept bf16 in
+    /// memory and run in f32): the weight is cast per call, so only this layer's wider copy
+    /// exists at a time. `None` = compute in the weight's dtype.
+    #[module(skip)]
+    pub compute: Option<DType>,
 }
 
 impl Linear {
-    /// The input is cast to the weight's dtype; the output has that dtype.
+    /// The dtype `forward` computes and returns in.
+    pub fn compute_dtype(&self) -> DType {
+        self.compute.unwrap_or_else(|| self.weight.val().dtype())
+    }
+
+    /// The weight `[in, out]` in the compute dtype (a cast copy when stored narrower).
+    ///
+    /// The copy is made in the checkpoint's `[out, in]` order and viewed transposed, the layout
+    /// a weight loaded in the compute dtype has, so both give the same matmul bit for bit.
+    pub fn weight_compute(&self) -> Tensor<2> {
+        let w = self.weight.val();
+        match self.compute {
+            Some(dt) if w.dtype() != dt => w.transpose().cast(dt).transpose(),
+            _ => w,
+        }
+    }
+
+    /// The input (and a narrower stored weight) are cast to the compute dtype; the output has
+    /// that dtype.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let dims = x.dims();
         let d_in = dims[D - 1];
         let n: usize = dims[..D - 1].iter().product();
-        let w = self.weight.val();
+        let w = self.weight_compute();
         let x = cast_to(x, w.dtype());
         let d_out = w.dims()[1];
         let mut y = x.reshape([n, d_in]).matmul(w);

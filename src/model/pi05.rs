@@ -706,7 +706,7 @@ impl Pi05 {
 
     /// Dtype of the linear layers (f32 unless built with `Weights::compute`).
     pub fn compute_dtype(&self) -> burn::tensor::DType {
-        self.expert.action_in.weight.val().dtype()
+        self.expert.action_in.compute_dtype()
     }
 }
 

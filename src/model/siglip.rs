@@ -169,6 +169,7 @@ impl Siglip {
         let patch = Linear {
             weight: Param::from_tensor(kernel.reshape([d, 3 * p * p]).transpose()),
             bias: Some(bias),
+            compute: None,
         };
         let pos = Param::from_tensor(w.tensor::<2>(
             &format!("{prefix}.embeddings.position_embedding.weight"),
@@ -241,7 +242,7 @@ impl Siglip {
         let x = self.patch.forward(patches) + self.pos.val().unsqueeze::<3>();
         // the blocks run in the dtype of their weights (patch and position embedding stay f32)
         let mut x = match self.layers.first() {
-            Some(l) => cast_to(x, l.q.weight.val().dtype()),
+            Some(l) => cast_to(x, l.q.compute_dtype()),
             None => x,
         };
         for l in &self.layers {

@@ -122,7 +122,7 @@ pub fn embed_patches(siglip: &Siglip, images: Tensor<4>) -> Tensor<3> {
         .reshape([n, gh * gw, c * p * p]);
     let x = siglip.patch.forward(patches) + siglip.pos.val().unsqueeze::<3>();
     match siglip.layers.first() {
-        Some(l) => cast_to(x, l.q.weight.val().dtype()),
+        Some(l) => cast_to(x, l.q.compute_dtype()),
         None => x,
     }
 }
@@ -151,10 +151,10 @@ pub fn mlp(l: &SiglipLayer, x: Tensor<3>) -> Tensor<3> {
 /// `Wk·pe(d)`, `Wv·pe(d)` for `d = 0..n` (no bias: the bias is already in `k`, `v`), `[n, D]`.
 pub fn pe_kv(l: &SiglipLayer, n: usize, base: f64, device: &Device) -> (Tensor<2>, Tensor<2>) {
     let d = l.q.d_in();
-    let pe = cast_to(sine_table(n, d, base, device), l.k.weight.val().dtype());
+    let pe = cast_to(sine_table(n, d, base, device), l.k.compute_dtype());
     (
-        pe.clone().matmul(l.k.weight.val()),
-        pe.matmul(l.v.weight.val()),
+        pe.clone().matmul(l.k.weight_compute()),
+        pe.matmul(l.v.weight_compute()),
     )
 }
 
@@ -164,7 +164,7 @@ fn temporal_out(l: &SiglipLayer, a: Tensor<3>, attn: TemporalAttn) -> Tensor<3> 
         TemporalAttn::Plain => l.o.forward(a),
         TemporalAttn::Delta => {
             let [m, s, d] = a.dims();
-            let w = l.o.weight.val();
+            let w = l.o.weight_compute();
             cast_to(a, w.dtype())
                 .reshape([m * s, d])
                 .matmul(w)

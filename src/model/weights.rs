@@ -7,11 +7,11 @@ use std::collections::BTreeMap;
 
 use anyhow::{bail, Context, Result};
 use burn::module::Param;
-use burn::tensor::{Device, FloatDType, Tensor, TensorData};
+use burn::tensor::{DType, Device, FloatDType, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::layers::{GemmaRmsNorm, LayerNorm, Linear};
+use super::layers::{cast_to, GemmaRmsNorm, LayerNorm, Linear};
 use crate::util::tensor_io::host_f32;
 
 /// What a parameter is; decides the random init and the transposition on load/save.
@@ -73,12 +73,18 @@ impl Specs {
     }
 }
 
-/// Host tensors by checkpoint key, f32, PyTorch layout.
+/// Host tensors by checkpoint key, PyTorch layout: f32 in `map` (random init, exports,
+/// tests), or in their stored dtype in `stored` (checkpoints).
 #[derive(Clone, Debug, Default)]
 pub struct Weights {
     pub map: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    /// Tensors as a checkpoint stores them (f32, bf16 or f16), often zero-copy views of a
+    /// memory-mapped file (`checkpoint::read_weights`). Looked up after `map`.
+    pub stored: BTreeMap<String, TensorData>,
     /// Compute dtype for linear layers and the token embedding (`None` = f32). Norms, the
-    /// patch embedding and the position embedding stay f32, as in openpi.
+    /// patch embedding and the position embedding stay f32, as in openpi. Linear weights and
+    /// the embedding stored narrower than this (a bf16 checkpoint run in f32) stay in their
+    /// stored dtype and are cast per call (`Linear::compute`).
     pub compute: Option<FloatDType>,
 }
 
@@ -87,37 +93,103 @@ impl Weights {
         self.map.insert(key.into(), (shape, data));
     }
 
-    /// Removes and returns a tensor, checking its shape.
-    pub fn take(&mut self, key: &str, shape: &[usize]) -> Result<(Vec<usize>, Vec<f32>)> {
-        let (s, d) = self
-            .map
-            .remove(key)
-            .with_context(|| format!("missing weight `{key}`"))?;
-        if s != shape {
-            bail!("weight `{key}` has shape {s:?}, expected {shape:?}");
-        }
-        Ok((s, d))
+    /// Whether `key` is held (in either table).
+    pub fn contains(&self, key: &str) -> bool {
+        self.map.contains_key(key) || self.stored.contains_key(key)
     }
 
+    /// Number of tensors held (both tables).
+    pub fn len(&self) -> usize {
+        self.map.len() + self.stored.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Removes and returns a tensor as host data in its held dtype, checking its shape.
+    pub fn take_data(&mut self, key: &str, shape: &[usize]) -> Result<TensorData> {
+        if let Some((s, d)) = self.map.remove(key) {
+            if s != shape {
+                bail!("weight `{key}` has shape {s:?}, expected {shape:?}");
+            }
+            return Ok(TensorData::new(d, s));
+        }
+        let d = self
+            .stored
+            .remove(key)
+            .with_context(|| format!("missing weight `{key}`"))?;
+        if d.shape().as_slice() != shape {
+            bail!(
+                "weight `{key}` has shape {:?}, expected {shape:?}",
+                d.shape().as_slice()
+            );
+        }
+        Ok(d)
+    }
+
+    /// Removes and returns a tensor as f32 host values, checking its shape.
+    pub fn take(&mut self, key: &str, shape: &[usize]) -> Result<(Vec<usize>, Vec<f32>)> {
+        let d = self.take_data(key, shape)?;
+        let v = d
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| anyhow::anyhow!("weight `{key}`: {e:?}"))?;
+        Ok((shape.to_vec(), v))
+    }
+
+    /// The tensor in its held dtype (no conversion: bf16 stays bf16).
+    fn tensor_held<const D: usize>(
+        &mut self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Result<Tensor<D>> {
+        let d = self.take_data(key, &shape)?;
+        let dt = d.dtype();
+        Ok(Tensor::from_data(d, (device, dt)))
+    }
+
+    /// The tensor in f32.
     pub fn tensor<const D: usize>(
         &mut self,
         key: &str,
         shape: [usize; D],
         device: &Device,
     ) -> Result<Tensor<D>> {
-        let (s, d) = self.take(key, &shape)?;
-        Ok(Tensor::from_data(TensorData::new(d, s), device))
+        Ok(cast_to(self.tensor_held(key, shape, device)?, DType::F32))
     }
 
-    /// Like [`Weights::tensor`], cast to the compute dtype.
+    /// The tensor for a compute-dtype parameter and the `Linear::compute` override: a tensor
+    /// stored narrower than the compute dtype stays as stored (`Some(compute)` is returned), a
+    /// wider one is cast to the compute dtype (`None`).
+    pub fn tensor_stored<const D: usize>(
+        &mut self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Result<(Tensor<D>, Option<DType>)> {
+        let t = self.tensor_held(key, shape, device)?;
+        let want: DType = self.compute.map_or(DType::F32, DType::from);
+        let have = t.dtype();
+        Ok(if have == want {
+            (t, None)
+        } else if have.size() < want.size() {
+            (t, Some(want))
+        } else {
+            (t.cast(want), None)
+        })
+    }
+
+    /// Like [`Weights::tensor`], in the compute dtype.
     pub fn tensor_compute<const D: usize>(
         &mut self,
         key: &str,
         shape: [usize; D],
         device: &Device,
     ) -> Result<Tensor<D>> {
-        let t = self.tensor(key, shape, device)?;
-        Ok(match self.compute {
+        let (t, up) = self.tensor_stored(key, shape, device)?;
+        Ok(match up {
             Some(dt) => t.cast(dt),
             None => t,
         })
@@ -135,7 +207,8 @@ impl Weights {
         bias: bool,
         device: &Device,
     ) -> Result<Linear> {
-        let w = self.tensor_compute::<2>(&format!("{prefix}.weight"), [d_out, d_in], device)?;
+        let (w, compute) =
+            self.tensor_stored::<2>(&format!("{prefix}.weight"), [d_out, d_in], device)?;
         let bias = if bias {
             Some(Param::from_tensor(self.tensor_compute::<1>(
                 &format!("{prefix}.bias"),
@@ -148,6 +221,7 @@ impl Weights {
         Ok(Linear {
             weight: Param::from_tensor(w.transpose()),
             bias,
+            compute,
         })
     }
 
@@ -212,30 +286,38 @@ impl Weights {
     pub fn random(specs: &[ParamSpec], seed: u64) -> Self {
         let mut w = Weights::default();
         for s in specs {
-            let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed;
-            for byte in s.key.bytes() {
-                h ^= byte as u64;
-                h = h.wrapping_mul(0x100_0000_01b3);
-            }
-            let mut rng = ChaCha8Rng::seed_from_u64(h);
-            let n = s.numel();
-            let (mean, std) = match s.kind {
-                ParamKind::LinearWeight => (0.0, 1.0 / (s.shape[1] as f64).sqrt()),
-                ParamKind::Raw => {
-                    let fan_in: usize = s.shape.iter().skip(1).product::<usize>().max(1);
-                    (0.0, 1.0 / (fan_in as f64).sqrt())
-                }
-                ParamKind::Bias => (0.0, 0.05),
-                ParamKind::NormWeight => (0.0, 0.1),
-                ParamKind::LayerNormWeight => (1.0, 0.1),
-                ParamKind::Embedding => (0.0, 0.5),
-            };
-            let data = (0..n)
-                .map(|_| (mean + std * normal(&mut rng)) as f32)
-                .collect();
+            let mut data = vec![0f32; s.numel()];
+            random_values(s, seed, 0, &mut data);
             w.insert(s.key.clone(), s.shape.clone(), data);
         }
         w
+    }
+}
+
+/// Values `start..start + out.len()` of the random init of `spec` ([`Weights::random`]'s
+/// stream), so that a tensor can be generated in pieces (and in parallel) without holding it.
+pub fn random_values(spec: &ParamSpec, seed: u64, start: usize, out: &mut [f32]) {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325 ^ seed;
+    for byte in spec.key.bytes() {
+        h ^= byte as u64;
+        h = h.wrapping_mul(0x100_0000_01b3);
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(h);
+    // each value draws two u64 (four 32-bit words) in `normal`
+    rng.set_word_pos(4 * start as u128);
+    let (mean, std) = match spec.kind {
+        ParamKind::LinearWeight => (0.0, 1.0 / (spec.shape[1] as f64).sqrt()),
+        ParamKind::Raw => {
+            let fan_in: usize = spec.shape.iter().skip(1).product::<usize>().max(1);
+            (0.0, 1.0 / (fan_in as f64).sqrt())
+        }
+        ParamKind::Bias => (0.0, 0.05),
+        ParamKind::NormWeight => (0.0, 0.1),
+        ParamKind::LayerNormWeight => (1.0, 0.1),
+        ParamKind::Embedding => (0.0, 0.5),
+    };
+    for v in out.iter_mut() {
+        *v = (mean + std * normal(&mut rng)) as f32;
     }
 }
 

@@ -1,7 +1,8 @@
 //! Policy bundles: what `train::export` writes and the runtime loads. A folder with the merged
 //! weights, the model config, the tokenizer, the policy settings (task vocabulary, History format,
 //! norm stats, cameras, image size, K, event threshold) and a manifest with SHA-256 of every file.
-//! Loading checks it all.
+//! Loading checks it all. The weights file is memory-mapped (hashed from the map and loaded as
+//! views of it, in its stored dtype).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -12,13 +13,13 @@ use serde::{Deserialize, Serialize};
 
 use super::net::Net;
 use super::preprocess::{Norm, Preprocess};
-use crate::model::checkpoint::{read_weights_from_bytes, LoadOptions};
+use crate::model::checkpoint::{map_file, read_weights_mapped, LoadOptions};
 use crate::model::event_head::{EventHead, EventHeadConfig};
 use crate::model::prompt::PromptBuilder;
 use crate::model::video::VideoConfig;
 use crate::model::{Pi05, Pi05Config};
 use crate::samples::Mode;
-use crate::util::hash::{hash_file, FileHash};
+use crate::util::hash::{hash_file, sha256_hex, FileHash};
 
 pub const BUNDLE_FORMAT: &str = "unimem-bundle/1";
 pub const WEIGHTS: &str = "model.safetensors";
@@ -111,7 +112,15 @@ pub fn write(out: &Path, overwrite: bool, parts: &BundleParts) -> Result<()> {
         serde_json::to_string_pretty(&parts.policy)?,
     )?;
     let mut files = BTreeMap::new();
-    for f in [WEIGHTS, MODEL_CONFIG, TOKENIZER, POLICY] {
+    // the weights are hashed from memory, not read back (a full-size file is many GB)
+    files.insert(
+        WEIGHTS.to_string(),
+        FileHash {
+            sha256: sha256_hex(&parts.weights),
+            bytes: parts.weights.len() as u64,
+        },
+    );
+    for f in [MODEL_CONFIG, TOKENIZER, POLICY] {
         files.insert(f.to_string(), hash_file(&dir.join(f))?);
     }
     let manifest = Manifest {
@@ -151,6 +160,9 @@ impl Bundle {
             mp.display(),
             manifest.format
         );
+        // The weights are memory-mapped once: hashed from the map, then loaded as views of it.
+        let wp = dir.join(WEIGHTS);
+        let mut weights_map = None;
         for f in [WEIGHTS, MODEL_CONFIG, TOKENIZER, POLICY] {
             let want = manifest
                 .files
@@ -158,7 +170,17 @@ impl Bundle {
                 .with_context(|| format!("{}: lists no {f}", mp.display()))?;
             let p = dir.join(f);
             ensure!(p.is_file(), "{}: missing", p.display());
-            let have = hash_file(&p)?;
+            let have = if f == WEIGHTS {
+                let map = map_file(&p).with_context(|| format!("{}: cannot read", p.display()))?;
+                let h = FileHash {
+                    sha256: sha256_hex(&map),
+                    bytes: map.len() as u64,
+                };
+                weights_map = Some(map);
+                h
+            } else {
+                hash_file(&p)?
+            };
             if have.bytes != want.bytes {
                 bail!(
                     "{}: {} bytes, the manifest says {} (truncated or replaced)",
@@ -251,12 +273,11 @@ impl Bundle {
         if let Some(v) = &model.video {
             v.validate(c.siglip.depth)?;
         }
-        let wp = dir.join(WEIGHTS);
-        let bytes = std::fs::read(&wp).with_context(|| format!("{}: cannot read", wp.display()))?;
+        let weights_map = weights_map.context("the weights were not mapped")?;
         let mut specs = c.specs();
         specs.extend(model.event_head.spec_list());
-        let (mut w, _) = read_weights_from_bytes(
-            &bytes,
+        let (mut w, _) = read_weights_mapped(
+            &weights_map,
             &wp.display().to_string(),
             &specs,
             &LoadOptions::default(),
