@@ -2,7 +2,9 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use anyhow::{bail, Context, Result};
-use clap::Args;
+use clap::{Args, Parser};
+
+use crate::runtime::sim_table::{self, TableOptions};
 
 #[derive(Args, Debug)]
 #[command(
@@ -12,19 +14,116 @@ unimem sim demos --task UpDown3Times --episodes 50 --out DIR     # scripted demo
 unimem sim check --task PlateRecall --episodes 20                 # demo success rate\n  \
 unimem sim eval --task PlateRecall --server ws://127.0.0.1:8000 --episodes 25 --out runs/\n  \
 unimem sim score runs/                                            # the paper-style table\n  \
-unimem sim serve-env --port 8100                                  # the sim as a robot for `unimem deploy --robot robosuite`\n\n\
+unimem sim serve-env --port 8100                                  # the sim as a robot for `unimem deploy --robot robosuite`\n  \
+unimem sim table --config configs/sim-table-cpu.yaml --quick      # the closed-loop ablation table (`unimem sim table --help`)\n\n\
 `demos` is `record`; every subcommand's own --help: `unimem sim record --help`. MUJOCO_GL defaults to egl. See docs/sim.md."
 )]
 pub struct SimArgs {
     /// The sim venv's Python (default: sim/.venv/bin/python beside the repository).
     #[arg(long, value_name = "PYTHON")]
     pub python: Option<PathBuf>,
-    /// Subcommand and its arguments: demos | record | check | eval | score | serve-oracle | serve-env | bench.
+    /// Subcommand and its arguments: demos | record | check | eval | score | serve-oracle | serve-env | bench | table.
     #[arg(required = true, allow_hyphen_values = true)]
     pub args: Vec<String>,
 }
 
+/// `unimem sim table`: parsed here (the other subcommands are the Python package's).
+#[derive(Parser, Debug)]
+#[command(
+    name = "unimem sim table",
+    about = "The closed-loop ablation table: robosuite tasks x memory modes, every stage a unimem subcommand",
+    after_help = "Examples:\n  \
+unimem sim table --config configs/sim-table-cpu.yaml --dry-run          # the plan: every stage, its folder, done or not, its command\n  \
+unimem sim table --config configs/sim-table-cpu.yaml --quick            # quick: 2 tasks x 2 modes, 10 eval episodes\n  \
+unimem sim table --config configs/sim-table-cpu.yaml                    # the whole table (run it again to resume)\n  \
+unimem sim table --config configs/sim-table-cpu.yaml --task PlateRecall --mode full --mode no_memory\n  \
+unimem sim table --config configs/sim-table-cpu.yaml --report-only      # redraw the results from OUT/cells/\n\n\
+Per task: `unimem sim demos` (scripted demos) -> `unimem label`; per task x mode: `unimem train` (the \
+config's train template with the mode's overrides) -> `unimem export` -> `unimem deploy --robot robosuite` \
+against `unimem sim serve-env` on a free port. Each stage is a subprocess of this binary with its output in \
+OUT/logs/, in a folder OUT/<stage>/<task>[-<mode>]-<key> keyed by the SHA-256 of its inputs and the \
+upstream key; DONE.json marks it finished, so a re-run skips it (an unfinished training run resumes). \
+Each cell gets OUT/cells/<task>-<mode>.json (N, successes, metric, 95 % Wilson interval, event \
+precision/recall, train steps and time, parameters, bundle, Rerun recordings, commit); the results are \
+<results>.md and <results>.png (with --quick: <results>-quick.*, cells in OUT/cells-quick/). \
+See docs/sim.md, \"The ablation table\"."
+)]
+pub struct TableArgs {
+    /// Table config (configs/sim-table-cpu.yaml).
+    #[arg(long, value_name = "FILE")]
+    pub config: PathBuf,
+    /// Only this task (repeatable; default: the config's tasks).
+    #[arg(long = "task", value_name = "TASK")]
+    pub tasks: Vec<String>,
+    /// Only this mode (repeatable; default: the config's modes).
+    #[arg(long = "mode", value_name = "MODE")]
+    pub modes: Vec<String>,
+    /// The config's `quick:` tasks, modes and eval episodes.
+    #[arg(long)]
+    pub quick: bool,
+    /// Eval episodes per cell (overrides eval.episodes / quick.episodes).
+    #[arg(long, value_name = "N")]
+    pub episodes: Option<usize>,
+    /// Print every stage with its folder, status and command; run nothing.
+    #[arg(long, conflicts_with = "report_only")]
+    pub dry_run: bool,
+    /// Only rewrite the results (markdown + PNG) from the cell files.
+    #[arg(long)]
+    pub report_only: bool,
+}
+
+fn run_table(python: Option<PathBuf>, rest: &[String]) -> Result<()> {
+    let t = TableArgs::try_parse_from(
+        std::iter::once("unimem sim table".to_string()).chain(rest.iter().cloned()),
+    )
+    .unwrap_or_else(|e| e.exit());
+    let mut words = vec!["unimem".to_string()];
+    words.extend(
+        std::env::args()
+            .skip(1)
+            .filter(|w| w != "--report-only" && w != "--dry-run"),
+    );
+    let o = TableOptions {
+        config: t.config,
+        tasks: t.tasks,
+        modes: t.modes,
+        quick: t.quick,
+        episodes: t.episodes,
+        dry_run: t.dry_run,
+        report_only: t.report_only,
+        python,
+        command_line: words.join(" "),
+    };
+    let r = sim_table::run_table(&o)?;
+    let mut out = super::stdout();
+    for l in &r.plan {
+        writeln!(out, "{l}")?;
+    }
+    if o.dry_run {
+        writeln!(
+            out,
+            "{} stage(s) done, the others would run; nothing was run (--dry-run)",
+            r.stages_cached
+        )?;
+    }
+    if let (Some(md), Some(png)) = (&r.markdown, &r.png) {
+        writeln!(
+            out,
+            "{} cell(s); {} stage(s) run, {} cached; wrote {} and {}",
+            r.cells,
+            r.stages_run,
+            r.stages_cached,
+            md.display(),
+            png.display()
+        )?;
+    }
+    Ok(())
+}
+
 pub fn run(a: SimArgs) -> Result<()> {
+    if a.args.first().map(String::as_str) == Some("table") {
+        return run_table(a.python.clone(), &a.args[1..]);
+    }
     let root = crate::util::repo_dir("sim");
     let py = a
         .python
@@ -61,4 +160,14 @@ pub fn run(a: SimArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    #[test]
+    fn table_command_line_is_consistent() {
+        super::TableArgs::command().debug_assert();
+    }
 }

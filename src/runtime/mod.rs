@@ -12,6 +12,7 @@ pub mod policy;
 pub mod robots;
 pub mod rtc;
 pub mod serve;
+pub mod sim_table;
 pub mod source;
 
 pub use image::Frame;

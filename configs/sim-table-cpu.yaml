@@ -1,0 +1,21 @@
+# The closed-loop ablation table: five robosuite tasks x five memory modes, on 2 CPU cores.
+#   unimem sim table --config configs/sim-table-cpu.yaml            # the whole table (resumable)
+#   unimem sim table --config configs/sim-table-cpu.yaml --quick    # 2 tasks x 2 modes, 10 episodes
+# Per task: scripted demos (`unimem sim demos`) -> labels (`unimem label`); per task x mode: train
+# (the template below with the mode's overrides) -> export -> eval (`unimem deploy --robot
+# robosuite` against `unimem sim serve-env`). Stages are cached by content under out_dir.
+# Keys and behaviour: docs/sim.md, "The ablation table".
+out_dir: out/sim-table
+results: docs/results/sim-table        # writes sim-table.md and sim-table.png
+tasks: [UpDown, UpDown3Times, OccludedTap, UpDownSpatial, PlateRecall]
+modes:                                   # mode name -> deep-merged overrides of the train template
+  full: {}
+  no_memory: {samples: {mode: no_memory}, model: {video: null}}
+  text_only: {samples: {mode: text_only}, model: {video: null}}
+  keyframe_only: {samples: {mode: keyframe_only}}
+  video: {samples: {mode: video}}
+demos: {episodes: 100, seed: 1000, camera_size: 64}
+train: configs/sim-small.yaml            # template; the table sets run_dir, task, datasets, samples.from (configs/samples/<T>.yaml) and applies the mode's overrides
+# task_overrides: {UpDown3Times: {steps: 4000}}   # per-task overrides, applied before the mode's
+eval: {episodes: 25, seed: 500000, camera_size: 64, execution_horizon: 5, rerun_episodes: 2}
+quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
