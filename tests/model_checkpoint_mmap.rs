@@ -202,3 +202,39 @@ fn streamed_random_checkpoint_is_the_random_init() {
     assert_eq!(rep.layout, Some(KeyLayout::Lerobot));
     assert_eq!(m3.gemma.embed.val().dtype(), DType::BF16);
 }
+
+#[test]
+fn infer_on_a_streamed_bf16_checkpoint_reports_stages_and_held_weights() {
+    use unimem::model::checkpoint::write_random_checkpoint;
+    use unimem::model::infer::{run_infer_with, synthetic_input_map};
+    use unimem::util::tensor_io::{read_tensors, write_tensors};
+    let cfg = Pi05Config::tiny();
+    let ck = tmp("infer_bf16.safetensors");
+    write_random_checkpoint(&ck, &cfg.specs(), 5, KeyLayout::Lerobot, StoreDtype::BF16).unwrap();
+    let inputs = tmp("infer_inputs.safetensors");
+    let map = synthetic_input_map(&cfg, 1, 5).unwrap();
+    assert_eq!(map["images"].shape, vec![1, 3, 3, 28, 28]);
+    assert_eq!(map["image_masks"].to_i64(), vec![1, 1, 1]);
+    write_tensors(&inputs, &map).unwrap();
+    let out = tmp("infer_out.safetensors");
+    let r = run_infer_with(
+        &ck,
+        "tiny",
+        &inputs,
+        &out,
+        false,
+        &Device::flex(),
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let names: Vec<&str> = r.stages.iter().map(|s| s.name).collect();
+    assert_eq!(names, ["load", "actions", "v_t"]);
+    assert_eq!(r.held.len(), 1, "{:?}", r.held);
+    let (dtype, n, bytes, mapped) = &r.held[0];
+    assert_eq!((dtype.as_str(), *n), ("BF16", cfg.specs().len()));
+    assert_eq!(*bytes, 2 * cfg.num_params() as u64);
+    assert_eq!(mapped, bytes, "every tensor is a view of the map");
+    let got = read_tensors(&out).unwrap();
+    assert_eq!(got["actions"].shape, vec![1, 4, 8]);
+    assert!(got["actions"].to_f32().iter().all(|x| x.is_finite()));
+}
