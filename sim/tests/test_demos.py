@@ -64,7 +64,7 @@ def test_demo_succeeds_with_true_event_frames(task):
     assert env_names == want
     for t, e in zip(ep.true_events, ep.env_events):
         if t["event"] != "retracted":
-            assert -6 <= e["frame"] - t["frame"] <= 15, (t, e)
+            assert -6 <= e["detected_frame"] - t["frame"] <= 15, (t, e)
 
 
 def test_demo_is_deterministic_and_seeds_differ():

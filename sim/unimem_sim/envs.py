@@ -8,6 +8,8 @@ One base class, `UniMemTaskEnv`, builds a table scene with a 4 cm box and the ta
 Task progress (lifts, placements, drops, taps) is tracked from privileged simulator state in
 `_post_action`; success never ends an episode (`ignore_done=True`). The tracked events drive scoring of
 rollouts (`unimem_sim.scoring`); the scripted demonstrators record their own command frames as truth.
+Each tracked event also carries a label-aligned `frame`, computed from the executed actions and the
+recorded eef states by the labels' own definitions (`Progress`), beside its `detected_frame`.
 """
 
 from __future__ import annotations
@@ -221,15 +223,36 @@ class UniMemTaskEnv(ManipulationEnv):
     def language(self):
         return self.PROMPT
 
+    def reset(self):
+        obs = super().reset()
+        self.progress.observe(state8(obs))
+        return obs
+
+    def step(self, action):
+        # Progress keeps, per step, the action as executed and the state8 of the observation it was
+        # taken on: the (state, action) pair of a recorded frame.
+        if self.progress is not None:
+            self.progress.begin_step(action)
+        obs, reward, done, info = super().step(action)
+        if self.progress is not None:
+            self.progress.observe(state8(obs))
+            self.progress.refresh()
+        return obs, reward, done, info
+
     def _post_action(self, action):
         reward, done, info = super()._post_action(action)
         if self.progress is not None:
             self.progress.update(self.timestep - 1)
             self._on_progress()
+            self.progress.track_visits(self.tap_zone(self.eef_pos), self.timestep - 1)
         return reward, done, info
 
     def _on_progress(self):
         pass
+
+    def tap_zone(self, eef):
+        """The tap zone (a plate index, a bin side) the eef is in, or None."""
+        return None
 
     def on_box_placed(self, progress, frame):
         progress.add("placed box", frame)
@@ -246,11 +269,32 @@ class UniMemTaskEnv(ManipulationEnv):
 
 
 class Progress:
-    """Physical task progress from simulator state; event frames are env step indices (0-based)."""
+    """Physical task progress from simulator state; event frames are env step indices (0-based).
+
+    Every event has two frames. `detected_frame` is where the physical tracking fires (the box's
+    lift-off, its apex, the box at rest, the occlusion trigger, the eef entering a tap zone). `frame`
+    is the label-aligned one: the frame the dataset labels (true_events.json, tasks/<task>.yaml)
+    would give this rollout, computed from what the robot did, in the recorded datasets' convention
+    (frame t pairs the observation before action t with action t):
+    - grab ("grabbed box", "got butter"): the last step <= detection whose gripper command went
+      from <= 0 to > 0 (the command before step 0 counts as open);
+    - "placed box", "dropped <side>": the last step <= detection where it went from > 0 to <= 0;
+    - "retracted" (UpDown family): the lift apex on the action's dz after the grab's frame, as the
+      labeler's `lift_apex`: the first step with dz < 0 after a step with dz > 0;
+    - "retracted" (OccludedTap): the first frame at the minimum eef x (state[0]) after the drop's
+      frame, up to the first tap's detection (or the latest frame);
+    - taps: the first frame at the minimum eef z (state[2]) of the visit, from entering the zone
+      until leaving it or the next event.
+    The last two depend on later frames: they are recomputed after every step (`refresh`), so they
+    are final once the next event has fired or the episode has ended. Where a rule finds no frame
+    (no flip, no apex, an empty range) `frame` is the detection frame.
+    """
 
     LIFT_ON = 0.03  # box raised this far above its rest height counts as a lift
     LIFT_OFF = 0.008
     APEX_DROP = 0.015
+    GRAB_EVENTS = ("grabbed box", "got butter")
+    UPDOWN_TASKS = ("UpDown", "UpDown3Times", "UpDownSpatial")
 
     def __init__(self, env: UniMemTaskEnv):
         self.env = env
@@ -263,12 +307,100 @@ class Progress:
         self.apex_frame = None
         self.apex_done = False
         self.lift_count = 0
+        # per step t: the executed action and the state8 of the observation it was taken on
+        self.actions: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []
+        self._obs_state = np.full(8, np.nan, np.float32)
+        self._visits: list[dict] = []  # tap visits: {event, zone, start, end}
 
-    def add(self, name, frame, **extra):
-        ev = {"event": name, "frame": int(frame)}
+    # ----- what the robot did -------------------------------------------------------------------
+    def observe(self, state):
+        """The state8 of the latest observation (the one the next action is taken on)."""
+        self._obs_state = np.asarray(state, dtype=np.float32).copy()
+
+    def begin_step(self, action):
+        a = np.zeros(7)
+        flat = np.asarray(action, dtype=np.float64).reshape(-1)[:7]
+        a[: len(flat)] = flat
+        self.actions.append(a)
+        self.states.append(self._obs_state)
+
+    def _last_flip(self, upto: int, closing: bool):
+        g = np.array([a[6] for a in self.actions[: upto + 1]])
+        if len(g) == 0:
+            return None
+        prev = np.concatenate([[-1.0], g[:-1]])
+        hit = (prev <= 0) & (g > 0) if closing else (prev > 0) & (g <= 0)
+        idx = np.nonzero(hit)[0]
+        return int(idx[-1]) if len(idx) else None
+
+    def _lift_apex(self, after: int, upto: int):
+        rising = False
+        for t in range(after + 1, min(upto, len(self.actions) - 1) + 1):
+            dz = self.actions[t][2]
+            if rising and dz < 0:
+                return t
+            if dz > 0:
+                rising = True
+        return None
+
+    def _label_frame(self, name):
+        now = len(self.actions) - 1
+        if name in self.GRAB_EVENTS:
+            return self._last_flip(now, closing=True)
+        if name == "placed box" or name.startswith("dropped "):
+            return self._last_flip(now, closing=False)
+        if name == "retracted" and self.env.TASK in self.UPDOWN_TASKS:
+            grab = next((e["frame"] for e in reversed(self.events) if e["event"] in self.GRAB_EVENTS), None)
+            return None if grab is None else self._lift_apex(grab, now)
+        return None
+
+    def _late_frame(self, i):
+        """Label frames that need the frames after the detection (argmin rules)."""
+        ev = self.events[i]
+        name = ev["event"]
+        if name == "retracted" and self.env.TASK == "OccludedTap":
+            drop = next((e["frame"] for e in self.events[:i] if e["event"].startswith("dropped ")), None)
+            if drop is None:
+                return None
+            tap = next((e["detected_frame"] for e in self.events[i:] if e["event"].startswith("tapped ")), None)
+            end = len(self.states) if tap is None else min(len(self.states), tap + 1)
+            x = np.array([s[0] for s in self.states[drop + 1 : end]])
+            return drop + 1 + int(np.argmin(x)) if len(x) else None
+        for v in self._visits:
+            if v["event"] == i:
+                end = len(self.states) if v["end"] is None else min(len(self.states), v["end"])
+                z = np.array([s[2] for s in self.states[v["start"] : end]])
+                return v["start"] + int(np.argmin(z)) if len(z) else None
+        return None
+
+    def refresh(self):
+        for i, ev in enumerate(self.events):
+            if ev["event"].startswith("tapped ") or (ev["event"] == "retracted" and self.env.TASK == "OccludedTap"):
+                f = self._late_frame(i)
+                ev["frame"] = int(ev["detected_frame"] if f is None else f)
+
+    def track_visits(self, zone, frame):
+        """Ends each open tap visit at the first step whose resulting state is outside its zone."""
+        for v in self._visits:
+            if v["end"] is None and frame >= v["start"] and zone != v["zone"]:
+                v["end"] = frame + 1
+
+    def add(self, name, frame, zone=None, **extra):
+        """A detected event at `frame`; `zone` opens a tap visit (the eef's zone after that step)."""
+        now = len(self.actions) - 1
+        for v in self._visits:
+            if v["end"] is None and now >= v["start"]:
+                v["end"] = now + 1  # the next event ends a visit
+        label = self._label_frame(name)
+        ev = {"event": name, "frame": int(frame if label is None else label), "detected_frame": int(frame)}
         ev.update(extra)
         self.events.append(ev)
+        if zone is not None:
+            self._visits.append({"event": len(self.events) - 1, "zone": zone, "start": frame + 1, "end": None})
+        self.refresh()
 
+    # ----- physical tracking ----------------------------------------------------------------------
     def update(self, frame):
         env = self.env
         box = env.box_pos
@@ -395,12 +527,18 @@ class PlateRecall(UniMemTaskEnv):
         if not any(e["event"] == "placed box" for e in p.events):
             return
         eef = self.eef_pos
+        i = self.tap_zone(eef)
+        if i is not None:
+            p.add("tapped plate", self.timestep - 1, zone=i, plate=i, eef_xy=eef[:2].tolist())
+
+    def tap_zone(self, eef):
+        """The plate (index) the eef is inside (radius + 1 cm), below plate top + TAP_HEIGHT."""
         if eef[2] > TABLE_TOP + 2 * PLATE_HALF_H + self.TAP_HEIGHT:
-            return
+            return None
         for i, xy in enumerate(self.layout["plates_xy"]):
             if np.hypot(eef[0] - xy[0], eef[1] - xy[1]) < PLATE_RADIUS + 0.01:
-                p.add("tapped plate", self.timestep - 1, plate=i, eef_xy=eef[:2].tolist())
-                return
+                return i
+        return None
 
 
 class OccludedTap(UniMemTaskEnv):
@@ -484,9 +622,14 @@ class OccludedTap(UniMemTaskEnv):
                 self.sim.forward()
                 p.add("retracted", frame)
         if self.occluded and not any(e["event"].startswith("tapped") for e in p.events):
-            side = self.bin_of(eef[:2])
-            if side is not None and eef[2] < self.TAP_Z:
-                p.add(f"tapped {side} basket", frame)
+            side = self.tap_zone(eef)
+            if side is not None:
+                p.add(f"tapped {side} basket", frame, zone=side)
+
+    def tap_zone(self, eef):
+        """The bin (side) whose footprint holds the eef, below rim + 3 cm."""
+        side = self.bin_of(eef[:2])
+        return side if side is not None and eef[2] < self.TAP_Z else None
 
 
 TASKS = {cls.TASK: cls for cls in (UpDown, UpDown3Times, OccludedTap, UpDownSpatial, PlateRecall)}

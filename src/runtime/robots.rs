@@ -136,12 +136,17 @@ impl Default for SimOptions {
     }
 }
 
-/// A true event of a rollout: the env's tracking from privileged state (`envs.Progress`), at
-/// the env step (0-based) whose action produced it.
+/// A true event of a rollout: the env's tracking from privileged state (`envs.Progress`).
+/// `frame` is label-aligned: the env step (0-based) the dataset labels would give it, computed
+/// from the rollout's actions and states by the labels' definitions (docs/sim.md); matching uses
+/// it. `detected_frame` is where the physical tracking fired (absent from servers that do not
+/// send it).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct TrueEvent {
     pub event: String,
     pub frame: i64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub detected_frame: Option<i64>,
 }
 
 /// An event the policy's memory accepted, at the step of the call that accepted it.
@@ -397,11 +402,13 @@ impl EpisodeRecording {
         for e in &ep.env_events {
             rec.set_time_sequence("step", e.frame);
             let counted = policy.events.iter().any(|x| x.phrase == e.event);
-            let text = if counted {
-                e.event.clone()
-            } else {
-                format!("{} (not in the policy's vocabulary, not scored)", e.event)
-            };
+            let mut text = e.event.clone();
+            if let Some(d) = e.detected_frame.filter(|&d| d != e.frame) {
+                text.push_str(&format!(" (detected at step {d})"));
+            }
+            if !counted {
+                text.push_str(" (not in the policy's vocabulary, not scored)");
+            }
             rec.log(
                 "env/events",
                 &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::INFO),
@@ -542,6 +549,11 @@ pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result
             .map(|e| TrueEvent {
                 event: e.event.clone(),
                 frame: e.frame,
+                detected_frame: e
+                    .extra
+                    .iter()
+                    .find(|(k, _)| k == "detected_frame")
+                    .and_then(|(_, v)| v.as_i64()),
             })
             .collect();
         let event_match = score_events(p, &events, &env_events, opts.event_tolerance);
