@@ -7,6 +7,13 @@ use crate::model::checkpoint::{write_random_checkpoint, KeyLayout, StoreDtype};
 use crate::model::infer::{run_infer_with, synthetic_input_map, Rss};
 use crate::model::{LoadOptions, Pi05Config};
 
+/// The flags that write files instead of running.
+const WRITERS: [&str; 3] = [
+    "write_random_checkpoint",
+    "write_random_inputs",
+    "write_random_bundle",
+];
+
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum LayoutArg {
     /// lerobot's `model.`-prefixed keys (the hub's pi0.5 files).
@@ -37,16 +44,16 @@ unimem infer --config pi05_base --checkpoint /tmp/pi05_base_bf16.safetensors \\\
 )]
 pub struct InferArgs {
     /// pi0.5 weights (openpi or lerobot key layout; f32, bf16 or f16).
-    #[arg(long, required_unless_present_any = ["write_random_checkpoint", "write_random_inputs"])]
+    #[arg(long, required_unless_present_any = WRITERS)]
     pub checkpoint: Option<PathBuf>,
     /// A preset (tiny, mid, pi05_base, pi05_libero) or a JSON config file.
     #[arg(long, default_value = "pi05_base")]
     pub config: String,
     /// Input tensors (safetensors).
-    #[arg(long, required_unless_present_any = ["write_random_checkpoint", "write_random_inputs"])]
+    #[arg(long, required_unless_present_any = WRITERS)]
     pub inputs: Option<PathBuf>,
     /// Output tensors (safetensors).
-    #[arg(long, required_unless_present_any = ["write_random_checkpoint", "write_random_inputs"])]
+    #[arg(long, required_unless_present_any = WRITERS)]
     pub out: Option<PathBuf>,
     /// Also write intermediate activations.
     #[arg(long)]
@@ -60,6 +67,17 @@ pub struct InferArgs {
     /// random image and tokens, noise).
     #[arg(long, value_name = "PATH")]
     pub write_random_inputs: Option<PathBuf>,
+    /// Write a policy bundle shaped like --like (its task, events, norm stats, cameras, K,
+    /// tokenizer, video and event-head settings) at the size of --config with random weights
+    /// (openpi keys, --dtype), for `unimem serve`/`bench runtime` measurements at full size.
+    #[arg(long, value_name = "DIR", requires = "like")]
+    pub write_random_bundle: Option<PathBuf>,
+    /// The bundle whose settings --write-random-bundle copies (e.g. out/bundles/tiny-cpu).
+    #[arg(long, value_name = "BUNDLE")]
+    pub like: Option<PathBuf>,
+    /// Replace an existing --write-random-bundle folder.
+    #[arg(long)]
+    pub overwrite: bool,
     /// Seed of the random checkpoint and inputs.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -73,19 +91,22 @@ pub struct InferArgs {
 
 pub fn run(a: InferArgs) -> Result<()> {
     let mut o = super::stdout();
-    if a.write_random_checkpoint.is_some() || a.write_random_inputs.is_some() {
+    if a.write_random_checkpoint.is_some()
+        || a.write_random_inputs.is_some()
+        || a.write_random_bundle.is_some()
+    {
         let cfg = Pi05Config::load(&a.config)?;
+        let (layout, dtype) = (
+            match a.layout {
+                LayoutArg::Lerobot => KeyLayout::Lerobot,
+                LayoutArg::Openpi => KeyLayout::Openpi,
+            },
+            match a.dtype {
+                DtypeArg::Bf16 => StoreDtype::BF16,
+                DtypeArg::F32 => StoreDtype::F32,
+            },
+        );
         if let Some(p) = &a.write_random_checkpoint {
-            let (layout, dtype) = (
-                match a.layout {
-                    LayoutArg::Lerobot => KeyLayout::Lerobot,
-                    LayoutArg::Openpi => KeyLayout::Openpi,
-                },
-                match a.dtype {
-                    DtypeArg::Bf16 => StoreDtype::BF16,
-                    DtypeArg::F32 => StoreDtype::F32,
-                },
-            );
             let t0 = std::time::Instant::now();
             let n = write_random_checkpoint(p, &cfg.specs(), a.seed, layout, dtype)?;
             writeln!(
@@ -94,6 +115,25 @@ pub fn run(a: InferArgs) -> Result<()> {
                 p.display(),
                 n as f64 / 1e9,
                 cfg.num_params(),
+                t0.elapsed().as_secs_f64()
+            )?;
+        }
+        if let (Some(dir), Some(like)) = (&a.write_random_bundle, &a.like) {
+            let t0 = std::time::Instant::now();
+            let n = crate::policy::bundle::write_random_bundle(
+                like,
+                &cfg,
+                a.seed,
+                dtype,
+                dir,
+                a.overwrite,
+            )?;
+            writeln!(
+                o,
+                "wrote bundle {} (weights {:.2} GB, {dtype:?}, like {}) in {:.1} s",
+                dir.display(),
+                n as f64 / 1e9,
+                like.display(),
                 t0.elapsed().as_secs_f64()
             )?;
         }

@@ -1,8 +1,8 @@
 //! Policy bundles: what `train::export` writes and the runtime loads. A folder with the merged
 //! weights, the model config, the tokenizer, the policy settings (task vocabulary, History format,
 //! norm stats, cameras, image size, K, event threshold) and a manifest with SHA-256 of every file.
-//! Loading checks it all. The weights file is memory-mapped (hashed from the map and loaded as
-//! views of it, in its stored dtype).
+//! Loading checks it all. The weights file is hashed in pieces, then memory-mapped and loaded as
+//! views of the map, in its stored dtype.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -13,7 +13,9 @@ use serde::{Deserialize, Serialize};
 
 use super::net::Net;
 use super::preprocess::{Norm, Preprocess};
-use crate::model::checkpoint::{map_file, read_weights_mapped, LoadOptions};
+use crate::model::checkpoint::{
+    map_file, read_weights_mapped, write_random_checkpoint, KeyLayout, LoadOptions, StoreDtype,
+};
 use crate::model::event_head::{EventHead, EventHeadConfig};
 use crate::model::prompt::PromptBuilder;
 use crate::model::video::VideoConfig;
@@ -134,6 +136,94 @@ pub fn write(out: &Path, overwrite: bool, parts: &BundleParts) -> Result<()> {
     staging.commit(out, overwrite)
 }
 
+/// SHA-256 and size of a file read in 8 MiB pieces (a full-size weights file is many GB; the
+/// pieces go through the page cache, not this process's memory).
+fn hash_streaming(path: &Path) -> Result<FileHash> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 8 << 20];
+    let mut bytes = 0u64;
+    loop {
+        let n = f
+            .read(&mut buf)
+            .with_context(|| format!("{}: cannot read", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+        bytes += n as u64;
+    }
+    Ok(FileHash {
+        sha256: h.finalize().iter().map(|b| format!("{b:02x}")).collect(),
+        bytes,
+    })
+}
+
+/// A bundle shaped like `like` (its task, events, History format, norm stats, cameras, K,
+/// tokenizer, video and event-head settings) at the model size `cfg`, with the seeded random
+/// weights of `Pi05::random` and a random event head, streamed to disk tensor by tensor in
+/// `dtype` (`checkpoint::write_random_checkpoint`): for measuring full-size serving (memory,
+/// latency) without a trained checkpoint. Returns the weights file's size.
+pub fn write_random_bundle(
+    like: &Path,
+    cfg: &Pi05Config,
+    seed: u64,
+    dtype: StoreDtype,
+    out: &Path,
+    overwrite: bool,
+) -> Result<u64> {
+    let mut model: ModelFile = read_json(&like.join(MODEL_CONFIG))?;
+    let mut policy: PolicyFile = read_json(&like.join(POLICY))?;
+    cfg.validate()?;
+    model.pi05 = cfg.clone();
+    model.event_head.d_in = cfg.gemma.width;
+    if let Some(v) = &model.video {
+        v.validate(cfg.siglip.depth)
+            .with_context(|| format!("{}: video settings", like.display()))?;
+    }
+    policy.image_size = cfg.siglip.image_size;
+    policy.action_horizon = cfg.action_horizon;
+    ensure!(
+        policy.action_dim <= cfg.expert.action_dim && policy.cameras.len() <= cfg.num_cameras,
+        "{}: {} action dims and {} cameras do not fit the model ({}, {})",
+        like.display(),
+        policy.action_dim,
+        policy.cameras.len(),
+        cfg.expert.action_dim,
+        cfg.num_cameras
+    );
+    let staging = crate::util::atomic::StagingDir::new(out)?;
+    let dir = staging.path.clone();
+    let mut specs = cfg.specs();
+    specs.extend(model.event_head.spec_list());
+    let n = write_random_checkpoint(&dir.join(WEIGHTS), &specs, seed, KeyLayout::Openpi, dtype)?;
+    std::fs::write(
+        dir.join(MODEL_CONFIG),
+        serde_json::to_string_pretty(&model)?,
+    )?;
+    std::fs::copy(like.join(TOKENIZER), dir.join(TOKENIZER))
+        .with_context(|| format!("copying {}", like.join(TOKENIZER).display()))?;
+    std::fs::write(dir.join(POLICY), serde_json::to_string_pretty(&policy)?)?;
+    let mut files = BTreeMap::new();
+    files.insert(WEIGHTS.to_string(), hash_streaming(&dir.join(WEIGHTS))?);
+    for f in [MODEL_CONFIG, TOKENIZER, POLICY] {
+        files.insert(f.to_string(), hash_file(&dir.join(f))?);
+    }
+    let manifest = Manifest {
+        format: BUNDLE_FORMAT.into(),
+        unimem_version: env!("CARGO_PKG_VERSION").into(),
+        source_checkpoint: format!("random init, seed {seed}, shaped like {}", like.display()),
+        step: 0,
+        files,
+    };
+    std::fs::write(dir.join(MANIFEST), serde_json::to_string_pretty(&manifest)?)?;
+    staging.commit(out, overwrite)?;
+    Ok(n)
+}
+
 /// A loaded, verified bundle.
 pub struct Bundle {
     pub dir: PathBuf,
@@ -160,9 +250,7 @@ impl Bundle {
             mp.display(),
             manifest.format
         );
-        // The weights are memory-mapped once: hashed from the map, then loaded as views of it.
         let wp = dir.join(WEIGHTS);
-        let mut weights_map = None;
         for f in [WEIGHTS, MODEL_CONFIG, TOKENIZER, POLICY] {
             let want = manifest
                 .files
@@ -171,13 +259,7 @@ impl Bundle {
             let p = dir.join(f);
             ensure!(p.is_file(), "{}: missing", p.display());
             let have = if f == WEIGHTS {
-                let map = map_file(&p).with_context(|| format!("{}: cannot read", p.display()))?;
-                let h = FileHash {
-                    sha256: sha256_hex(&map),
-                    bytes: map.len() as u64,
-                };
-                weights_map = Some(map);
-                h
+                hash_streaming(&p)?
             } else {
                 hash_file(&p)?
             };
@@ -273,7 +355,9 @@ impl Bundle {
         if let Some(v) = &model.video {
             v.validate(c.siglip.depth)?;
         }
-        let weights_map = weights_map.context("the weights were not mapped")?;
+        // mapped after the hash check, so that only the weights a pass touches become resident
+        let weights_map =
+            map_file(&wp).with_context(|| format!("{}: cannot read", wp.display()))?;
         let mut specs = c.specs();
         specs.extend(model.event_head.spec_list());
         let (mut w, _) = read_weights_mapped(
