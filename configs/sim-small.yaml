@@ -1,0 +1,42 @@
+# The `small` preset (configs/pi05_small.json): the same architecture as pi0.5 + UniMem (SigLIP-style
+# encoder, Gemma-style prefix, action expert, event head, keyframe video encoder), sized to learn the
+# robosuite tasks from random init on 2 CPU cores. The train template of `unimem sim table`
+# (configs/sim-table-cpu.yaml): the table sets run_dir, task, datasets and samples.from per cell.
+# What was tried and what mattered: docs/results/sim-small.md.
+run_dir: out/train/sim-small
+seed: 0
+task: UpDown
+datasets:
+  - {path: out/sim-table/labeled/UpDown, weight: 1.0}
+samples:
+  from: configs/samples/UpDown.yaml
+  image_size: [64, 64]
+  action_horizon: 10
+model:
+  preset: configs/pi05_small.json
+  max_token_len: 96
+  action_horizon: 10
+  vocab_from_tokenizer: true
+  tokenizer: configs/tokenizers/unimem-tasks.tokenizer.json
+  base_checkpoint: null       # random init: no pretrained weights are reachable here
+  init_seed: 0
+  video: {temporal_layers: [1], pe: relative_kv, attn: delta}
+  event_head: {hidden: 64, dropout: 0.1}
+lora: null                    # from random init every weight trains
+loss: {lambda: 0.1, event_weight: 1.0, null_weight: 1.0, reduction: batch_mean}   # 0.02 (the reference, pretrained backbone) made the random-init head call every null frame an event
+optim:
+  peak_lr: 1.0e-3
+  warmup_steps: 100
+  decay_steps: 3000
+  end_lr: 1.0e-4
+  b1: 0.9
+  b2: 0.95
+  eps: 1.0e-8
+  weight_decay: 1.0e-10
+  clip_norm: 1.0
+  head_lr_multiplier: 1.0
+batch_size: 16
+grad_accum: 1
+steps: 3000
+checkpoint: {interval: 1000, keep: 1, keep_every: 0}
+eval: {interval: 1000, holdout_episodes: [0], stride: 4, train_episodes: 2, batch_size: 16}
