@@ -1,0 +1,482 @@
+//! The table config (`configs/sim-table-cpu.yaml`) and the cells a run works on.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, ensure, Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+/// The robosuite tasks of `sim/` (docs/sim.md).
+pub const SIM_TASKS: [&str; 5] = [
+    "UpDown",
+    "UpDown3Times",
+    "OccludedTap",
+    "UpDownSpatial",
+    "PlateRecall",
+];
+
+// ------------------------------------------------------------------------------------ config
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawConfig {
+    out_dir: PathBuf,
+    results: PathBuf,
+    tasks: Vec<String>,
+    modes: Map<String, Value>,
+    demos: DemosConfig,
+    train: PathBuf,
+    #[serde(default)]
+    task_overrides: Map<String, Value>,
+    eval: EvalConfig,
+    #[serde(default)]
+    quick: Option<QuickConfig>,
+}
+
+/// `demos:` — the scripted demonstrations per task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemosConfig {
+    pub episodes: usize,
+    pub seed: i64,
+    pub camera_size: u32,
+}
+
+/// `eval:` — the closed-loop rollouts per cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    pub episodes: usize,
+    pub seed: i64,
+    pub camera_size: u32,
+    pub execution_horizon: usize,
+    /// Episodes (the first ones) recorded to Rerun files; 0 for none.
+    #[serde(default)]
+    pub rerun_episodes: usize,
+    /// Env steps per episode (default: the task's own).
+    #[serde(default)]
+    pub max_steps: Option<u64>,
+    /// Steps an accepted event may lie from the env's event of its name and still match.
+    #[serde(default = "default_tolerance")]
+    pub event_tolerance: u64,
+}
+
+fn default_tolerance() -> u64 {
+    2
+}
+
+/// `quick:` — the small table of `--quick`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QuickConfig {
+    pub tasks: Vec<String>,
+    pub modes: Vec<String>,
+    pub episodes: usize,
+}
+
+/// A validated table config (`configs/sim-table-cpu.yaml`).
+#[derive(Debug, Clone)]
+pub struct TableConfig {
+    pub path: PathBuf,
+    pub out_dir: PathBuf,
+    /// Path stem of the results: `<results>.md` and `<results>.png`.
+    pub results: PathBuf,
+    pub tasks: Vec<String>,
+    /// Mode name → overrides deep-merged into the train template (config order).
+    pub modes: Vec<(String, Value)>,
+    pub demos: DemosConfig,
+    /// The train template (a `unimem train` config).
+    pub train: PathBuf,
+    pub task_overrides: BTreeMap<String, Value>,
+    pub eval: EvalConfig,
+    pub quick: Option<QuickConfig>,
+}
+
+fn is_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '.')
+}
+
+impl TableConfig {
+    pub fn load(path: &Path) -> Result<TableConfig> {
+        let text = fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the table config", path.display()))?;
+        TableConfig::parse(&text, path)
+    }
+
+    /// Parses and validates; every error names the file and the key.
+    pub fn parse(text: &str, path: &Path) -> Result<TableConfig> {
+        let file = path.display();
+        let raw: RawConfig = serde_norway::from_str(text).map_err(|e| anyhow!("{file}: {e}"))?;
+        let bad = |key: &str, why: String| anyhow!("{file}: key `{key}`: {why}");
+        if raw.tasks.is_empty() {
+            return Err(bad("tasks", "names no task".into()));
+        }
+        let mut seen = BTreeSet::new();
+        for t in &raw.tasks {
+            if !SIM_TASKS.contains(&t.as_str()) {
+                return Err(bad(
+                    "tasks",
+                    format!("unknown task {t:?} (the sim has {})", SIM_TASKS.join(", ")),
+                ));
+            }
+            if !seen.insert(t) {
+                return Err(bad("tasks", format!("{t:?} is listed twice")));
+            }
+        }
+        if raw.modes.is_empty() {
+            return Err(bad("modes", "names no mode".into()));
+        }
+        let mut modes = Vec::new();
+        for (m, v) in &raw.modes {
+            if !is_name(m) {
+                return Err(bad(
+                    &format!("modes.{m}"),
+                    "a mode name may hold only letters, digits, `_` and `.` (it names folders)"
+                        .into(),
+                ));
+            }
+            let v = match v {
+                Value::Null => Value::Object(Map::new()),
+                Value::Object(_) => v.clone(),
+                other => {
+                    return Err(bad(
+                        &format!("modes.{m}"),
+                        format!("must be a mapping of train-config overrides (like `{{samples: {{mode: {m}}}}}`), not {other}"),
+                    ))
+                }
+            };
+            modes.push((m.clone(), v));
+        }
+        let mut task_overrides = BTreeMap::new();
+        for (t, v) in &raw.task_overrides {
+            if !raw.tasks.contains(t) {
+                return Err(bad(
+                    &format!("task_overrides.{t}"),
+                    format!("{t:?} is not in `tasks` ({})", raw.tasks.join(", ")),
+                ));
+            }
+            match v {
+                Value::Object(_) => {
+                    task_overrides.insert(t.clone(), v.clone());
+                }
+                Value::Null => {}
+                other => {
+                    return Err(bad(
+                        &format!("task_overrides.{t}"),
+                        format!("must be a mapping of train-config overrides, not {other}"),
+                    ))
+                }
+            }
+        }
+        if raw.demos.episodes == 0 {
+            return Err(bad("demos.episodes", "must be at least 1".into()));
+        }
+        if raw.demos.camera_size < 64 {
+            return Err(bad(
+                "demos.camera_size",
+                format!(
+                    "{} is too small: the recorder's AV1 videos need at least 64 pixels",
+                    raw.demos.camera_size
+                ),
+            ));
+        }
+        let e = &raw.eval;
+        if e.episodes == 0 {
+            return Err(bad("eval.episodes", "must be at least 1".into()));
+        }
+        if e.camera_size < 8 {
+            return Err(bad("eval.camera_size", "must be at least 8 pixels".into()));
+        }
+        if e.execution_horizon == 0 {
+            return Err(bad("eval.execution_horizon", "must be at least 1".into()));
+        }
+        if e.max_steps == Some(0) {
+            return Err(bad("eval.max_steps", "must be at least 1".into()));
+        }
+        if e.seed < 0 {
+            return Err(bad("eval.seed", "must not be negative".into()));
+        }
+        if raw.train.as_os_str().is_empty() {
+            return Err(bad("train", "names no train template".into()));
+        }
+        if let Some(q) = &raw.quick {
+            if q.tasks.is_empty() {
+                return Err(bad("quick.tasks", "names no task".into()));
+            }
+            if q.modes.is_empty() {
+                return Err(bad("quick.modes", "names no mode".into()));
+            }
+            for t in &q.tasks {
+                if !raw.tasks.contains(t) {
+                    return Err(bad(
+                        "quick.tasks",
+                        format!("{t:?} is not in `tasks` ({})", raw.tasks.join(", ")),
+                    ));
+                }
+            }
+            for m in &q.modes {
+                if !raw.modes.contains_key(m) {
+                    return Err(bad(
+                        "quick.modes",
+                        format!(
+                            "unknown mode {m:?} (modes: {})",
+                            raw.modes.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
+                }
+            }
+            if q.episodes == 0 {
+                return Err(bad("quick.episodes", "must be at least 1".into()));
+            }
+        }
+        Ok(TableConfig {
+            path: path.to_path_buf(),
+            out_dir: raw.out_dir,
+            results: raw.results,
+            tasks: raw.tasks,
+            modes,
+            demos: raw.demos,
+            train: raw.train,
+            task_overrides,
+            eval: raw.eval,
+            quick: raw.quick,
+        })
+    }
+
+    /// The train template: as written (relative to the working directory), else beside the
+    /// table config.
+    pub fn train_template(&self) -> PathBuf {
+        resolve_beside(&self.train, &self.path)
+    }
+
+    pub(super) fn mode_overrides(&self, mode: &str) -> &Value {
+        &self
+            .modes
+            .iter()
+            .find(|(m, _)| m == mode)
+            .expect("modes are validated")
+            .1
+    }
+}
+
+/// `p` as given when it exists (or is absolute), else relative to `config`'s folder.
+fn resolve_beside(p: &Path, config: &Path) -> PathBuf {
+    if p.is_absolute() || p.exists() {
+        return p.to_path_buf();
+    }
+    match config.parent() {
+        Some(d) if d.join(p).exists() => d.join(p),
+        _ => p.to_path_buf(),
+    }
+}
+
+/// `unimem sim table`'s flags.
+#[derive(Debug, Clone, Default)]
+pub struct TableOptions {
+    pub config: PathBuf,
+    /// Only these tasks (default: the config's, or quick's).
+    pub tasks: Vec<String>,
+    pub modes: Vec<String>,
+    pub quick: bool,
+    /// Eval episodes per cell (overrides eval.episodes and quick.episodes).
+    pub episodes: Option<usize>,
+    pub dry_run: bool,
+    pub report_only: bool,
+    /// `unimem sim --python`, passed on to `sim demos` and `sim serve-env`.
+    pub python: Option<PathBuf>,
+    /// The command line, for the results.
+    pub command_line: String,
+}
+
+/// The cells a run works on, after `--quick`, `--task`, `--mode` and `--episodes`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Selection {
+    pub tasks: Vec<String>,
+    pub modes: Vec<String>,
+    pub eval_episodes: usize,
+    /// Rows and columns of the results (all of the config's, or quick's).
+    pub table_tasks: Vec<String>,
+    pub table_modes: Vec<String>,
+}
+
+pub fn select(cfg: &TableConfig, o: &TableOptions) -> Result<Selection> {
+    let all_modes: Vec<String> = cfg.modes.iter().map(|(m, _)| m.clone()).collect();
+    let (mut tasks, mut modes, mut episodes) =
+        (cfg.tasks.clone(), all_modes.clone(), cfg.eval.episodes);
+    if o.quick {
+        let q = cfg.quick.as_ref().with_context(|| {
+            format!(
+                "{}: --quick needs a `quick: {{tasks, modes, episodes}}` section",
+                cfg.path.display()
+            )
+        })?;
+        tasks = q.tasks.clone();
+        modes = q.modes.clone();
+        episodes = q.episodes;
+    }
+    let (table_tasks, table_modes) = (tasks.clone(), modes.clone());
+    if !o.tasks.is_empty() {
+        for t in &o.tasks {
+            ensure!(
+                tasks.contains(t),
+                "--task {t}: not a task of {}{} ({})",
+                cfg.path.display(),
+                if o.quick { " --quick" } else { "" },
+                tasks.join(", ")
+            );
+        }
+        tasks.retain(|t| o.tasks.contains(t));
+    }
+    if !o.modes.is_empty() {
+        for m in &o.modes {
+            ensure!(
+                modes.contains(m),
+                "--mode {m}: not a mode of {}{} ({})",
+                cfg.path.display(),
+                if o.quick { " --quick" } else { "" },
+                modes.join(", ")
+            );
+        }
+        modes.retain(|m| o.modes.contains(m));
+    }
+    if let Some(n) = o.episodes {
+        ensure!(n > 0, "--episodes must be at least 1");
+        episodes = n;
+    }
+    Ok(Selection {
+        tasks,
+        modes,
+        eval_episodes: episodes,
+        table_tasks,
+        table_modes,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CONFIG: &str = r#"
+out_dir: out/sim-table
+results: docs/results/sim-table
+tasks: [UpDown, UpDown3Times, OccludedTap, UpDownSpatial, PlateRecall]
+modes:
+  full: {}
+  no_memory: {samples: {mode: no_memory}, model: {video: null}}
+  text_only: {samples: {mode: text_only}, model: {video: null}}
+  keyframe_only: {samples: {mode: keyframe_only}}
+  video: {samples: {mode: video}}
+demos: {episodes: 100, seed: 1000, camera_size: 64}
+train: configs/sim-small.yaml
+eval: {episodes: 25, seed: 500000, camera_size: 64, execution_horizon: 5, rerun_episodes: 2}
+quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
+"#;
+
+    fn parse(text: &str) -> Result<TableConfig> {
+        TableConfig::parse(text, Path::new("configs/t.yaml"))
+    }
+
+    #[test]
+    fn the_shipped_config_is_valid() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/sim-table-cpu.yaml");
+        let c = TableConfig::load(&path).unwrap();
+        assert_eq!(c.tasks.len(), 5);
+        let modes: Vec<&str> = c.modes.iter().map(|(m, _)| m.as_str()).collect();
+        assert_eq!(
+            modes,
+            ["full", "no_memory", "text_only", "keyframe_only", "video"]
+        );
+        assert_eq!(c.eval.event_tolerance, 2);
+        let c2 = parse(CONFIG).unwrap();
+        assert_eq!(c2.modes, c.modes);
+        assert_eq!(
+            c2.mode_overrides("no_memory")["model"]["video"],
+            Value::Null
+        );
+    }
+
+    #[test]
+    fn config_errors_name_the_file_and_key() {
+        let err = |text: &str| format!("{:#}", parse(text).unwrap_err());
+        let e = err(&CONFIG.replace("tasks: [UpDown,", "tasks: [Nope,"));
+        assert!(
+            e.starts_with("configs/t.yaml: key `tasks`: unknown task \"Nope\""),
+            "{e}"
+        );
+        let e = err(&CONFIG.replace("episodes: 25", "episodes: 0"));
+        assert!(
+            e.starts_with("configs/t.yaml: key `eval.episodes`: must be at least 1"),
+            "{e}"
+        );
+        let e = err(&CONFIG.replace("modes: [full, no_memory]", "modes: [full, nope]"));
+        assert!(
+            e.contains("configs/t.yaml: key `quick.modes`: unknown mode \"nope\""),
+            "{e}"
+        );
+        let e = err(&CONFIG.replace("  video: {samples: {mode: video}}", "  video: 3"));
+        assert!(e.contains("key `modes.video`: must be a mapping"), "{e}");
+        let e = err(&CONFIG.replace("rerun_episodes: 2", "rerun_episodes: 2, colour: red"));
+        assert!(
+            e.starts_with("configs/t.yaml: eval: unknown field `colour`"),
+            "{e}"
+        );
+        let e = err(&CONFIG.replace("demos:", "dmos:"));
+        assert!(e.starts_with("configs/t.yaml: unknown field `dmos`"), "{e}");
+        let e = err(&CONFIG.replace("train: configs/sim-small.yaml\n", ""));
+        assert!(
+            e.starts_with("configs/t.yaml: missing field `train`"),
+            "{e}"
+        );
+        let e = err(&format!(
+            "{CONFIG}task_overrides: {{PlateRecal: {{steps: 3}}}}\n"
+        ));
+        assert!(
+            e.contains("key `task_overrides.PlateRecal`: \"PlateRecal\" is not in `tasks`"),
+            "{e}"
+        );
+        let e = err(&CONFIG.replace("  full: {}", "  full/x: {}"));
+        assert!(e.contains("key `modes.full/x`"), "{e}");
+    }
+
+    #[test]
+    fn selection_follows_quick_task_mode_and_episodes() {
+        let c = parse(CONFIG).unwrap();
+        let o = TableOptions {
+            quick: true,
+            ..Default::default()
+        };
+        let s = select(&c, &o).unwrap();
+        assert_eq!(s.tasks, ["UpDown", "UpDown3Times"]);
+        assert_eq!(s.modes, ["full", "no_memory"]);
+        assert_eq!(s.eval_episodes, 10);
+        let o = TableOptions {
+            tasks: vec!["PlateRecall".into()],
+            modes: vec!["video".into()],
+            episodes: Some(3),
+            ..Default::default()
+        };
+        let s = select(&c, &o).unwrap();
+        assert_eq!(
+            (s.tasks.as_slice(), s.modes.as_slice(), s.eval_episodes),
+            (
+                &["PlateRecall".to_string()][..],
+                &["video".to_string()][..],
+                3
+            )
+        );
+        assert_eq!(s.table_tasks.len(), 5);
+        let o = TableOptions {
+            quick: true,
+            tasks: vec!["PlateRecall".into()],
+            ..Default::default()
+        };
+        assert!(select(&c, &o)
+            .unwrap_err()
+            .to_string()
+            .contains("--task PlateRecall: not a task of configs/t.yaml --quick"));
+    }
+}

@@ -1,0 +1,611 @@
+//! The orchestrator: every stage of every task and cell, in order.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::Read as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{anyhow, ensure, Context, Result};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde_json::{json, Map, Value};
+
+use super::config::{select, TableConfig, TableOptions};
+use super::results::{build_cell, fmt_secs, write_results};
+use super::stage::{abs, git_commit, os, out_str, shell_words, text_of, Runner, Stage};
+use super::stats::{check_eval_seeds, deep_merge, demo_seeds, parse_report};
+use crate::util::atomic::write_file;
+
+/// What a run did.
+#[derive(Debug, Clone, Default)]
+pub struct TableOutcome {
+    /// `--dry-run`: one line per stage (status, folder, command).
+    pub plan: Vec<String>,
+    pub markdown: Option<PathBuf>,
+    pub png: Option<PathBuf>,
+    pub cells: usize,
+    pub stages_run: usize,
+    pub stages_cached: usize,
+}
+
+/// The number of parameters in a safetensors file (the product of every tensor's shape), read
+/// from its header alone.
+pub fn safetensors_params(p: &Path) -> Result<u64> {
+    let mut f = fs::File::open(p).with_context(|| format!("opening {}", p.display()))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .with_context(|| format!("{}: no safetensors header", p.display()))?;
+    let n = u64::from_le_bytes(len);
+    ensure!(
+        n < 256 << 20,
+        "{}: safetensors header of {n} bytes",
+        p.display()
+    );
+    let mut head = vec![0u8; n as usize];
+    f.read_exact(&mut head)
+        .with_context(|| format!("{}: truncated safetensors header", p.display()))?;
+    let v: Map<String, Value> = serde_json::from_slice(&head)
+        .with_context(|| format!("{}: the safetensors header is not JSON", p.display()))?;
+    let mut total = 0u64;
+    for (k, t) in &v {
+        if k == "__metadata__" {
+            continue;
+        }
+        let shape = t
+            .get("shape")
+            .and_then(Value::as_array)
+            .with_context(|| format!("{}: tensor {k} has no shape", p.display()))?;
+        total += shape
+            .iter()
+            .map(|d| d.as_u64().unwrap_or(0))
+            .product::<u64>();
+    }
+    Ok(total)
+}
+
+/// (optimizer steps, wall seconds) of a training run from its metrics.jsonl: the last step, and
+/// `elapsed_s` summed over the run's invocations (it restarts at each resume).
+pub fn train_metrics(metrics: &Path) -> Result<(u64, f64)> {
+    let text = text_of(metrics, "the training metrics")?;
+    let (mut step, mut total, mut prev) = (0u64, 0.0f64, 0.0f64);
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<Value>(line) else {
+            continue;
+        };
+        if v.get("kind").and_then(Value::as_str) != Some("train") {
+            continue;
+        }
+        let e = v.get("elapsed_s").and_then(Value::as_f64).unwrap_or(0.0);
+        if e < prev {
+            total += prev;
+        }
+        prev = e;
+        step = v.get("step").and_then(Value::as_u64).unwrap_or(step);
+    }
+    Ok((step, total + prev))
+}
+
+/// The newest checkpoint step of a run folder, from `checkpoints/step_NNNNNNNN` names.
+fn newest_checkpoint(run: &Path) -> Option<u64> {
+    fs::read_dir(run.join("checkpoints"))
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()?
+                .strip_prefix("step_")?
+                .parse::<u64>()
+                .ok()
+        })
+        .max()
+}
+
+/// The path values of a train config that must survive the move into the stage folder:
+/// relative ones that exist from the working directory or beside the template become absolute.
+fn anchor_paths(cfg: &mut Value, template: &Path) {
+    let dir = template.parent().unwrap_or(Path::new(""));
+    let fix = |v: &mut Value| {
+        if let Some(s) = v.as_str() {
+            let p = Path::new(s);
+            if p.is_relative() {
+                if p.exists() {
+                    *v = Value::String(abs(p).display().to_string());
+                } else if dir.join(p).exists() {
+                    *v = Value::String(abs(&dir.join(p)).display().to_string());
+                }
+            }
+        }
+    };
+    if let Some(m) = cfg.get_mut("model").and_then(Value::as_object_mut) {
+        for k in ["tokenizer", "preset", "base_checkpoint"] {
+            if let Some(v) = m.get_mut(k) {
+                fix(v);
+            }
+        }
+    }
+}
+
+/// What identifies the files the model section names, so that editing one retrains: the
+/// SHA-256 of a preset JSON and of the tokenizer; the size of a base checkpoint (gigabytes:
+/// hashing it per cell would cost more than it saves).
+fn model_file_hashes(cfg: &Value) -> Result<Value> {
+    let mut out = Map::new();
+    if let Some(m) = cfg.get("model").and_then(Value::as_object) {
+        for k in ["preset", "tokenizer", "base_checkpoint"] {
+            let Some(p) = m.get(k).and_then(Value::as_str).map(Path::new) else {
+                continue;
+            };
+            if !p.is_file() {
+                continue;
+            }
+            let v = if k == "base_checkpoint" {
+                let bytes = fs::metadata(p)
+                    .with_context(|| format!("reading {}", p.display()))?
+                    .len();
+                format!("bytes:{bytes}")
+            } else {
+                crate::util::hash::hash_file(p)?.sha256
+            };
+            out.insert(k.into(), Value::String(v));
+        }
+    }
+    Ok(Value::Object(out))
+}
+
+/// A sample-settings file per task: `configs/samples/<task>.yaml`.
+fn samples_file(task: &str) -> PathBuf {
+    crate::util::repo_dir("configs")
+        .join("samples")
+        .join(format!("{task}.yaml"))
+}
+
+/// Runs the table; see the module docs.
+pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
+    let cfg = TableConfig::load(&o.config)?;
+    let sel = select(&cfg, o)?;
+    let out = cfg.out_dir.clone();
+    let cells_dir = out.join(if o.quick { "cells-quick" } else { "cells" });
+    let stem = if o.quick {
+        let mut s = cfg.results.clone().into_os_string();
+        s.push("-quick");
+        PathBuf::from(s)
+    } else {
+        cfg.results.clone()
+    };
+    let mut outcome = TableOutcome::default();
+    if o.report_only {
+        let (md, png, n) = write_results(&cfg, &sel, &cells_dir, &stem, o)?;
+        outcome.markdown = Some(md);
+        outcome.png = Some(png);
+        outcome.cells = n;
+        return Ok(outcome);
+    }
+    let template_path = cfg.train_template();
+    let template_text = fs::read_to_string(&template_path).with_context(|| {
+        format!(
+            "{}: key `train`: cannot read the train template {}",
+            cfg.path.display(),
+            template_path.display()
+        )
+    })?;
+    let template: Value = serde_norway::from_str(&template_text)
+        .map_err(|e| anyhow!("{}: {e}", template_path.display()))?;
+    ensure!(
+        template.is_object(),
+        "{}: the train template is not a mapping",
+        template_path.display()
+    );
+    if !o.dry_run {
+        let py = o
+            .python
+            .clone()
+            .unwrap_or_else(|| crate::util::repo_dir("sim").join(".venv/bin/python"));
+        ensure!(
+            py.exists(),
+            "{} missing: the table runs the robosuite tasks of sim/ (run ./setup.sh, which creates sim/.venv, or pass `unimem sim --python PY table ...`)",
+            py.display()
+        );
+        // Ctrl-C reaches the stage subprocesses (same process group) and ends them; this
+        // process then stops on their failure and the env server guard still runs.
+        crate::util::interrupt_flag();
+    }
+    let exe = std::env::current_exe().context("locating the unimem binary")?;
+    let n_cells = (sel.tasks.len() * sel.modes.len()) as u64;
+    let pb = ProgressBar::new(n_cells);
+    if o.dry_run {
+        pb.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} cells, {elapsed}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message("table");
+    let mut r = Runner {
+        exe,
+        python: o.python.clone(),
+        logs: out.join("logs"),
+        pb,
+        stages_run: 0,
+        stages_cached: 0,
+        dry_run: o.dry_run,
+        plan: Vec::new(),
+    };
+    let commit = git_commit();
+    let t_run = Instant::now();
+    // finished-cell and per-task (demos + label) durations of the stages that ran, for the ETA
+    let mut cell_secs: Vec<f64> = Vec::new();
+    let mut task_secs_done: Vec<f64> = Vec::new();
+    let mut cell_no = 0usize;
+    for (task_no, task) in sel.tasks.iter().enumerate() {
+        let t_task = Instant::now();
+        let mut task_stage_work = false;
+        // ---- demos
+        let demos_in = json!({"task": task, "episodes": cfg.demos.episodes, "seed": cfg.demos.seed, "camera_size": cfg.demos.camera_size});
+        let demos = Stage::new(&out, "demos", task, demos_in, None);
+        let demos_ds = demos.dir.join("dataset");
+        let mut demos_args = r.sim_prefix();
+        demos_args.extend(os(&[
+            "demos",
+            "--task",
+            task,
+            "--episodes",
+            &cfg.demos.episodes.to_string(),
+            "--seed",
+            &cfg.demos.seed.to_string(),
+            "--camera-size",
+            &cfg.demos.camera_size.to_string(),
+            "--out",
+        ]));
+        demos_args.push(demos_ds.clone().into());
+        let tag = format!("[{task}]");
+        let before = r.stages_run;
+        let d_demos = r.stage(&demos, &tag, "todo", &[shell_words(&demos_args)], |r| {
+            demos.reset_dir()?;
+            r.run(&demos, demos_args.clone())?;
+            ensure!(
+                demos_ds.join("sim_episodes.jsonl").exists(),
+                "stage demos {}: {} has no sim_episodes.jsonl",
+                demos.folder,
+                demos_ds.display()
+            );
+            Ok(BTreeMap::from([(
+                "dataset".to_string(),
+                Value::String(demos_ds.display().to_string()),
+            )]))
+        })?;
+        // ---- the eval seeds must not be demo seeds
+        if let Some(d) = &d_demos {
+            let ds = out_str(&d.outputs, "dataset", d)?;
+            let seeds = demo_seeds(&ds.join("sim_episodes.jsonl"))?;
+            check_eval_seeds(
+                &seeds,
+                cfg.eval.seed,
+                sel.eval_episodes,
+                &format!("{}: key `eval.seed`, task {task}", cfg.path.display()),
+            )?;
+        }
+        // ---- label
+        let task_rules = crate::util::repo_dir("tasks").join(format!("{task}.yaml"));
+        let rules_text = fs::read_to_string(&task_rules).unwrap_or_default();
+        let label_in = json!({"task": task, "rules": rules_text});
+        let label = Stage::new(&out, "label", task, label_in, Some(&demos.key));
+        let labeled_ds = label.dir.join("dataset");
+        let mut label_args = os(&["label", "--task", task, "--dataset"]);
+        label_args.push(demos_ds.clone().into());
+        label_args.push("--out".into());
+        label_args.push(labeled_ds.clone().into());
+        label_args.extend(os(&["--overwrite", "-q"]));
+        let d_label = r.stage(&label, &tag, "todo", &[shell_words(&label_args)], |r| {
+            label.reset_dir()?;
+            r.run(&label, label_args.clone())?;
+            Ok(BTreeMap::from([(
+                "dataset".to_string(),
+                Value::String(labeled_ds.display().to_string()),
+            )]))
+        })?;
+        task_stage_work |= r.stages_run > before;
+        let task_secs = t_task.elapsed().as_secs_f64();
+        if task_stage_work {
+            task_secs_done.push(task_secs);
+        }
+        let samples_path = samples_file(task);
+        let samples_text = fs::read_to_string(&samples_path).with_context(|| {
+            format!(
+                "task {task}: cannot read its sample settings {}",
+                samples_path.display()
+            )
+        })?;
+        for mode in &sel.modes {
+            cell_no += 1;
+            let t_cell = Instant::now();
+            let before = r.stages_run;
+            let tag = format!("[{cell_no}/{n_cells} {task}-{mode}]");
+            let who = format!("{task}-{mode}");
+            // ---- train
+            let task_over = cfg.task_overrides.get(task).cloned().unwrap_or(Value::Null);
+            let mode_over = cfg.mode_overrides(mode).clone();
+            let mut merged = template.clone();
+            merged["task"] = Value::String(task.clone());
+            merged["datasets"] =
+                json!([{"path": abs(&labeled_ds).display().to_string(), "weight": 1.0}]);
+            if !merged.get("samples").is_some_and(Value::is_object) {
+                merged["samples"] = json!({});
+            }
+            merged["samples"]["from"] = Value::String(abs(&samples_path).display().to_string());
+            if task_over.is_object() {
+                deep_merge(&mut merged, &task_over);
+            }
+            deep_merge(&mut merged, &mode_over);
+            anchor_paths(&mut merged, &template_path);
+            let train_in = json!({
+                "task": task, "mode": mode, "template": template_text,
+                "task_overrides": task_over, "mode_overrides": mode_over,
+                "samples_from": samples_text,
+                "model_files": model_file_hashes(&merged)?,
+            });
+            let train = Stage::new(&out, "train", &who, train_in, Some(&label.key));
+            let run_dir = train.dir.join("run");
+            let train_cfg_path = train.dir.join("config.yaml");
+            merged["run_dir"] = Value::String(abs(&run_dir).display().to_string());
+            let steps = merged
+                .get("steps")
+                .and_then(Value::as_u64)
+                .with_context(|| {
+                    format!(
+                        "{}: the train template has no integer `steps`",
+                        template_path.display()
+                    )
+                })?;
+            let resume_at = newest_checkpoint(&run_dir).filter(|_| train.dir.exists());
+            let train_status = match resume_at {
+                Some(s) if s >= steps => "finish",
+                Some(_) => "resume",
+                None => "todo",
+            };
+            let mut train_args = os(&["train", "--config"]);
+            train_args.push(train_cfg_path.clone().into());
+            train_args.push("-q".into());
+            let mut resume_args = os(&["train", "--resume"]);
+            resume_args.push(run_dir.clone().into());
+            resume_args.push("-q".into());
+            let shown = if train_status == "resume" {
+                &resume_args
+            } else {
+                &train_args
+            };
+            let d_train = r.stage(
+                &train,
+                &tag,
+                train_status,
+                &[shell_words(shown)],
+                |r| {
+                    match newest_checkpoint(&run_dir) {
+                        Some(s) if s >= steps => {}
+                        Some(_) => r.run(&train, resume_args.clone())?,
+                        None => {
+                            train.reset_dir()?;
+                            let yaml = serde_norway::to_string(&merged)
+                                .context("writing the generated train config")?;
+                            let head = format!(
+                                "# Generated by `unimem sim table` from {} (task {task}, mode {mode}); do not edit.\n",
+                                template_path.display()
+                            );
+                            write_file(&train_cfg_path, format!("{head}{yaml}").as_bytes())?;
+                            r.run(&train, train_args.clone())?;
+                        }
+                    }
+                    let at = newest_checkpoint(&run_dir).unwrap_or(0);
+                    ensure!(
+                        at >= steps,
+                        "stage train {}: the run stopped at step {at} of {steps}; log {}",
+                        train.folder,
+                        r.log_path(&train).display()
+                    );
+                    let (done_steps, wall) = train_metrics(&run_dir.join("metrics.jsonl"))?;
+                    Ok(BTreeMap::from([
+                        ("run".into(), Value::String(run_dir.display().to_string())),
+                        ("config".into(), Value::String(train_cfg_path.display().to_string())),
+                        ("train_steps".into(), json!(done_steps)),
+                        ("train_wall_s".into(), json!(wall)),
+                    ]))
+                },
+            )?;
+            // ---- export
+            let export = Stage::new(&out, "export", &who, json!({}), Some(&train.key));
+            let bundle = export.dir.join("bundle");
+            let mut export_args = os(&["export", "--checkpoint"]);
+            export_args.push(run_dir.clone().into());
+            export_args.push("--out".into());
+            export_args.push(bundle.clone().into());
+            let d_export = r.stage(&export, &tag, "todo", &[shell_words(&export_args)], |r| {
+                export.reset_dir()?;
+                r.run(&export, export_args.clone())?;
+                let params = safetensors_params(&bundle.join("model.safetensors"))?;
+                Ok(BTreeMap::from([
+                    ("bundle".into(), Value::String(bundle.display().to_string())),
+                    ("params".into(), json!(params)),
+                ]))
+            })?;
+            // ---- eval
+            let e = &cfg.eval;
+            let eval_in = json!({
+                "task": task, "episodes": sel.eval_episodes, "seed": e.seed,
+                "camera_size": e.camera_size, "execution_horizon": e.execution_horizon,
+                "rerun_episodes": e.rerun_episodes, "max_steps": e.max_steps,
+                "event_tolerance": e.event_tolerance,
+            });
+            let eval = Stage::new(&out, "eval", &who, eval_in, Some(&export.key));
+            let report = eval.dir.join("report.json");
+            let rerun = eval.dir.join("rerun");
+            let mut deploy_args = os(&["deploy", "--robot", "robosuite", "--bundle"]);
+            deploy_args.push(bundle.clone().into());
+            deploy_args.extend(os(&[
+                "--task",
+                task,
+                "--episodes",
+                &sel.eval_episodes.to_string(),
+                "--seed",
+                &e.seed.to_string(),
+                "--camera-size",
+                &e.camera_size.to_string(),
+                "--execution-horizon",
+                &e.execution_horizon.to_string(),
+                "--report",
+            ]));
+            deploy_args.push(report.clone().into());
+            deploy_args.extend(os(&["--event-tolerance", &e.event_tolerance.to_string()]));
+            if e.rerun_episodes > 0 {
+                deploy_args.push("--rerun".into());
+                deploy_args.push(rerun.clone().into());
+                deploy_args.extend(os(&["--rerun-episodes", &e.rerun_episodes.to_string()]));
+            }
+            if let Some(m) = e.max_steps {
+                deploy_args.extend(os(&["--max-steps", &m.to_string()]));
+            }
+            deploy_args.push("-q".into());
+            let mut shown = r.sim_prefix();
+            shown.extend(os(&["serve-env", "--port", "P", "&"]));
+            let d_eval = r.stage(
+                &eval,
+                &tag,
+                "todo",
+                &[
+                    shell_words(&shown),
+                    format!("{} --sim 127.0.0.1:P", shell_words(&deploy_args)),
+                ],
+                |r| {
+                    eval.reset_dir()?;
+                    let env = r.start_env(&eval)?;
+                    let mut args = deploy_args.clone();
+                    args.push("--sim".into());
+                    args.push(env.addr.to_string().into());
+                    let res = r.run(&eval, args);
+                    drop(env);
+                    res?;
+                    let text = text_of(&report, "the deploy report")?;
+                    let rep = parse_report(&text, &report)?;
+                    ensure!(
+                        rep.task == *task
+                            && rep.seed == e.seed
+                            && rep
+                                .rollouts
+                                .iter()
+                                .enumerate()
+                                .all(|(i, ro)| ro.seed == e.seed + i as i64),
+                        "{}: the rollouts are not task {task} with seeds {}..{}",
+                        report.display(),
+                        e.seed,
+                        e.seed + sel.eval_episodes as i64
+                    );
+                    let mut reruns: Vec<PathBuf> = rep
+                        .rollouts
+                        .iter()
+                        .filter_map(|ro| ro.rerun.clone())
+                        .collect();
+                    if reruns.is_empty() {
+                        if let Ok(rd) = fs::read_dir(&rerun) {
+                            reruns = rd
+                                .filter_map(|x| x.ok().map(|x| x.path()))
+                                .filter(|p| p.extension().is_some_and(|x| x == "rrd"))
+                                .collect();
+                            reruns.sort();
+                        }
+                    }
+                    Ok(BTreeMap::from([
+                        ("report".into(), Value::String(report.display().to_string())),
+                        ("rerun".into(), json!(reruns)),
+                        ("git_commit".into(), Value::String(commit.clone())),
+                    ]))
+                },
+            )?;
+            // ---- the cell
+            if let (Some(dd), Some(dl), Some(dt), Some(dx), Some(dv)) =
+                (&d_demos, &d_label, &d_train, &d_export, &d_eval)
+            {
+                let cell = build_cell(task, mode, &cfg, [dd, dl, dt, dx, dv])?;
+                write_file(
+                    &cells_dir.join(format!("{task}-{mode}.json")),
+                    serde_json::to_string_pretty(&cell)?.as_bytes(),
+                )?;
+                outcome.cells += 1;
+            }
+            let first_of_task = sel.modes.first() == Some(mode);
+            let worked = r.stages_run > before || (task_stage_work && first_of_task);
+            let own = t_cell.elapsed().as_secs_f64();
+            let secs = own + if first_of_task { task_secs } else { 0.0 };
+            if r.stages_run > before {
+                cell_secs.push(own);
+            }
+            r.pb.inc(1);
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+            let cells_left = n_cells - r.pb.position();
+            let tasks_left = sel.tasks.len() - task_no - 1;
+            let eta = if cell_secs.is_empty() || cells_left == 0 {
+                String::new()
+            } else {
+                let t = mean(&cell_secs) * cells_left as f64
+                    + mean(&task_secs_done) * tasks_left as f64;
+                format!(", ETA {}", fmt_secs(t))
+            };
+            if !o.dry_run {
+                r.say(&format!(
+                    "{tag} cell {}: {} in {}{eta}",
+                    who,
+                    if worked { "finished" } else { "cached" },
+                    fmt_secs(secs)
+                ));
+                r.pb.set_message(format!("table{eta}"));
+            }
+        }
+    }
+    r.pb.finish_and_clear();
+    outcome.stages_run = r.stages_run;
+    outcome.stages_cached = r.stages_cached;
+    if o.dry_run {
+        outcome.plan = std::mem::take(&mut r.plan);
+        return Ok(outcome);
+    }
+    let (md, png, _) = write_results(&cfg, &sel, &cells_dir, &stem, o)?;
+    eprintln!(
+        "table: {} stage(s) run, {} cached, in {}; {} cell(s) in {}",
+        outcome.stages_run,
+        outcome.stages_cached,
+        fmt_secs(t_run.elapsed().as_secs_f64()),
+        outcome.cells,
+        cells_dir.display()
+    );
+    outcome.markdown = Some(md);
+    outcome.png = Some(png);
+    Ok(outcome)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn train_metrics_sum_resumed_segments() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("metrics.jsonl");
+        fs::write(
+            &p,
+            "{\"kind\":\"train\",\"step\":1,\"elapsed_s\":1.0}\n{\"kind\":\"train\",\"step\":2,\"elapsed_s\":2.5}\n{\"kind\":\"eval\",\"step\":2}\n{\"kind\":\"train\",\"step\":3,\"elapsed_s\":0.5}\n{\"kind\":\"train\",\"step\":4,\"elapsed_s\":1.5}\n{\"kind\":\"tr",
+        )
+        .unwrap();
+        assert_eq!(train_metrics(&p).unwrap(), (4, 4.0));
+    }
+
+    #[test]
+    fn params_come_from_the_safetensors_header() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.safetensors");
+        let head = br#"{"a":{"dtype":"F32","shape":[2,3],"data_offsets":[0,24]},"b":{"dtype":"F32","shape":[4],"data_offsets":[24,40]},"__metadata__":{"x":"y"}}"#;
+        let mut bytes = (head.len() as u64).to_le_bytes().to_vec();
+        bytes.extend_from_slice(head);
+        bytes.extend(vec![0u8; 40]);
+        fs::write(&p, bytes).unwrap();
+        assert_eq!(safetensors_params(&p).unwrap(), 10);
+    }
+}
