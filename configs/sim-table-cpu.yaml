@@ -19,3 +19,8 @@ train: configs/sim-small.yaml            # template; the table sets run_dir, tas
 # task_overrides: {UpDown3Times: {steps: 4000}}   # per-task overrides, applied before the mode's
 eval: {episodes: 25, seed: 500000, camera_size: 64, execution_horizon: 5, rerun_episodes: 2}
 quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
+# Stage chains at once (a task's demos -> label; a cell's train -> export -> eval); `--jobs N` wins.
+# Measured: one `unimem train` of this model keeps only ~1.1 of the 2 cores busy (Burn's CPU
+# backend barely parallelises its small matmuls) and an eval (deploy + the Python env server)
+# about one, so two chains nearly halve the table's wall time (where no other work holds the cores).
+jobs: 2

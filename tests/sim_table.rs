@@ -1,8 +1,10 @@
 //! `unimem sim table` end to end on a tiny config: 1 task (UpDown) × 2 modes (full, no_memory),
 //! 2 scripted demos at 64 px, 4 training steps of the tiny preset, 1 eval episode of 10 steps.
 //! Every stage runs as a subprocess of the binary; the cells, results.md and the PNG appear;
-//! a second run skips every stage; an eval seed that is a demo seed and a failing stage are
-//! clear errors. Skipped (with a message) where sim/.venv is missing.
+//! a second run skips every stage; the same table with `--jobs 2` runs both cells at once and
+//! writes the same cells and DONE.json files; an eval seed that is a demo seed and failing
+//! stages (one, and two at once) are clear errors. Skipped (with a message) where sim/.venv is
+//! missing.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -76,6 +78,34 @@ fn done_files(out: &Path) -> Vec<(PathBuf, SystemTime)> {
         }
     }
     v.sort();
+    v
+}
+
+/// A cell file or DONE.json without what differs between two runs of one table: durations,
+/// start times and the out folder (written as `OUT/`).
+fn normalized(p: &Path, out: &Path) -> serde_json::Value {
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                for k in [
+                    "stage_seconds",
+                    "train_wall_s",
+                    "started_unix_s",
+                    "duration_s",
+                ] {
+                    m.remove(k);
+                }
+                m.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    let text = std::fs::read_to_string(p)
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        .replace(&format!("{}/", out.display()), "OUT/");
+    let mut v = serde_json::from_str(&text).unwrap();
+    strip(&mut v);
     v
 }
 
@@ -186,6 +216,79 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     );
     let png = std::fs::read(dir.path().join("results/table.png")).unwrap();
     assert!(png.starts_with(b"\x89PNG"));
+
+    // the same table with two chains at once: both cells train at the same time, and the cells,
+    // DONE.json files and the results' tables are those of the run with one
+    let out2 = dir.path().join("out-jobs2");
+    let results2 = dir.path().join("results/table-jobs2");
+    let cfg2 = dir.path().join("table-jobs2.yaml");
+    std::fs::write(&cfg2, config(&out2, &results2, 500_000, "")).unwrap();
+    let t2 = Instant::now();
+    let o = table(&["--config", cfg2.to_str().unwrap(), "--jobs", "2"]);
+    let parallel = t2.elapsed();
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("2 cell(s); 8 stage(s) run, 0 cached"),
+        "{}",
+        text(&o)
+    );
+    let stderr2 = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(
+        stderr2.contains("up to 2 stage chains at once"),
+        "{stderr2}"
+    );
+    let line = |what: &str, f: &dyn Fn(&str) -> bool| {
+        stderr2
+            .lines()
+            .position(f)
+            .unwrap_or_else(|| panic!("no line {what}: {stderr2}"))
+    };
+    let label_done = line("label done", &|l| {
+        l.starts_with("[UpDown] label ") && l.contains(": done in")
+    });
+    let first_cell_done = line("cell finished", &|l| {
+        l.contains(" cell UpDown-") && l.contains(": finished in")
+    });
+    for cell in ["[1/2 UpDown-full] train ", "[2/2 UpDown-no_memory] train "] {
+        let start = line(cell, &|l| {
+            l.starts_with(cell) && l.contains(": start (log ")
+        });
+        assert!(
+            label_done < start && start < first_cell_done,
+            "the cells start training after the labels and both before either finishes: {stderr2}"
+        );
+    }
+    for mode in ["full", "no_memory"] {
+        let name = format!("cells/UpDown-{mode}.json");
+        assert_eq!(
+            normalized(&out2.join(&name), &out2),
+            normalized(&out.join(&name), &out),
+            "{name}"
+        );
+    }
+    let dones = |o: &Path| -> Vec<PathBuf> {
+        done_files(o)
+            .into_iter()
+            .map(|(p, _)| p.strip_prefix(o).unwrap().to_path_buf())
+            .collect()
+    };
+    assert_eq!(dones(&out2), dones(&out));
+    for d in dones(&out) {
+        assert_eq!(
+            normalized(&out2.join(&d), &out2),
+            normalized(&out.join(&d), &out),
+            "{}",
+            d.display()
+        );
+    }
+    let md2 = std::fs::read_to_string(dir.path().join("results/table-jobs2.md")).unwrap();
+    let tables = |md: &str| md.split("\nPer cell:").next().unwrap().to_string();
+    assert_eq!(tables(&md2), tables(&md));
+    assert!(
+        !md2.contains("--jobs"),
+        "the results do not depend on --jobs: {md2}"
+    );
+    eprintln!("table with --jobs 1: {first:?}; with --jobs 2: {parallel:?}");
 
     // the second run skips every stage
     let before = done_files(&out);
@@ -304,6 +407,42 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     assert!(
         err.contains("no_such_mode"),
         "the log tail names the cause: {err}"
+    );
+
+    // two chains failing at once: both errors, each with its log's tail; nothing after them
+    std::fs::write(
+        &broken,
+        config(
+            &out,
+            &results,
+            500_000,
+            "  broken: {samples: {mode: no_such_mode}}\n  broken2: {samples: {mode: no_such_mode_2}}\n",
+        ),
+    )
+    .unwrap();
+    let o = table(&[
+        "--config",
+        broken.to_str().unwrap(),
+        "--mode",
+        "broken",
+        "--mode",
+        "broken2",
+        "--jobs",
+        "2",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("error: 2 stage chains failed")
+            && err.contains("[1/2 UpDown-broken]: stage train UpDown-broken-")
+            && err.contains("[2/2 UpDown-broken2]: stage train UpDown-broken2-")
+            && err.matches("last lines of ").count() == 2
+            && err.contains("no_such_mode_2"),
+        "{err}"
+    );
+    assert!(
+        !err.contains(" export "),
+        "no stage starts after a failure: {err}"
     );
 }
 

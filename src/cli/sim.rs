@@ -37,12 +37,15 @@ unimem sim table --config configs/sim-table-cpu.yaml --dry-run          # the pl
 unimem sim table --config configs/sim-table-cpu.yaml --quick            # quick: 2 tasks x 2 modes, 10 eval episodes\n  \
 unimem sim table --config configs/sim-table-cpu.yaml                    # the whole table (run it again to resume)\n  \
 unimem sim table --config configs/sim-table-cpu.yaml --task PlateRecall --mode full --mode no_memory\n  \
+unimem sim table --config configs/sim-table-cpu.yaml --jobs 1           # one stage chain at a time (the config says 2)\n  \
 unimem sim table --config configs/sim-table-cpu.yaml --report-only      # redraw the results from OUT/cells/\n\n\
 Per task: `unimem sim demos` (scripted demos) -> `unimem label`; per task x mode: `unimem train` (the \
 config's train template with the mode's overrides) -> `unimem export` -> `unimem deploy --robot robosuite` \
 against `unimem sim serve-env` on a free port. Each stage is a subprocess of this binary with its output in \
 OUT/logs/, in a folder OUT/<stage>/<task>[-<mode>]-<key> keyed by the SHA-256 of its inputs and the \
 upstream key; DONE.json marks it finished, so a re-run skips it (an unfinished training run resumes). \
+With --jobs N (config `jobs:`) up to N chains run at once: a task's demos -> label, and, once its \
+labels are there, each of its cells' train -> export -> eval; what is written does not depend on N. \
 Each cell gets OUT/cells/<task>-<mode>.json (N, successes, metric, 95 % Wilson interval, event \
 precision/recall, train steps and time, parameters, bundle, Rerun recordings, commit); the results are \
 <results>.md and <results>.png (with --quick: <results>-quick.*, cells in OUT/cells-quick/). \
@@ -70,6 +73,10 @@ pub struct TableArgs {
     /// Only rewrite the results (markdown + PNG) from the cell files.
     #[arg(long)]
     pub report_only: bool,
+    /// Stage chains run at once: a task's demos -> label, a cell's train -> export -> eval
+    /// (default: the config's `jobs:`, else 1; --dry-run lists them as one job runs them).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    pub jobs: Option<u64>,
 }
 
 fn run_table(python: Option<PathBuf>, rest: &[String]) -> Result<()> {
@@ -77,12 +84,7 @@ fn run_table(python: Option<PathBuf>, rest: &[String]) -> Result<()> {
         std::iter::once("unimem sim table".to_string()).chain(rest.iter().cloned()),
     )
     .unwrap_or_else(|e| e.exit());
-    let mut words = vec!["unimem".to_string()];
-    words.extend(
-        std::env::args()
-            .skip(1)
-            .filter(|w| w != "--report-only" && w != "--dry-run"),
-    );
+    let words = results_command(std::env::args());
     let o = TableOptions {
         config: t.config,
         tasks: t.tasks,
@@ -92,6 +94,7 @@ fn run_table(python: Option<PathBuf>, rest: &[String]) -> Result<()> {
         dry_run: t.dry_run,
         report_only: t.report_only,
         python,
+        jobs: t.jobs.map(|j| j as usize),
         command_line: words.join(" "),
     };
     let r = sim_table::run_table(&o)?;
@@ -118,6 +121,21 @@ fn run_table(python: Option<PathBuf>, rest: &[String]) -> Result<()> {
         )?;
     }
     Ok(())
+}
+
+/// The command line the results name: without `--report-only`, `--dry-run` and `--jobs N`,
+/// which change neither the cells nor the results.
+fn results_command(args: impl Iterator<Item = String>) -> Vec<String> {
+    let mut words = vec!["unimem".to_string()];
+    let mut args = args.skip(1);
+    while let Some(w) = args.next() {
+        if w == "--jobs" {
+            args.next();
+        } else if !(w == "--report-only" || w == "--dry-run" || w.starts_with("--jobs=")) {
+            words.push(w);
+        }
+    }
+    words
 }
 
 pub fn run(a: SimArgs) -> Result<()> {
@@ -169,5 +187,14 @@ mod tests {
     #[test]
     fn table_command_line_is_consistent() {
         super::TableArgs::command().debug_assert();
+    }
+
+    #[test]
+    fn sim_table_results_command_leaves_out_jobs_and_report_flags() {
+        let args = "unimem sim table --config c.yaml --jobs 2 --quick --jobs=3 --dry-run --report-only --task UpDown";
+        assert_eq!(
+            super::results_command(args.split(' ').map(String::from)).join(" "),
+            "unimem sim table --config c.yaml --quick --task UpDown"
+        );
     }
 }

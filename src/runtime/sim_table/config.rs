@@ -33,6 +33,8 @@ struct RawConfig {
     eval: EvalConfig,
     #[serde(default)]
     quick: Option<QuickConfig>,
+    #[serde(default)]
+    jobs: Option<usize>,
 }
 
 /// `demos:` — the scripted demonstrations per task.
@@ -92,6 +94,8 @@ pub struct TableConfig {
     pub task_overrides: BTreeMap<String, Value>,
     pub eval: EvalConfig,
     pub quick: Option<QuickConfig>,
+    /// Stage chains run at once (`jobs:`, default 1; `--jobs` wins).
+    pub jobs: usize,
 }
 
 fn is_name(s: &str) -> bool {
@@ -233,6 +237,9 @@ impl TableConfig {
                 return Err(bad("quick.episodes", "must be at least 1".into()));
             }
         }
+        if raw.jobs == Some(0) {
+            return Err(bad("jobs", "must be at least 1".into()));
+        }
         Ok(TableConfig {
             path: path.to_path_buf(),
             out_dir: raw.out_dir,
@@ -244,6 +251,7 @@ impl TableConfig {
             task_overrides,
             eval: raw.eval,
             quick: raw.quick,
+            jobs: raw.jobs.unwrap_or(1),
         })
     }
 
@@ -288,6 +296,8 @@ pub struct TableOptions {
     pub report_only: bool,
     /// `unimem sim --python`, passed on to `sim demos` and `sim serve-env`.
     pub python: Option<PathBuf>,
+    /// `--jobs N`: stage chains at once (default: the config's `jobs:`).
+    pub jobs: Option<usize>,
     /// The command line, for the results.
     pub command_line: String,
 }
@@ -391,7 +401,13 @@ quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
             ["full", "no_memory", "text_only", "keyframe_only", "video"]
         );
         assert_eq!(c.eval.event_tolerance, 2);
+        assert_eq!(c.jobs, 2, "the shipped config runs two chains at once");
         let c2 = parse(CONFIG).unwrap();
+        assert_eq!(
+            c2.jobs, 1,
+            "one chain at a time unless `jobs:` says otherwise"
+        );
+        assert_eq!(parse(&format!("{CONFIG}jobs: 3\n")).unwrap().jobs, 3);
         assert_eq!(c2.modes, c.modes);
         assert_eq!(
             c2.mode_overrides("no_memory")["model"]["video"],
@@ -440,6 +456,13 @@ quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
         );
         let e = err(&CONFIG.replace("  full: {}", "  full/x: {}"));
         assert!(e.contains("key `modes.full/x`"), "{e}");
+        let e = err(&format!("{CONFIG}jobs: 0\n"));
+        assert!(
+            e.starts_with("configs/t.yaml: key `jobs`: must be at least 1"),
+            "{e}"
+        );
+        let e = err(&format!("{CONFIG}jobs: two\n"));
+        assert!(e.starts_with("configs/t.yaml: jobs: invalid type"), "{e}");
     }
 
     #[test]

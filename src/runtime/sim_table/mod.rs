@@ -7,9 +7,12 @@
 //! `DONE.json` last (atomically); a folder with it is skipped on the next run, one without it is
 //! redone (training resumes from its newest checkpoint). Each finished eval gives a cell file
 //! `OUT/cells/<task>-<mode>.json`; the results (markdown + PNG) are drawn from the cell files
-//! alone. See docs/sim.md, "The ablation table".
+//! alone. With `jobs` > 1 up to that many stage chains run at once (a task's demos → label; a
+//! cell's train → export → eval, after its task's labels; see `jobs.rs`); what is written does
+//! not depend on it. See docs/sim.md, "The ablation table".
 
 mod config;
+mod jobs;
 mod results;
 mod run;
 mod stage;

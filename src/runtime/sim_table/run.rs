@@ -1,18 +1,22 @@
-//! The orchestrator: every stage of every task and cell, in order.
+//! The orchestrator: every task's chain of stages and every cell's, up to `jobs` at once.
 
 use std::collections::BTreeMap;
 use std::fs;
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
-use anyhow::{anyhow, ensure, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::{json, Map, Value};
 
-use super::config::{select, TableConfig, TableOptions};
+use super::config::{select, Selection, TableConfig, TableOptions};
+use super::jobs::{is_stopped, run_queue};
 use super::results::{build_cell, fmt_secs, write_results};
-use super::stage::{abs, git_commit, os, out_str, shell_words, text_of, Runner, Stage};
+use super::stage::{
+    abs, git_commit, os, out_str, shell_words, text_of, Chain, Done, Runner, Stage,
+};
 use super::stats::{check_eval_seeds, deep_merge, demo_seeds, parse_report};
 use crate::util::atomic::write_file;
 
@@ -160,6 +164,57 @@ fn samples_file(task: &str) -> PathBuf {
         .join(format!("{task}.yaml"))
 }
 
+/// What every chain of a run reads.
+struct Plan<'a> {
+    cfg: &'a TableConfig,
+    sel: &'a Selection,
+    out: &'a Path,
+    cells_dir: &'a Path,
+    template_path: &'a Path,
+    template_text: &'a str,
+    template: &'a Value,
+    commit: &'a str,
+}
+
+/// What a task's chain (demos, the eval seed check, label) hands its cells.
+struct TaskDone {
+    demos: Option<Done>,
+    label: Option<Done>,
+    label_key: String,
+    labeled_ds: PathBuf,
+    samples_path: PathBuf,
+    samples_text: String,
+    /// Wall time of the demos and label stages, and whether one of them ran.
+    secs: f64,
+    worked: bool,
+}
+
+/// What a cell's chain (train, export, eval, the cell file) did.
+struct CellDone {
+    written: bool,
+    secs: f64,
+}
+
+/// A job of the work queue: a task's chain, or a cell's (after its task's).
+enum Job {
+    Task { task: usize },
+    Cell { task: usize, mode: usize, no: usize },
+}
+
+/// A finished job.
+enum JobDone {
+    Task(Box<TaskDone>, Chain),
+    Cell(CellDone, Chain),
+}
+
+impl JobDone {
+    fn chain(&self) -> Chain {
+        match self {
+            JobDone::Task(_, c) | JobDone::Cell(_, c) => *c,
+        }
+    }
+}
+
 /// Runs the table; see the module docs.
 pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
     let cfg = TableConfig::load(&o.config)?;
@@ -181,6 +236,15 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
         outcome.cells = n;
         return Ok(outcome);
     }
+    if let Some(j) = o.jobs {
+        ensure!(j > 0, "--jobs must be at least 1");
+    }
+    // the plan lists the stages in the order one job runs them
+    let jobs = if o.dry_run {
+        1
+    } else {
+        o.jobs.unwrap_or(cfg.jobs)
+    };
     let template_path = cfg.train_template();
     let template_text = fs::read_to_string(&template_path).with_context(|| {
         format!(
@@ -222,349 +286,159 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
             .progress_chars("=> "),
     );
     pb.set_message("table");
-    let mut r = Runner {
-        exe,
-        python: o.python.clone(),
-        logs: out.join("logs"),
-        pb,
-        stages_run: 0,
-        stages_cached: 0,
-        dry_run: o.dry_run,
-        plan: Vec::new(),
-    };
+    let r = Runner::new(exe, o.python.clone(), out.join("logs"), pb, o.dry_run);
     let commit = git_commit();
+    let plan = Plan {
+        cfg: &cfg,
+        sel: &sel,
+        out: &out,
+        cells_dir: &cells_dir,
+        template_path: &template_path,
+        template_text: &template_text,
+        template: &template,
+        commit: &commit,
+    };
     let t_run = Instant::now();
+    // the jobs in the order one job slot runs them: each task's chain, then its cells'
+    let mut queue: Vec<Job> = Vec::new();
+    let mut after: Vec<Option<usize>> = Vec::new();
+    for task in 0..sel.tasks.len() {
+        let at = queue.len();
+        queue.push(Job::Task { task });
+        after.push(None);
+        for mode in 0..sel.modes.len() {
+            let no = task * sel.modes.len() + mode + 1;
+            queue.push(Job::Cell { task, mode, no });
+            after.push(Some(at));
+        }
+    }
+    let tag = |j: &Job| match *j {
+        Job::Task { task } => format!("[{}]", sel.tasks[task]),
+        Job::Cell { task, mode, no } => {
+            format!("[{no}/{n_cells} {}-{}]", sel.tasks[task], sel.modes[mode])
+        }
+    };
+    if jobs > 1 && !o.dry_run {
+        r.say(&format!(
+            "table: {n_cells} cell(s) of {} task(s), up to {jobs} stage chains at once",
+            sel.tasks.len()
+        ));
+    }
     // finished-cell and per-task (demos + label) durations of the stages that ran, for the ETA
     let mut cell_secs: Vec<f64> = Vec::new();
     let mut task_secs_done: Vec<f64> = Vec::new();
-    let mut cell_no = 0usize;
-    for (task_no, task) in sel.tasks.iter().enumerate() {
-        let t_task = Instant::now();
-        let mut task_stage_work = false;
-        // ---- demos
-        let demos_in = json!({"task": task, "episodes": cfg.demos.episodes, "seed": cfg.demos.seed, "camera_size": cfg.demos.camera_size});
-        let demos = Stage::new(&out, "demos", task, demos_in, None);
-        let demos_ds = demos.dir.join("dataset");
-        let mut demos_args = r.sim_prefix();
-        demos_args.extend(os(&[
-            "demos",
-            "--task",
-            task,
-            "--episodes",
-            &cfg.demos.episodes.to_string(),
-            "--seed",
-            &cfg.demos.seed.to_string(),
-            "--camera-size",
-            &cfg.demos.camera_size.to_string(),
-            "--out",
-        ]));
-        demos_args.push(demos_ds.clone().into());
-        let tag = format!("[{task}]");
-        let before = r.stages_run;
-        let d_demos = r.stage(&demos, &tag, "todo", &[shell_words(&demos_args)], |r| {
-            demos.reset_dir()?;
-            r.run(&demos, demos_args.clone())?;
-            ensure!(
-                demos_ds.join("sim_episodes.jsonl").exists(),
-                "stage demos {}: {} has no sim_episodes.jsonl",
-                demos.folder,
-                demos_ds.display()
-            );
-            Ok(BTreeMap::from([(
-                "dataset".to_string(),
-                Value::String(demos_ds.display().to_string()),
-            )]))
-        })?;
-        // ---- the eval seeds must not be demo seeds
-        if let Some(d) = &d_demos {
-            let ds = out_str(&d.outputs, "dataset", d)?;
-            let seeds = demo_seeds(&ds.join("sim_episodes.jsonl"))?;
-            check_eval_seeds(
-                &seeds,
-                cfg.eval.seed,
-                sel.eval_episodes,
-                &format!("{}: key `eval.seed`, task {task}", cfg.path.display()),
-            )?;
-        }
-        // ---- label
-        let task_rules = crate::util::repo_dir("tasks").join(format!("{task}.yaml"));
-        let rules_text = fs::read_to_string(&task_rules).unwrap_or_default();
-        let label_in = json!({"task": task, "rules": rules_text});
-        let label = Stage::new(&out, "label", task, label_in, Some(&demos.key));
-        let labeled_ds = label.dir.join("dataset");
-        let mut label_args = os(&["label", "--task", task, "--dataset"]);
-        label_args.push(demos_ds.clone().into());
-        label_args.push("--out".into());
-        label_args.push(labeled_ds.clone().into());
-        label_args.extend(os(&["--overwrite", "-q"]));
-        let d_label = r.stage(&label, &tag, "todo", &[shell_words(&label_args)], |r| {
-            label.reset_dir()?;
-            r.run(&label, label_args.clone())?;
-            Ok(BTreeMap::from([(
-                "dataset".to_string(),
-                Value::String(labeled_ds.display().to_string()),
-            )]))
-        })?;
-        task_stage_work |= r.stages_run > before;
-        let task_secs = t_task.elapsed().as_secs_f64();
-        if task_stage_work {
-            task_secs_done.push(task_secs);
-        }
-        let samples_path = samples_file(task);
-        let samples_text = fs::read_to_string(&samples_path).with_context(|| {
-            format!(
-                "task {task}: cannot read its sample settings {}",
-                samples_path.display()
-            )
-        })?;
-        for mode in &sel.modes {
-            cell_no += 1;
-            let t_cell = Instant::now();
-            let before = r.stages_run;
-            let tag = format!("[{cell_no}/{n_cells} {task}-{mode}]");
-            let who = format!("{task}-{mode}");
-            // ---- train
-            let task_over = cfg.task_overrides.get(task).cloned().unwrap_or(Value::Null);
-            let mode_over = cfg.mode_overrides(mode).clone();
-            let mut merged = template.clone();
-            merged["task"] = Value::String(task.clone());
-            merged["datasets"] =
-                json!([{"path": abs(&labeled_ds).display().to_string(), "weight": 1.0}]);
-            if !merged.get("samples").is_some_and(Value::is_object) {
-                merged["samples"] = json!({});
+    let mut task_info: Vec<Option<(f64, bool)>> = vec![None; sel.tasks.len()];
+    let mut tasks_finished = 0usize;
+    let work = |j: usize, dep: Option<&JobDone>| -> Result<JobDone> {
+        let mut chain = Chain::default();
+        match queue[j] {
+            Job::Task { task } => {
+                let t = task_chain(&r, &plan, &mut chain, &sel.tasks[task])?;
+                Ok(JobDone::Task(Box::new(t), chain))
             }
-            merged["samples"]["from"] = Value::String(abs(&samples_path).display().to_string());
-            if task_over.is_object() {
-                deep_merge(&mut merged, &task_over);
-            }
-            deep_merge(&mut merged, &mode_over);
-            anchor_paths(&mut merged, &template_path);
-            let train_in = json!({
-                "task": task, "mode": mode, "template": template_text,
-                "task_overrides": task_over, "mode_overrides": mode_over,
-                "samples_from": samples_text,
-                "model_files": model_file_hashes(&merged)?,
-            });
-            let train = Stage::new(&out, "train", &who, train_in, Some(&label.key));
-            let run_dir = train.dir.join("run");
-            let train_cfg_path = train.dir.join("config.yaml");
-            merged["run_dir"] = Value::String(abs(&run_dir).display().to_string());
-            let steps = merged
-                .get("steps")
-                .and_then(Value::as_u64)
-                .with_context(|| {
-                    format!(
-                        "{}: the train template has no integer `steps`",
-                        template_path.display()
-                    )
-                })?;
-            let resume_at = newest_checkpoint(&run_dir).filter(|_| train.dir.exists());
-            let train_status = match resume_at {
-                Some(s) if s >= steps => "finish",
-                Some(_) => "resume",
-                None => "todo",
-            };
-            let mut train_args = os(&["train", "--config"]);
-            train_args.push(train_cfg_path.clone().into());
-            train_args.push("-q".into());
-            let mut resume_args = os(&["train", "--resume"]);
-            resume_args.push(run_dir.clone().into());
-            resume_args.push("-q".into());
-            let shown = if train_status == "resume" {
-                &resume_args
-            } else {
-                &train_args
-            };
-            let d_train = r.stage(
-                &train,
-                &tag,
-                train_status,
-                &[shell_words(shown)],
-                |r| {
-                    match newest_checkpoint(&run_dir) {
-                        Some(s) if s >= steps => {}
-                        Some(_) => r.run(&train, resume_args.clone())?,
-                        None => {
-                            train.reset_dir()?;
-                            let yaml = serde_norway::to_string(&merged)
-                                .context("writing the generated train config")?;
-                            let head = format!(
-                                "# Generated by `unimem sim table` from {} (task {task}, mode {mode}); do not edit.\n",
-                                template_path.display()
-                            );
-                            write_file(&train_cfg_path, format!("{head}{yaml}").as_bytes())?;
-                            r.run(&train, train_args.clone())?;
-                        }
-                    }
-                    let at = newest_checkpoint(&run_dir).unwrap_or(0);
-                    ensure!(
-                        at >= steps,
-                        "stage train {}: the run stopped at step {at} of {steps}; log {}",
-                        train.folder,
-                        r.log_path(&train).display()
-                    );
-                    let (done_steps, wall) = train_metrics(&run_dir.join("metrics.jsonl"))?;
-                    Ok(BTreeMap::from([
-                        ("run".into(), Value::String(run_dir.display().to_string())),
-                        ("config".into(), Value::String(train_cfg_path.display().to_string())),
-                        ("train_steps".into(), json!(done_steps)),
-                        ("train_wall_s".into(), json!(wall)),
-                    ]))
-                },
-            )?;
-            // ---- export
-            let export = Stage::new(&out, "export", &who, json!({}), Some(&train.key));
-            let bundle = export.dir.join("bundle");
-            let mut export_args = os(&["export", "--checkpoint"]);
-            export_args.push(run_dir.clone().into());
-            export_args.push("--out".into());
-            export_args.push(bundle.clone().into());
-            let d_export = r.stage(&export, &tag, "todo", &[shell_words(&export_args)], |r| {
-                export.reset_dir()?;
-                r.run(&export, export_args.clone())?;
-                let params = safetensors_params(&bundle.join("model.safetensors"))?;
-                Ok(BTreeMap::from([
-                    ("bundle".into(), Value::String(bundle.display().to_string())),
-                    ("params".into(), json!(params)),
-                ]))
-            })?;
-            // ---- eval
-            let e = &cfg.eval;
-            let eval_in = json!({
-                "task": task, "episodes": sel.eval_episodes, "seed": e.seed,
-                "camera_size": e.camera_size, "execution_horizon": e.execution_horizon,
-                "rerun_episodes": e.rerun_episodes, "max_steps": e.max_steps,
-                "event_tolerance": e.event_tolerance,
-            });
-            let eval = Stage::new(&out, "eval", &who, eval_in, Some(&export.key));
-            let report = eval.dir.join("report.json");
-            let rerun = eval.dir.join("rerun");
-            let mut deploy_args = os(&["deploy", "--robot", "robosuite", "--bundle"]);
-            deploy_args.push(bundle.clone().into());
-            deploy_args.extend(os(&[
-                "--task",
-                task,
-                "--episodes",
-                &sel.eval_episodes.to_string(),
-                "--seed",
-                &e.seed.to_string(),
-                "--camera-size",
-                &e.camera_size.to_string(),
-                "--execution-horizon",
-                &e.execution_horizon.to_string(),
-                "--report",
-            ]));
-            deploy_args.push(report.clone().into());
-            deploy_args.extend(os(&["--event-tolerance", &e.event_tolerance.to_string()]));
-            if e.rerun_episodes > 0 {
-                deploy_args.push("--rerun".into());
-                deploy_args.push(rerun.clone().into());
-                deploy_args.extend(os(&["--rerun-episodes", &e.rerun_episodes.to_string()]));
-            }
-            if let Some(m) = e.max_steps {
-                deploy_args.extend(os(&["--max-steps", &m.to_string()]));
-            }
-            deploy_args.push("-q".into());
-            let mut shown = r.sim_prefix();
-            shown.extend(os(&["serve-env", "--port", "P", "&"]));
-            let d_eval = r.stage(
-                &eval,
-                &tag,
-                "todo",
-                &[
-                    shell_words(&shown),
-                    format!("{} --sim 127.0.0.1:P", shell_words(&deploy_args)),
-                ],
-                |r| {
-                    eval.reset_dir()?;
-                    let env = r.start_env(&eval)?;
-                    let mut args = deploy_args.clone();
-                    args.push("--sim".into());
-                    args.push(env.addr.to_string().into());
-                    let res = r.run(&eval, args);
-                    drop(env);
-                    res?;
-                    let text = text_of(&report, "the deploy report")?;
-                    let rep = parse_report(&text, &report)?;
-                    ensure!(
-                        rep.task == *task
-                            && rep.seed == e.seed
-                            && rep
-                                .rollouts
-                                .iter()
-                                .enumerate()
-                                .all(|(i, ro)| ro.seed == e.seed + i as i64),
-                        "{}: the rollouts are not task {task} with seeds {}..{}",
-                        report.display(),
-                        e.seed,
-                        e.seed + sel.eval_episodes as i64
-                    );
-                    let mut reruns: Vec<PathBuf> = rep
-                        .rollouts
-                        .iter()
-                        .filter_map(|ro| ro.rerun.clone())
-                        .collect();
-                    if reruns.is_empty() {
-                        if let Ok(rd) = fs::read_dir(&rerun) {
-                            reruns = rd
-                                .filter_map(|x| x.ok().map(|x| x.path()))
-                                .filter(|p| p.extension().is_some_and(|x| x == "rrd"))
-                                .collect();
-                            reruns.sort();
-                        }
-                    }
-                    Ok(BTreeMap::from([
-                        ("report".into(), Value::String(report.display().to_string())),
-                        ("rerun".into(), json!(reruns)),
-                        ("git_commit".into(), Value::String(commit.clone())),
-                    ]))
-                },
-            )?;
-            // ---- the cell
-            if let (Some(dd), Some(dl), Some(dt), Some(dx), Some(dv)) =
-                (&d_demos, &d_label, &d_train, &d_export, &d_eval)
-            {
-                let cell = build_cell(task, mode, &cfg, [dd, dl, dt, dx, dv])?;
-                write_file(
-                    &cells_dir.join(format!("{task}-{mode}.json")),
-                    serde_json::to_string_pretty(&cell)?.as_bytes(),
+            Job::Cell { task, mode, .. } => {
+                let Some(JobDone::Task(t, _)) = dep else {
+                    unreachable!("a cell runs after its task")
+                };
+                let c = cell_chain(
+                    &r,
+                    &plan,
+                    &mut chain,
+                    t,
+                    &sel.tasks[task],
+                    &sel.modes[mode],
+                    &tag(&queue[j]),
                 )?;
-                outcome.cells += 1;
-            }
-            let first_of_task = sel.modes.first() == Some(mode);
-            let worked = r.stages_run > before || (task_stage_work && first_of_task);
-            let own = t_cell.elapsed().as_secs_f64();
-            let secs = own + if first_of_task { task_secs } else { 0.0 };
-            if r.stages_run > before {
-                cell_secs.push(own);
-            }
-            r.pb.inc(1);
-            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
-            let cells_left = n_cells - r.pb.position();
-            let tasks_left = sel.tasks.len() - task_no - 1;
-            let eta = if cell_secs.is_empty() || cells_left == 0 {
-                String::new()
-            } else {
-                let t = mean(&cell_secs) * cells_left as f64
-                    + mean(&task_secs_done) * tasks_left as f64;
-                format!(", ETA {}", fmt_secs(t))
-            };
-            if !o.dry_run {
-                r.say(&format!(
-                    "{tag} cell {}: {} in {}{eta}",
-                    who,
-                    if worked { "finished" } else { "cached" },
-                    fmt_secs(secs)
-                ));
-                r.pb.set_message(format!("table{eta}"));
+                Ok(JobDone::Cell(c, chain))
             }
         }
-    }
+    };
+    let report = |j: usize, res: Result<&JobDone, &anyhow::Error>, running: usize| {
+        let done = match res {
+            Ok(d) => d,
+            Err(e) => {
+                let interrupted = crate::util::interrupt_flag().load(Ordering::SeqCst);
+                if running > 0 && !is_stopped(e) && !interrupted {
+                    let first = format!("{e:#}");
+                    let first = first.lines().next().unwrap_or("");
+                    r.say(&format!(
+                        "{} failed: {first}\n  waiting for {running} running stage chain(s) to finish their current stage; no new ones start (every error follows at the end)",
+                        tag(&queue[j])
+                    ));
+                }
+                return;
+            }
+        };
+        let chain = done.chain();
+        outcome.stages_run += chain.ran;
+        outcome.stages_cached += chain.cached;
+        let (cell, task, mode) = match (done, &queue[j]) {
+            (JobDone::Task(t, _), Job::Task { task }) => {
+                if t.worked {
+                    task_secs_done.push(t.secs);
+                }
+                task_info[*task] = Some((t.secs, t.worked));
+                tasks_finished += 1;
+                return;
+            }
+            (JobDone::Cell(c, _), Job::Cell { task, mode, .. }) => (c, *task, *mode),
+            _ => unreachable!("a job's result is of its kind"),
+        };
+        if cell.written {
+            outcome.cells += 1;
+        }
+        let (task_secs, task_stage_work) = task_info[task].expect("a cell runs after its task");
+        let first_of_task = mode == 0;
+        let worked = chain.ran > 0 || (task_stage_work && first_of_task);
+        let own = cell.secs;
+        let secs = own + if first_of_task { task_secs } else { 0.0 };
+        if chain.ran > 0 {
+            cell_secs.push(own);
+        }
+        r.pb.inc(1);
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let cells_left = n_cells - r.pb.position();
+        let tasks_left = sel.tasks.len() - tasks_finished;
+        let eta = if cell_secs.is_empty() || cells_left == 0 {
+            String::new()
+        } else {
+            // the remaining work shared by the job slots it can keep busy
+            let parallel = (jobs as u64).min(cells_left).max(1) as f64;
+            let t = (mean(&cell_secs) * cells_left as f64
+                + mean(&task_secs_done) * tasks_left as f64)
+                / parallel;
+            format!(", ETA {}", fmt_secs(t))
+        };
+        if !o.dry_run {
+            r.say(&format!(
+                "{} cell {}-{}: {} in {}{eta}",
+                tag(&queue[j]),
+                sel.tasks[task],
+                sel.modes[mode],
+                if worked { "finished" } else { "cached" },
+                fmt_secs(secs)
+            ));
+            r.pb.set_message(format!("table{eta}"));
+        }
+    };
+    let mut failures = run_queue(jobs, &after, &r.stop, work, report);
     r.pb.finish_and_clear();
-    outcome.stages_run = r.stages_run;
-    outcome.stages_cached = r.stages_cached;
+    if failures.len() == 1 {
+        return Err(failures.remove(0).1);
+    }
+    if !failures.is_empty() {
+        let all: Vec<String> = failures
+            .iter()
+            .map(|(j, e)| format!("{}: {e:#}", tag(&queue[*j])))
+            .collect();
+        bail!(
+            "{} stage chains failed (the others ended after their current stage):\n\n{}",
+            failures.len(),
+            all.join("\n\n")
+        );
+    }
     if o.dry_run {
-        outcome.plan = std::mem::take(&mut r.plan);
+        outcome.plan = std::mem::take(&mut *r.plan.lock().unwrap_or_else(|e| e.into_inner()));
         return Ok(outcome);
     }
     let (md, png, _) = write_results(&cfg, &sel, &cells_dir, &stem, o)?;
@@ -579,6 +453,350 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
     outcome.markdown = Some(md);
     outcome.png = Some(png);
     Ok(outcome)
+}
+
+/// A task's chain: its demos, the check that no eval seed is a demo's, its labels.
+fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<TaskDone> {
+    let (cfg, out) = (p.cfg, p.out);
+    let t_task = Instant::now();
+    // ---- demos
+    let demos_in = json!({"task": task, "episodes": cfg.demos.episodes, "seed": cfg.demos.seed, "camera_size": cfg.demos.camera_size});
+    let demos = Stage::new(out, "demos", task, demos_in, None);
+    let demos_ds = demos.dir.join("dataset");
+    let mut demos_args = r.sim_prefix();
+    demos_args.extend(os(&[
+        "demos",
+        "--task",
+        task,
+        "--episodes",
+        &cfg.demos.episodes.to_string(),
+        "--seed",
+        &cfg.demos.seed.to_string(),
+        "--camera-size",
+        &cfg.demos.camera_size.to_string(),
+        "--out",
+    ]));
+    demos_args.push(demos_ds.clone().into());
+    let tag = format!("[{task}]");
+    let d_demos = r.stage(
+        chain,
+        &demos,
+        &tag,
+        "todo",
+        &[shell_words(&demos_args)],
+        |r| {
+            demos.reset_dir()?;
+            r.run(&demos, demos_args.clone())?;
+            ensure!(
+                demos_ds.join("sim_episodes.jsonl").exists(),
+                "stage demos {}: {} has no sim_episodes.jsonl",
+                demos.folder,
+                demos_ds.display()
+            );
+            Ok(BTreeMap::from([(
+                "dataset".to_string(),
+                Value::String(demos_ds.display().to_string()),
+            )]))
+        },
+    )?;
+    // ---- the eval seeds must not be demo seeds
+    if let Some(d) = &d_demos {
+        let ds = out_str(&d.outputs, "dataset", d)?;
+        let seeds = demo_seeds(&ds.join("sim_episodes.jsonl"))?;
+        check_eval_seeds(
+            &seeds,
+            cfg.eval.seed,
+            p.sel.eval_episodes,
+            &format!("{}: key `eval.seed`, task {task}", cfg.path.display()),
+        )?;
+    }
+    // ---- label
+    let task_rules = crate::util::repo_dir("tasks").join(format!("{task}.yaml"));
+    let rules_text = fs::read_to_string(&task_rules).unwrap_or_default();
+    let label_in = json!({"task": task, "rules": rules_text});
+    let label = Stage::new(out, "label", task, label_in, Some(&demos.key));
+    let labeled_ds = label.dir.join("dataset");
+    let mut label_args = os(&["label", "--task", task, "--dataset"]);
+    label_args.push(demos_ds.clone().into());
+    label_args.push("--out".into());
+    label_args.push(labeled_ds.clone().into());
+    label_args.extend(os(&["--overwrite", "-q"]));
+    let d_label = r.stage(
+        chain,
+        &label,
+        &tag,
+        "todo",
+        &[shell_words(&label_args)],
+        |r| {
+            label.reset_dir()?;
+            r.run(&label, label_args.clone())?;
+            Ok(BTreeMap::from([(
+                "dataset".to_string(),
+                Value::String(labeled_ds.display().to_string()),
+            )]))
+        },
+    )?;
+    let worked = chain.ran > 0;
+    let secs = t_task.elapsed().as_secs_f64();
+    let samples_path = samples_file(task);
+    let samples_text = fs::read_to_string(&samples_path).with_context(|| {
+        format!(
+            "task {task}: cannot read its sample settings {}",
+            samples_path.display()
+        )
+    })?;
+    Ok(TaskDone {
+        demos: d_demos,
+        label: d_label,
+        label_key: label.key,
+        labeled_ds,
+        samples_path,
+        samples_text,
+        secs,
+        worked,
+    })
+}
+
+/// A cell's chain: train (the template with the task's and the mode's overrides), export,
+/// eval against its own `serve-env`, then the cell file.
+fn cell_chain(
+    r: &Runner,
+    p: &Plan,
+    chain: &mut Chain,
+    t: &TaskDone,
+    task: &str,
+    mode: &str,
+    tag: &str,
+) -> Result<CellDone> {
+    let (cfg, out, template_path) = (p.cfg, p.out, p.template_path);
+    let (labeled_ds, samples_path) = (&t.labeled_ds, &t.samples_path);
+    let t_cell = Instant::now();
+    let who = format!("{task}-{mode}");
+    // ---- train
+    let task_over = cfg.task_overrides.get(task).cloned().unwrap_or(Value::Null);
+    let mode_over = cfg.mode_overrides(mode).clone();
+    let mut merged = p.template.clone();
+    merged["task"] = Value::String(task.to_string());
+    merged["datasets"] = json!([{"path": abs(labeled_ds).display().to_string(), "weight": 1.0}]);
+    if !merged.get("samples").is_some_and(Value::is_object) {
+        merged["samples"] = json!({});
+    }
+    merged["samples"]["from"] = Value::String(abs(samples_path).display().to_string());
+    if task_over.is_object() {
+        deep_merge(&mut merged, &task_over);
+    }
+    deep_merge(&mut merged, &mode_over);
+    anchor_paths(&mut merged, template_path);
+    let train_in = json!({
+        "task": task, "mode": mode, "template": p.template_text,
+        "task_overrides": task_over, "mode_overrides": mode_over,
+        "samples_from": t.samples_text,
+        "model_files": model_file_hashes(&merged)?,
+    });
+    let train = Stage::new(out, "train", &who, train_in, Some(&t.label_key));
+    let run_dir = train.dir.join("run");
+    let train_cfg_path = train.dir.join("config.yaml");
+    merged["run_dir"] = Value::String(abs(&run_dir).display().to_string());
+    let steps = merged
+        .get("steps")
+        .and_then(Value::as_u64)
+        .with_context(|| {
+            format!(
+                "{}: the train template has no integer `steps`",
+                template_path.display()
+            )
+        })?;
+    let resume_at = newest_checkpoint(&run_dir).filter(|_| train.dir.exists());
+    let train_status = match resume_at {
+        Some(s) if s >= steps => "finish",
+        Some(_) => "resume",
+        None => "todo",
+    };
+    let mut train_args = os(&["train", "--config"]);
+    train_args.push(train_cfg_path.clone().into());
+    train_args.push("-q".into());
+    let mut resume_args = os(&["train", "--resume"]);
+    resume_args.push(run_dir.clone().into());
+    resume_args.push("-q".into());
+    let shown = if train_status == "resume" {
+        &resume_args
+    } else {
+        &train_args
+    };
+    let d_train = r.stage(
+        chain,
+        &train,
+        tag,
+        train_status,
+        &[shell_words(shown)],
+        |r| {
+            match newest_checkpoint(&run_dir) {
+                Some(s) if s >= steps => {}
+                Some(_) => r.run(&train, resume_args.clone())?,
+                None => {
+                    train.reset_dir()?;
+                    let yaml = serde_norway::to_string(&merged)
+                        .context("writing the generated train config")?;
+                    let head = format!(
+                        "# Generated by `unimem sim table` from {} (task {task}, mode {mode}); do not edit.\n",
+                        template_path.display()
+                    );
+                    write_file(&train_cfg_path, format!("{head}{yaml}").as_bytes())?;
+                    r.run(&train, train_args.clone())?;
+                }
+            }
+            let at = newest_checkpoint(&run_dir).unwrap_or(0);
+            ensure!(
+                at >= steps,
+                "stage train {}: the run stopped at step {at} of {steps}; log {}",
+                train.folder,
+                r.log_path(&train).display()
+            );
+            let (done_steps, wall) = train_metrics(&run_dir.join("metrics.jsonl"))?;
+            Ok(BTreeMap::from([
+                ("run".into(), Value::String(run_dir.display().to_string())),
+                (
+                    "config".into(),
+                    Value::String(train_cfg_path.display().to_string()),
+                ),
+                ("train_steps".into(), json!(done_steps)),
+                ("train_wall_s".into(), json!(wall)),
+            ]))
+        },
+    )?;
+    // ---- export
+    let export = Stage::new(out, "export", &who, json!({}), Some(&train.key));
+    let bundle = export.dir.join("bundle");
+    let mut export_args = os(&["export", "--checkpoint"]);
+    export_args.push(run_dir.clone().into());
+    export_args.push("--out".into());
+    export_args.push(bundle.clone().into());
+    let d_export = r.stage(
+        chain,
+        &export,
+        tag,
+        "todo",
+        &[shell_words(&export_args)],
+        |r| {
+            export.reset_dir()?;
+            r.run(&export, export_args.clone())?;
+            let params = safetensors_params(&bundle.join("model.safetensors"))?;
+            Ok(BTreeMap::from([
+                ("bundle".into(), Value::String(bundle.display().to_string())),
+                ("params".into(), json!(params)),
+            ]))
+        },
+    )?;
+    // ---- eval
+    let e = &cfg.eval;
+    let episodes = p.sel.eval_episodes;
+    let eval_in = json!({
+        "task": task, "episodes": episodes, "seed": e.seed,
+        "camera_size": e.camera_size, "execution_horizon": e.execution_horizon,
+        "rerun_episodes": e.rerun_episodes, "max_steps": e.max_steps,
+        "event_tolerance": e.event_tolerance,
+    });
+    let eval = Stage::new(out, "eval", &who, eval_in, Some(&export.key));
+    let report = eval.dir.join("report.json");
+    let rerun = eval.dir.join("rerun");
+    let mut deploy_args = os(&["deploy", "--robot", "robosuite", "--bundle"]);
+    deploy_args.push(bundle.clone().into());
+    deploy_args.extend(os(&[
+        "--task",
+        task,
+        "--episodes",
+        &episodes.to_string(),
+        "--seed",
+        &e.seed.to_string(),
+        "--camera-size",
+        &e.camera_size.to_string(),
+        "--execution-horizon",
+        &e.execution_horizon.to_string(),
+        "--report",
+    ]));
+    deploy_args.push(report.clone().into());
+    deploy_args.extend(os(&["--event-tolerance", &e.event_tolerance.to_string()]));
+    if e.rerun_episodes > 0 {
+        deploy_args.push("--rerun".into());
+        deploy_args.push(rerun.clone().into());
+        deploy_args.extend(os(&["--rerun-episodes", &e.rerun_episodes.to_string()]));
+    }
+    if let Some(m) = e.max_steps {
+        deploy_args.extend(os(&["--max-steps", &m.to_string()]));
+    }
+    deploy_args.push("-q".into());
+    let mut shown = r.sim_prefix();
+    shown.extend(os(&["serve-env", "--port", "P", "&"]));
+    let d_eval = r.stage(
+        chain,
+        &eval,
+        tag,
+        "todo",
+        &[
+            shell_words(&shown),
+            format!("{} --sim 127.0.0.1:P", shell_words(&deploy_args)),
+        ],
+        |r| {
+            eval.reset_dir()?;
+            let env = r.start_env(&eval)?;
+            let mut args = deploy_args.clone();
+            args.push("--sim".into());
+            args.push(env.addr.to_string().into());
+            let res = r.run(&eval, args);
+            drop(env);
+            res?;
+            let text = text_of(&report, "the deploy report")?;
+            let rep = parse_report(&text, &report)?;
+            ensure!(
+                rep.task == *task
+                    && rep.seed == e.seed
+                    && rep
+                        .rollouts
+                        .iter()
+                        .enumerate()
+                        .all(|(i, ro)| ro.seed == e.seed + i as i64),
+                "{}: the rollouts are not task {task} with seeds {}..{}",
+                report.display(),
+                e.seed,
+                e.seed + episodes as i64
+            );
+            let mut reruns: Vec<PathBuf> = rep
+                .rollouts
+                .iter()
+                .filter_map(|ro| ro.rerun.clone())
+                .collect();
+            if reruns.is_empty() {
+                if let Ok(rd) = fs::read_dir(&rerun) {
+                    reruns = rd
+                        .filter_map(|x| x.ok().map(|x| x.path()))
+                        .filter(|p| p.extension().is_some_and(|x| x == "rrd"))
+                        .collect();
+                    reruns.sort();
+                }
+            }
+            Ok(BTreeMap::from([
+                ("report".into(), Value::String(report.display().to_string())),
+                ("rerun".into(), json!(reruns)),
+                ("git_commit".into(), Value::String(p.commit.to_string())),
+            ]))
+        },
+    )?;
+    // ---- the cell
+    let mut written = false;
+    if let (Some(dd), Some(dl), Some(dt), Some(dx), Some(dv)) =
+        (&t.demos, &t.label, &d_train, &d_export, &d_eval)
+    {
+        let cell = build_cell(task, mode, cfg, [dd, dl, dt, dx, dv])?;
+        write_file(
+            &p.cells_dir.join(format!("{task}-{mode}.json")),
+            serde_json::to_string_pretty(&cell)?.as_bytes(),
+        )?;
+        written = true;
+    }
+    Ok(CellDone {
+        written,
+        secs: t_cell.elapsed().as_secs_f64(),
+    })
 }
 
 #[cfg(test)]

@@ -1,13 +1,15 @@
 //! A stage: its folder and key, its DONE.json, and the runner that starts its subprocesses
 //! (with the `serve-env` guard) and logs them.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::ffi::OsString;
 use std::fs;
 use std::io::Write as _;
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, ensure, Context, Result};
@@ -15,6 +17,7 @@ use indicatif::ProgressBar;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use super::jobs::Stopped;
 use super::results::fmt_secs;
 use super::stats::stage_key;
 use crate::util::atomic::write_file;
@@ -235,18 +238,68 @@ fn free_port() -> Result<u16> {
     Ok(l.local_addr()?.port())
 }
 
+/// The stages one chain (a task's demos and label, or a cell's train, export and eval) ran and
+/// found cached.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Chain {
+    pub(super) ran: usize,
+    pub(super) cached: usize,
+}
+
+/// Starts the stages' subprocesses; shared by the chains that run at the same time.
 pub(super) struct Runner {
     pub(super) exe: PathBuf,
     pub(super) python: Option<PathBuf>,
     pub(super) logs: PathBuf,
     pub(super) pb: ProgressBar,
-    pub(super) stages_run: usize,
-    pub(super) stages_cached: usize,
     pub(super) dry_run: bool,
-    pub(super) plan: Vec<String>,
+    pub(super) plan: Mutex<Vec<String>>,
+    /// Set when a chain failed: a chain that already ran a stage starts no further one.
+    pub(super) stop: AtomicBool,
+    /// The serve-env ports handed out in this run (never twice, so that two evals at the same
+    /// time cannot be given one port).
+    pub(super) ports: Mutex<BTreeSet<u16>>,
 }
 
 impl Runner {
+    pub(super) fn new(
+        exe: PathBuf,
+        python: Option<PathBuf>,
+        logs: PathBuf,
+        pb: ProgressBar,
+        dry_run: bool,
+    ) -> Runner {
+        Runner {
+            exe,
+            python,
+            logs,
+            pb,
+            dry_run,
+            plan: Mutex::new(Vec::new()),
+            stop: AtomicBool::new(false),
+            ports: Mutex::new(BTreeSet::new()),
+        }
+    }
+
+    fn plan_line(&self, line: String) {
+        self.plan
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(line);
+    }
+
+    /// A free port for `serve-env` that no other eval of this run was given.
+    fn env_port(&self) -> Result<u16> {
+        let mut given = self.ports.lock().unwrap_or_else(|e| e.into_inner());
+        for _ in 0..64 {
+            let p = free_port()?;
+            if given.insert(p) {
+                return Ok(p);
+            }
+        }
+        bail!("finding a free port for serve-env: the system keeps offering ports already in use")
+    }
+
     pub(super) fn say(&self, msg: &str) {
         self.pb.suspend(|| eprintln!("{msg}"));
     }
@@ -321,7 +374,7 @@ impl Runner {
     /// Starts `unimem sim serve-env` on a free port and waits until it accepts connections.
     pub(super) fn start_env(&self, st: &Stage) -> Result<EnvServer> {
         use std::os::unix::process::CommandExt as _;
-        let port = free_port()?;
+        let port = self.env_port()?;
         let mut args = self.sim_prefix();
         args.extend(
             [
@@ -381,19 +434,22 @@ impl Runner {
         }
     }
 
-    /// Runs a stage unless its DONE.json is there: `work` does it and returns its outputs.
+    /// Runs a stage of `chain` unless its DONE.json is there: `work` does it and returns its
+    /// outputs. After a failure elsewhere ([`Runner::stop`]) a chain that already ran a stage
+    /// ends with [`Stopped`] instead of starting this one.
     pub(super) fn stage(
-        &mut self,
+        &self,
+        chain: &mut Chain,
         st: &Stage,
         label: &str,
         status_if_todo: &str,
         commands: &[String],
-        work: impl FnOnce(&mut Runner) -> Result<BTreeMap<String, Value>>,
+        work: impl FnOnce(&Runner) -> Result<BTreeMap<String, Value>>,
     ) -> Result<Option<Done>> {
         if let Some(d) = st.done()? {
-            self.stages_cached += 1;
+            chain.cached += 1;
             if self.dry_run {
-                self.plan.push(format!(
+                self.plan_line(format!(
                     "{label} {:<6} done    {}",
                     st.kind,
                     st.dir.display()
@@ -409,15 +465,22 @@ impl Runner {
             return Ok(Some(d));
         }
         if self.dry_run {
-            self.plan.push(format!(
+            self.plan_line(format!(
                 "{label} {:<6} {status_if_todo:<7} {}",
                 st.kind,
                 st.dir.display()
             ));
             for c in commands {
-                self.plan.push(format!("        $ unimem {c}"));
+                self.plan_line(format!("        $ unimem {c}"));
             }
             return Ok(None);
+        }
+        if chain.ran > 0 && self.stop.load(Ordering::SeqCst) {
+            self.say(&format!(
+                "{label} {} {}: not started (another stage chain failed)",
+                st.kind, st.folder
+            ));
+            return Err(Stopped.into());
         }
         let started = (now_unix(), Instant::now());
         let word = match status_if_todo {
@@ -432,7 +495,7 @@ impl Runner {
         ));
         let outputs = work(self)?;
         let d = st.finish(started, outputs)?;
-        self.stages_run += 1;
+        chain.ran += 1;
         self.say(&format!(
             "{label} {} {}: done in {}",
             st.kind,
