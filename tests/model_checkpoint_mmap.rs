@@ -238,3 +238,93 @@ fn infer_on_a_streamed_bf16_checkpoint_reports_stages_and_held_weights() {
     assert_eq!(got["actions"].shape, vec![1, 4, 8]);
     assert!(got["actions"].to_f32().iter().all(|x| x.is_finite()));
 }
+
+/// A safetensors file of `w`'s tensors (openpi keys) in `dtype`. With `odd`, written by hand
+/// with a 1-byte U8 tensor first, so that every later tensor sits at an odd offset (safetensors'
+/// own writer orders tensors by alignment and never does that).
+fn write_as(w: &unimem::model::weights::Weights, dtype: safetensors::Dtype, odd: bool) -> Vec<u8> {
+    let (name, conv): (&str, fn(f32) -> Vec<u8>) = match dtype {
+        safetensors::Dtype::F64 => ("F64", |x| (x as f64).to_le_bytes().to_vec()),
+        safetensors::Dtype::F16 => ("F16", |x| half::f16::from_f32(x).to_le_bytes().to_vec()),
+        safetensors::Dtype::BF16 => ("BF16", |x| half::bf16::from_f32(x).to_le_bytes().to_vec()),
+        _ => unreachable!(),
+    };
+    let mut header = serde_json::Map::new();
+    let mut data = Vec::new();
+    if odd {
+        header.insert(
+            "!pad".into(),
+            serde_json::json!({"dtype": "U8", "shape": [1], "data_offsets": [0, 1]}),
+        );
+        data.push(7u8);
+    }
+    for (k, (shape, v)) in &w.map {
+        let at = data.len();
+        data.extend(v.iter().flat_map(|x| conv(*x)));
+        header.insert(
+            k.clone(),
+            serde_json::json!({"dtype": name, "shape": shape, "data_offsets": [at, data.len()]}),
+        );
+    }
+    let mut text = serde_json::to_string(&header).unwrap();
+    while text.len() % 8 != 0 {
+        text.push(' ');
+    }
+    let mut out = (text.len() as u64).to_le_bytes().to_vec();
+    out.extend(text.as_bytes());
+    out.extend(data);
+    out
+}
+
+#[test]
+fn f16_f64_and_unaligned_tensors_load() {
+    use unimem::model::checkpoint::read_weights_from_bytes;
+    use unimem::model::weights::Weights;
+    let cfg = Pi05Config::tiny();
+    let d = Device::flex();
+    let w = Weights::random(&cfg.specs(), 8);
+    let reference = |round: fn(f32) -> f32| {
+        let mut r = w.clone();
+        for (_, v) in r.map.values_mut() {
+            v.iter_mut().for_each(|x| *x = round(*x));
+        }
+        Pi05::from_weights(&cfg, &mut r, &d).unwrap()
+    };
+    // F64 becomes f32 (the f32 values exactly)
+    let bytes = write_as(&w, safetensors::Dtype::F64, false);
+    let (mut got, _) =
+        read_weights_from_bytes(&bytes, "f64", &cfg.specs(), &LoadOptions::default()).unwrap();
+    assert!(got.stored.values().all(|t| t.dtype() == DType::F32));
+    let m = Pi05::from_weights(&cfg, &mut got, &d).unwrap();
+    assert_eq!(outputs(&m, &cfg), outputs(&reference(|x| x), &cfg));
+    // F16 stays f16 and computes in f32: the f16-rounded values' outputs
+    let bytes = write_as(&w, safetensors::Dtype::F16, false);
+    let (mut got, _) =
+        read_weights_from_bytes(&bytes, "f16", &cfg.specs(), &LoadOptions::default()).unwrap();
+    let m = Pi05::from_weights(&cfg, &mut got, &d).unwrap();
+    assert_eq!(m.gemma.layers[0].block.up.weight.val().dtype(), DType::F16);
+    let want = outputs(&reference(|x| half::f16::from_f32(x).to_f32()), &cfg);
+    assert_eq!(outputs(&m, &cfg), want);
+    // bf16 tensors at odd offsets of a mapped file are copied, not viewed, and still load
+    let bytes = write_as(&w, safetensors::Dtype::BF16, true);
+    let p = tmp("odd_offsets.safetensors");
+    std::fs::write(&p, &bytes).unwrap();
+    let opts = LoadOptions {
+        allow_unexpected: vec!["!pad".into()],
+        ..Default::default()
+    };
+    let (got, rep) = read_weights(&p, &cfg.specs(), &opts).unwrap();
+    assert_eq!(rep.allowed_unexpected, vec!["!pad".to_string()]);
+    let copied = got
+        .stored
+        .values()
+        .filter(|t| t.bytes().property() != AllocationProperty::File)
+        .count();
+    assert!(
+        copied > 0,
+        "no tensor sat at an odd offset: the test checks nothing"
+    );
+    let (m, _) = load_pi05(&p, &cfg, &d, &opts).unwrap();
+    let want = outputs(&reference(|x| half::bf16::from_f32(x).to_f32()), &cfg);
+    assert_eq!(outputs(&m, &cfg), want);
+}

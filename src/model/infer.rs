@@ -307,7 +307,7 @@ pub fn synthetic_input_map(cfg: &Pi05Config, batch: usize, seed: u64) -> Result<
     use rand::SeedableRng;
     let device = Device::flex();
     let inp = super::pi05::synthetic_inputs(cfg, batch, seed, &device)?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x6e6f_6973_65);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x006e_6f69_7365);
     let noise = super::flow::sample_noise(
         &mut rng,
         [batch, cfg.action_horizon, cfg.expert.action_dim],
