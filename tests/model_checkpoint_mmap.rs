@@ -267,7 +267,7 @@ fn write_as(w: &unimem::model::weights::Weights, dtype: safetensors::Dtype, odd:
         );
     }
     let mut text = serde_json::to_string(&header).unwrap();
-    while text.len() % 8 != 0 {
+    while !text.len().is_multiple_of(8) {
         text.push(' ');
     }
     let mut out = (text.len() as u64).to_le_bytes().to_vec();
@@ -327,4 +327,65 @@ fn f16_f64_and_unaligned_tensors_load() {
     let (m, _) = load_pi05(&p, &cfg, &d, &opts).unwrap();
     let want = outputs(&reference(|x| half::bf16::from_f32(x).to_f32()), &cfg);
     assert_eq!(outputs(&m, &cfg), want);
+}
+
+#[test]
+fn hold_rounds_an_f32_file_to_bf16_or_widens_a_bf16_one() {
+    use burn::tensor::FloatDType;
+    let cfg = Pi05Config::tiny();
+    let d = Device::flex();
+    let m = Pi05::random(&cfg, 14, &d).unwrap();
+    let (p32, p16) = (tmp("hold_f32.safetensors"), tmp("hold_bf16.safetensors"));
+    save_pi05(&m, &p32, KeyLayout::Openpi, StoreDtype::F32).unwrap();
+    save_pi05(&m, &p16, KeyLayout::Openpi, StoreDtype::BF16).unwrap();
+    let (from16, _) = load_pi05(&p16, &cfg, &d, &LoadOptions::default()).unwrap();
+    let want = outputs(&from16, &cfg);
+    // f32 file held as bf16: the bf16 file's model, bit for bit
+    let hold16 = LoadOptions {
+        hold: Some(FloatDType::BF16),
+        ..Default::default()
+    };
+    let (mh, _) = load_pi05(&p32, &cfg, &d, &hold16).unwrap();
+    assert_eq!(mh.gemma.embed.val().dtype(), DType::BF16);
+    assert_eq!(
+        mh.gemma.layers[1].block.gate.weight.val().dtype(),
+        DType::BF16
+    );
+    assert_eq!(mh.gemma.layers[1].block.gate.compute, Some(DType::F32));
+    assert_eq!(mh.gemma.norm.weight.val().dtype(), DType::F32);
+    // only linear weights and the token embedding are rounded (the small rest stays f32)
+    use unimem::model::weights::ParamKind;
+    let mut r = m.export().unwrap();
+    for s in cfg.specs() {
+        if s.kind == ParamKind::LinearWeight || s.key.ends_with("embed_tokens.weight") {
+            let v = &mut r.map.get_mut(&s.key).unwrap().1;
+            v.iter_mut()
+                .for_each(|x| *x = half::bf16::from_f32(*x).to_f32());
+        }
+    }
+    let got = mh.export().unwrap().map;
+    let differ: Vec<&String> = r.map.keys().filter(|k| got[*k] != r.map[*k]).collect();
+    assert!(differ.is_empty(), "held values differ: {differ:?}");
+    let rounded = Pi05::from_weights(&cfg, &mut r, &d).unwrap();
+    assert_eq!(outputs(&mh, &cfg), outputs(&rounded, &cfg));
+    assert_ne!(outputs(&mh, &cfg), outputs(&m, &cfg));
+    // bf16 file widened to f32 (what training loads): f32 weights, same outputs
+    let hold32 = LoadOptions {
+        hold: Some(FloatDType::F32),
+        ..Default::default()
+    };
+    let (mw, _) = load_pi05(&p16, &cfg, &d, &hold32).unwrap();
+    assert_eq!(mw.gemma.embed.val().dtype(), DType::F32);
+    assert_eq!(mw.gemma.layers[0].block.q.weight.val().dtype(), DType::F32);
+    assert_eq!(mw.gemma.layers[0].block.q.compute, None);
+    assert_eq!(outputs(&mw, &cfg), want);
+    // the training net on a bf16 base: f32 weights, so the LoRA factors are f32 too
+    let head = unimem::model::event_head::EventHeadConfig::reference(cfg.gemma.width, 3);
+    let lora = unimem::model::lora::LoraConfig::default();
+    let net =
+        unimem::policy::Net::build(&cfg, Some(&p16), 0, Some(&lora), &head, 0, None, &d).unwrap();
+    let q = &net.pi05.gemma.layers[0].block.q.weight;
+    assert_eq!(q.val().dtype(), DType::F32);
+    let a = q.adapter().expect("q has an adapter");
+    assert_eq!(a.a.val().dtype(), DType::F32);
 }

@@ -78,6 +78,11 @@ pub struct InferArgs {
     /// Replace an existing --write-random-bundle folder.
     #[arg(long)]
     pub overwrite: bool,
+    /// Keep linear weights and the token embedding in this dtype in memory: `bf16` rounds an
+    /// f32 checkpoint once on load (about half the memory; computed in f32), `f32` widens a bf16
+    /// one. Default: as stored.
+    #[arg(long, value_enum, value_name = "DTYPE")]
+    pub hold: Option<DtypeArg>,
     /// Seed of the random checkpoint and inputs.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -156,12 +161,18 @@ pub fn run(a: InferArgs) -> Result<()> {
         &out,
         a.trace,
         &burn::tensor::Device::flex(),
-        &LoadOptions::default(),
+        &LoadOptions {
+            hold: a.hold.map(|h| match h {
+                DtypeArg::Bf16 => burn::tensor::FloatDType::BF16,
+                DtypeArg::F32 => burn::tensor::FloatDType::F32,
+            }),
+            ..LoadOptions::default()
+        },
     )?;
     for (dtype, n, bytes, mapped) in &report.held {
         writeln!(
             o,
-            "weights {dtype}: {n} tensors, {:.2} GB ({:.2} GB views of the mapped file)",
+            "checkpoint {dtype}: {n} tensors, {:.2} GB ({:.2} GB views of the mapped file)",
             *bytes as f64 / 1e9,
             *mapped as f64 / 1e9
         )?;

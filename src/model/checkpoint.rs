@@ -86,6 +86,10 @@ pub struct LoadOptions {
     pub init_seed: u64,
     /// Compute dtype of the built model (`None` = f32; e.g. `FloatDType::BF16` as in openpi).
     pub compute: Option<burn::tensor::FloatDType>,
+    /// Dtype linear weights and the embedding are kept in memory (`None` = as stored;
+    /// `Some(BF16)` holds an f32 checkpoint as bf16, rounded once on load; `Some(F32)` widens a
+    /// bf16 one; see `Weights::hold`).
+    pub hold: Option<burn::tensor::FloatDType>,
 }
 
 /// Every key problem found in one load.
@@ -358,6 +362,7 @@ pub fn load_pi05(
 ) -> Result<(Pi05, LoadReport)> {
     let (mut w, report) = read_weights(path, &cfg.specs(), opts)?;
     w.compute = opts.compute;
+    w.hold = opts.hold;
     let model = Pi05::from_weights(cfg, &mut w, device)
         .with_context(|| format!("building pi0.5 from {}", path.display()))?;
     Ok((model, report))

@@ -283,6 +283,7 @@ pub fn run_infer_with(
         }
     }
     w.compute = opts.compute;
+    w.hold = opts.hold;
     let model = Pi05::from_weights(&cfg, &mut w, device)
         .with_context(|| format!("building pi0.5 from {}", checkpoint.display()))?;
     drop(w);

@@ -86,6 +86,12 @@ pub struct Weights {
     /// the embedding stored narrower than this (a bf16 checkpoint run in f32) stay in their
     /// stored dtype and are cast per call (`Linear::compute`).
     pub compute: Option<FloatDType>,
+    /// Dtype linear weights and the embedding (not the biases, norms and patch/position
+    /// embeddings) are kept in before the compute rule above (`None` = as stored): `Some(BF16)` rounds an f32 checkpoint to bf16 once on load (then,
+    /// with f32 compute, it is upcast per call like a bf16 checkpoint); `Some(F32)` widens a
+    /// bf16 checkpoint to f32 on load (training: trainable parameters and LoRA factors follow
+    /// the weight dtype and must be f32).
+    pub hold: Option<FloatDType>,
 }
 
 impl Weights {
@@ -169,7 +175,29 @@ impl Weights {
         shape: [usize; D],
         device: &Device,
     ) -> Result<(Tensor<D>, Option<DType>)> {
-        let t = self.tensor_held(key, shape, device)?;
+        self.stored_as(key, shape, device, self.hold)
+    }
+
+    fn stored_as<const D: usize>(
+        &mut self,
+        key: &str,
+        shape: [usize; D],
+        device: &Device,
+        hold: Option<FloatDType>,
+    ) -> Result<(Tensor<D>, Option<DType>)> {
+        let mut d = self.take_data(key, &shape)?;
+        if let Some(h) = hold.map(DType::from) {
+            if d.dtype().size() > h.size() {
+                d = narrow(d, h, key)?;
+            }
+        }
+        let dt = d.dtype();
+        let mut t: Tensor<D> = Tensor::from_data(d, (device, dt));
+        if let Some(h) = hold.map(DType::from) {
+            if t.dtype().size() < h.size() {
+                t = cast_to(t, h);
+            }
+        }
         let want: DType = self.compute.map_or(DType::F32, DType::from);
         let have = t.dtype();
         Ok(if have == want {
@@ -181,14 +209,15 @@ impl Weights {
         })
     }
 
-    /// Like [`Weights::tensor`], in the compute dtype.
+    /// Like [`Weights::tensor`], in the compute dtype (`hold` does not apply: the tensor ends
+    /// up in the compute dtype anyway).
     pub fn tensor_compute<const D: usize>(
         &mut self,
         key: &str,
         shape: [usize; D],
         device: &Device,
     ) -> Result<Tensor<D>> {
-        let (t, up) = self.tensor_stored(key, shape, device)?;
+        let (t, up) = self.stored_as(key, shape, device, None)?;
         Ok(match up {
             Some(dt) => t.cast(dt),
             None => t,
@@ -291,6 +320,51 @@ impl Weights {
             w.insert(s.key.clone(), s.shape.clone(), data);
         }
         w
+    }
+}
+
+/// `d` rounded to the narrower float dtype `to` on the host. When `d` is a view of a
+/// memory-mapped file, the file pages wholly inside it are released from this process
+/// afterwards (`MADV_DONTNEED`: clean file pages, re-read on a later access), so narrowing a
+/// whole f32 checkpoint never holds more than one f32 tensor's pages.
+fn narrow(d: TensorData, to: DType, key: &str) -> Result<TensorData> {
+    let shape = d.shape().to_vec();
+    let out: Vec<u8> = match (d.dtype(), to) {
+        (DType::F32, DType::BF16) => d
+            .as_bytes()
+            .chunks_exact(4)
+            .flat_map(|c| {
+                half::bf16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes()
+            })
+            .collect(),
+        (DType::F32, DType::F16) => d
+            .as_bytes()
+            .chunks_exact(4)
+            .flat_map(|c| {
+                half::f16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes()
+            })
+            .collect(),
+        (from, _) => bail!("weight `{key}`: cannot hold {from:?} as {to:?}"),
+    };
+    if d.bytes().property() == burn::tensor::AllocationProperty::File {
+        release_pages(d.as_bytes());
+    }
+    Ok(TensorData::from_bytes_vec(out, shape, to))
+}
+
+/// Drops the pages wholly inside `bytes` (part of a live read-only file mapping) from this
+/// process's resident set. Best effort: an error only means they stay resident.
+fn release_pages(bytes: &[u8]) {
+    const PAGE: usize = 4096;
+    let start = (bytes.as_ptr() as usize).div_ceil(PAGE) * PAGE;
+    let end = (bytes.as_ptr() as usize + bytes.len()) / PAGE * PAGE;
+    if end > start {
+        // SAFETY: [start, end) lies inside `bytes`, which the caller keeps mapped; the mapping
+        // is a read-only file mapping, so MADV_DONTNEED only drops clean pages that the kernel
+        // reads back from the file if they are touched again.
+        unsafe {
+            libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_DONTNEED);
+        }
     }
 }
 

@@ -68,8 +68,11 @@ impl Net {
     ) -> Result<Net> {
         let pi05 = match base {
             Some(p) => {
+                // f32 in memory whatever the file stores: trainable parameters and the LoRA
+                // factors (created in the weight's dtype) must be f32
                 let opts = LoadOptions {
                     init_seed,
+                    hold: Some(burn::tensor::FloatDType::F32),
                     ..LoadOptions::default()
                 };
                 load_pi05(p, cfg, device, &opts)
