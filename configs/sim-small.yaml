@@ -2,7 +2,7 @@
 # encoder, Gemma-style prefix, action expert, event head, keyframe video encoder), sized to learn the
 # robosuite tasks from random init on 2 CPU cores. The train template of `unimem sim table`
 # (configs/sim-table-cpu.yaml): the table sets run_dir, task, datasets and samples.from per cell.
-# What was tried and what mattered: docs/results/sim-small.md.
+# What was tried and what it did in closed loop: docs/results/sim-small.md.
 run_dir: out/train/sim-small
 seed: 0
 task: UpDown
