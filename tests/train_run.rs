@@ -362,6 +362,11 @@ fn every_shipped_training_config_parses() {
     for f in files
         .iter()
         .filter(|p| p.extension().is_some_and(|e| e == "yaml"))
+        // the sim table's own configs (`unimem sim table`) are parsed by its tests
+        .filter(|p| {
+            !p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("sim-table"))
+        })
     {
         // PaliGemma's tokenizer.json is not shipped: parse with the fixture in its place
         let text = std::fs::read_to_string(f).unwrap().replace(
@@ -374,8 +379,8 @@ fn every_shipped_training_config_parses() {
     }
     assert_eq!(
         n,
-        4 + 9 + 5,
-        "tiny-cpu, tiny-cpu-updown, mid-cpu, gpu-bench, nine pi05-lora configs, five ablation arms"
+        5 + 9 + 5,
+        "tiny-cpu, tiny-cpu-updown, mid-cpu, gpu-bench, sim-small, nine pi05-lora configs, five ablation arms"
     );
 }
 

@@ -75,6 +75,19 @@ pub enum StoreDtype {
     BF16,
 }
 
+impl StoreDtype {
+    /// `v` as this dtype's little-endian bytes (bf16: round to nearest even).
+    pub fn encode(self, v: &[f32]) -> Vec<u8> {
+        match self {
+            StoreDtype::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            StoreDtype::BF16 => v
+                .iter()
+                .flat_map(|x| half::bf16::from_f32(*x).to_le_bytes())
+                .collect(),
+        }
+    }
+}
+
 #[derive(Clone, Debug, Default)]
 pub struct LoadOptions {
     /// `None` = detect from the keys.
@@ -398,13 +411,7 @@ pub fn weights_to_bytes(
                     .convert::<f32>()
                     .try_into_vec::<f32>()
                     .map_err(|e| anyhow::anyhow!("tensor {k}: {e:?}"))?;
-                match dtype {
-                    StoreDtype::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                    StoreDtype::BF16 => v
-                        .iter()
-                        .flat_map(|x| half::bf16::from_f32(*x).to_le_bytes())
-                        .collect(),
-                }
+                dtype.encode(&v)
             }
         };
         bufs.insert(layout.stored_key(k), (shape, bytes));
@@ -513,13 +520,7 @@ pub fn write_random_checkpoint_in(
                     .map(|&start| {
                         let mut v = vec![0f32; piece.min(n - start)];
                         super::weights::random_values(spec, seed, start, &mut v);
-                        match dtype {
-                            StoreDtype::F32 => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-                            StoreDtype::BF16 => v
-                                .iter()
-                                .flat_map(|x| half::bf16::from_f32(*x).to_le_bytes())
-                                .collect(),
-                        }
+                        dtype.encode(&v)
                     })
                     .collect();
                 for b in bufs {

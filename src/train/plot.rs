@@ -53,10 +53,10 @@ pub const MIN_PANEL_HEIGHT: u32 = 120;
 /// Largest accepted image side, to bound memory (16384^2 RGB = 768 MiB).
 pub const MAX_SIDE: u32 = 16384;
 
-type Rgb = [u8; 3];
+pub type Rgb = [u8; 3];
 
 /// Series colours, cycled per panel (matplotlib's tab10, so curves look familiar).
-const PALETTE: [Rgb; 10] = [
+pub const PALETTE: [Rgb; 10] = [
     [31, 119, 180],
     [255, 127, 14],
     [44, 160, 44],

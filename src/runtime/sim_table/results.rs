@@ -237,18 +237,8 @@ pub fn results_markdown(
 
 // ------------------------------------------------------------------------------------ chart
 
-const PALETTE: [[u8; 3]; 10] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
-    [227, 119, 194],
-    [127, 127, 127],
-    [188, 189, 34],
-    [23, 190, 207],
-];
+// the training curves' colours, so the two kinds of plot read alike
+use crate::train::plot::PALETTE;
 
 /// A grouped bar chart (groups = tasks, bars = modes) of the metric in % with Wilson error bars,
 /// as PNG bytes. Missing cells get "—" at the baseline. Deterministic.
