@@ -53,21 +53,9 @@ pub const MIN_PANEL_HEIGHT: u32 = 120;
 /// Largest accepted image side, to bound memory (16384^2 RGB = 768 MiB).
 pub const MAX_SIDE: u32 = 16384;
 
-pub type Rgb = [u8; 3];
+type Rgb = [u8; 3];
 
-/// Series colours, cycled per panel (matplotlib's tab10, so curves look familiar).
-pub const PALETTE: [Rgb; 10] = [
-    [31, 119, 180],
-    [255, 127, 14],
-    [44, 160, 44],
-    [214, 39, 40],
-    [148, 103, 189],
-    [140, 86, 75],
-    [227, 119, 194],
-    [127, 127, 127],
-    [188, 189, 34],
-    [23, 190, 207],
-];
+use crate::util::png::PALETTE;
 const BG: Rgb = [255, 255, 255];
 const GRID: Rgb = [222, 222, 222];
 const MINOR_GRID: Rgb = [240, 240, 240];

@@ -2,6 +2,21 @@
 
 use anyhow::{bail, Context, Result};
 
+/// Series colours of every plot (training curves, the sim table's chart): matplotlib's tab10, so
+/// plots look familiar.
+pub const PALETTE: [[u8; 3]; 10] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+    [188, 189, 34],
+    [23, 190, 207],
+];
+
 /// RGB8 → PNG bytes, with fixed compression and filter and no ancillary chunks, so equal pixels
 /// give equal bytes.
 pub fn encode_png_rgb(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {

@@ -238,7 +238,7 @@ pub fn results_markdown(
 // ------------------------------------------------------------------------------------ chart
 
 // the training curves' colours, so the two kinds of plot read alike
-use crate::train::plot::PALETTE;
+use crate::util::png::PALETTE;
 
 /// A grouped bar chart (groups = tasks, bars = modes) of the metric in % with Wilson error bars,
 /// as PNG bytes. Missing cells get "—" at the baseline. Deterministic.
