@@ -456,6 +456,17 @@ impl EpisodeRecording {
 /// its accepted events against the env's true ones.
 pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result<Vec<SimEpisode>> {
     let mut env = SimEnvClient::connect(addr).with_context(|| format!("connecting to the sim env server at {addr} (start it with `sim/.venv/bin/python -m unimem_sim serve-env`)"))?;
+    // closed on every outcome, so an error here does not leave the server with a dropped socket
+    let out = run_episodes(&mut env, model, opts);
+    let _ = env.close();
+    out
+}
+
+fn run_episodes(
+    env: &mut SimEnvClient,
+    model: Arc<PolicyModel>,
+    opts: &SimOptions,
+) -> Result<Vec<SimEpisode>> {
     ensure!(
         env.meta().tasks.iter().any(|t| t == &opts.task),
         "the sim server has no task {:?} (tasks: {})",
@@ -583,6 +594,5 @@ pub fn run_sim(model: Arc<PolicyModel>, addr: &str, opts: &SimOptions) -> Result
         }
         out.push(e);
     }
-    let _ = env.close();
     Ok(out)
 }
