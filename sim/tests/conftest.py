@@ -15,3 +15,17 @@ def free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@pytest.fixture
+def oracle(free_port):
+    """The scripted oracle served over openpi's protocol on a free port, in a daemon thread."""
+    import threading
+
+    from unimem_sim.oracle import serve_oracle
+
+    srv = serve_oracle("127.0.0.1", free_port)
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    yield f"ws://127.0.0.1:{free_port}"
+    srv.shutdown()

@@ -164,19 +164,6 @@ def test_argmin_rules_follow_the_frames_after_the_detection():
     assert p.events[1]["frame"] == 6
 
 
-@pytest.fixture
-def oracle(free_port):
-    import threading
-
-    from unimem_sim.oracle import serve_oracle
-
-    srv = serve_oracle("127.0.0.1", free_port)
-    th = threading.Thread(target=srv.serve_forever, daemon=True)
-    th.start()
-    yield f"ws://127.0.0.1:{free_port}"
-    srv.shutdown()
-
-
 @pytest.mark.parametrize("task,steps", [("UpDown", 170), ("PlateRecall", 260)])
 def test_a_perfect_detector_in_closed_loop_hits_the_label_aligned_frames(oracle, task, steps):
     """The scripted oracle over the wire, called every step, announces each event at its plan's

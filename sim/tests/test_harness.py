@@ -13,15 +13,6 @@ from unimem_sim.envserver import serve_env
 from unimem_sim.protocol import packb, unpackb
 
 
-@pytest.fixture
-def oracle(free_port):
-    srv = serve_oracle("127.0.0.1", free_port)
-    th = threading.Thread(target=srv.serve_forever, daemon=True)
-    th.start()
-    yield f"ws://127.0.0.1:{free_port}"
-    srv.shutdown()
-
-
 def test_oracle_rollout_scores_full_marks_and_saves_video(oracle, tmp_path):
     rs = run_rollouts("UpDown", oracle, 1, seed=5, mode="text_keyframe", out=str(tmp_path), replan=10,
                       max_steps=170, num_frames=3, image_size=64, camera_size=64, oracle_info=True)

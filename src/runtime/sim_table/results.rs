@@ -114,22 +114,28 @@ pub fn results_markdown(
     };
     s.push_str(&format!("# {}\n\n", notes.title));
     s.push_str("Closed-loop metric, % [95 % Wilson interval]:\n\n");
-    header(&mut s, "task");
-    for t in tasks {
-        s.push_str(&format!("| {t} |"));
-        for m in modes {
-            match get(t, m) {
-                Some(c) => s.push_str(&format!(
-                    " {} % [{}, {}] |",
-                    fmt_pct(c.metric_mean),
-                    fmt_pct(c.interval.lo),
-                    fmt_pct(c.interval.hi)
-                )),
-                None => s.push_str(" — |"),
+    // a task × mode table, one formatted value per cell, "—" where a cell is missing
+    let grid = |s: &mut String, value: &dyn Fn(&Cell) -> String| {
+        header(s, "task");
+        for t in tasks {
+            s.push_str(&format!("| {t} |"));
+            for m in modes {
+                match get(t, m) {
+                    Some(c) => s.push_str(&format!(" {} |", value(c))),
+                    None => s.push_str(" — |"),
+                }
             }
+            s.push('\n');
         }
-        s.push('\n');
-    }
+    };
+    grid(&mut s, &|c| {
+        format!(
+            "{} % [{}, {}]",
+            fmt_pct(c.metric_mean),
+            fmt_pct(c.interval.lo),
+            fmt_pct(c.interval.hi)
+        )
+    });
     let tol: BTreeSet<u64> = cells.values().map(|c| c.event_tolerance).collect();
     let tol = tol
         .iter()
@@ -140,23 +146,15 @@ pub fn results_markdown(
         "\nEvents: precision / recall of the accepted events against the env's (within {} steps); \"never\": rollouts in which the memory never filled (no accepted event):\n\n",
         if tol.is_empty() { "±2".into() } else { tol }
     ));
-    header(&mut s, "task");
-    for t in tasks {
-        s.push_str(&format!("| {t} |"));
-        for m in modes {
-            match get(t, m) {
-                Some(c) => s.push_str(&format!(
-                    " {} / {}, never {}/{} |",
-                    fmt_rate(c.event_precision),
-                    fmt_rate(c.event_recall),
-                    c.episodes_without_events,
-                    c.n
-                )),
-                None => s.push_str(" — |"),
-            }
-        }
-        s.push('\n');
-    }
+    grid(&mut s, &|c| {
+        format!(
+            "{} / {}, never {}/{}",
+            fmt_rate(c.event_precision),
+            fmt_rate(c.event_recall),
+            c.episodes_without_events,
+            c.n
+        )
+    });
     s.push_str("\nPer cell:\n\n| task | mode | N | successes | interval counts | events / rollout | params | train steps | train time | commit |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for t in tasks {
         for m in modes {
