@@ -2,7 +2,6 @@
 
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::Read as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::time::Instant;
@@ -35,36 +34,15 @@ pub struct TableOutcome {
 /// The number of parameters in a safetensors file (the product of every tensor's shape), read
 /// from its header alone.
 pub fn safetensors_params(p: &Path) -> Result<u64> {
-    let mut f = fs::File::open(p).with_context(|| format!("opening {}", p.display()))?;
-    let mut len = [0u8; 8];
-    f.read_exact(&mut len)
-        .with_context(|| format!("{}: no safetensors header", p.display()))?;
-    let n = u64::from_le_bytes(len);
-    ensure!(
-        n < 256 << 20,
-        "{}: safetensors header of {n} bytes",
-        p.display()
-    );
-    let mut head = vec![0u8; n as usize];
-    f.read_exact(&mut head)
-        .with_context(|| format!("{}: truncated safetensors header", p.display()))?;
-    let v: Map<String, Value> = serde_json::from_slice(&head)
-        .with_context(|| format!("{}: the safetensors header is not JSON", p.display()))?;
-    let mut total = 0u64;
-    for (k, t) in &v {
-        if k == "__metadata__" {
-            continue;
-        }
-        let shape = t
-            .get("shape")
-            .and_then(Value::as_array)
-            .with_context(|| format!("{}: tensor {k} has no shape", p.display()))?;
-        total += shape
-            .iter()
-            .map(|d| d.as_u64().unwrap_or(0))
-            .product::<u64>();
-    }
-    Ok(total)
+    // the map is lazy: only the header's pages are read
+    let map = crate::model::checkpoint::map_file(p)?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&map)
+        .map_err(|e| anyhow!("{}: bad safetensors header: {e}", p.display()))?;
+    Ok(meta
+        .tensors()
+        .values()
+        .map(|t| t.shape.iter().product::<usize>() as u64)
+        .sum())
 }
 
 /// (optimizer steps, wall seconds) of a training run from its metrics.jsonl: the last step, and
