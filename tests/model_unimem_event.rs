@@ -12,7 +12,7 @@ use unimem::model::flow::{sample_actions, sample_noise};
 use unimem::model::memory_prompt::{build_memory_prompt, memory_text};
 use unimem::model::pi05::{synthetic_inputs, Pi05, Pi05Config};
 use unimem::model::prompt::{PromptBuilder, PromptConfig};
-use unimem::model::unimem::{joint_loss_inputs, sample_with_events};
+use unimem::model::unimem::{joint_loss, joint_loss_cached, joint_loss_inputs, sample_with_events};
 
 fn v<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()
@@ -268,4 +268,79 @@ fn memory_prompt_format() {
             .unwrap()
             .truncated
     );
+}
+
+#[test]
+fn cached_flow_draws_are_the_joint_loss_and_average_over_draws() {
+    let d = Device::flex().autodiff();
+    let cfg = Pi05Config::tiny();
+    let m = Pi05::random(&cfg, 8, &d).unwrap();
+    let head = EventHead::init(&head_cfg(&cfg), 9, &d).unwrap();
+    let inp = synthetic_inputs(&cfg, 2, 6, &d).unwrap();
+    // a fresh prefix graph per loss: a backward consumes the tape it ran on
+    let prefix = || m.embed_prefix(&inp).unwrap();
+    let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let actions = sample_noise(&mut rng, shape, &d);
+    let n1 = sample_noise(&mut rng, shape, &d);
+    let n2 = sample_noise(&mut rng, shape, &d);
+    let (t1, t2) = (vec![0.3f32, 0.8], vec![0.9f32, 0.1]);
+    let lc = EventLossConfig::default();
+    let joint = |n: &Tensor<3>, t: &[f32]| {
+        joint_loss::<ChaCha8Rng>(
+            &m,
+            &head,
+            &prefix(),
+            actions.clone(),
+            n.clone(),
+            t,
+            &[2, -1],
+            &lc,
+            None,
+        )
+        .unwrap()
+    };
+    let cached = |ns: &[Tensor<3>], ts: &[Vec<f32>]| {
+        joint_loss_cached::<ChaCha8Rng>(
+            &m,
+            &head,
+            &prefix(),
+            actions.clone(),
+            ns,
+            ts,
+            &[2, -1],
+            &lc,
+            None,
+        )
+        .unwrap()
+    };
+    let (j1, j2) = (joint(&n1, &t1), joint(&n2, &t2));
+    let c1 = cached(std::slice::from_ref(&n1), std::slice::from_ref(&t1));
+    let close = |a: f32, b: f32| (a - b).abs() <= 1e-5 * (1.0 + a.abs());
+    assert!(close(v(c1.flow.clone())[0], v(j1.flow.clone())[0]));
+    assert!(close(v(c1.event.clone())[0], v(j1.event.clone())[0]));
+    // the gradients agree too: the cache path is the same function
+    let (gj, gc) = (j1.total.backward(), c1.total.clone().backward());
+    let a = v(m.siglip.patch.weight.grad(&gj).unwrap().reshape([-1]));
+    let b = v(m.siglip.patch.weight.grad(&gc).unwrap().reshape([-1]));
+    let scale = a.iter().fold(0f32, |s, x| s.max(x.abs()));
+    assert!(scale > 0.0);
+    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-4 * scale));
+    // two draws: the mean of the two single-draw flow losses
+    let c2 = cached(&[n1.clone(), n2.clone()], &[t1.clone(), t2.clone()]);
+    let want = (v(j1.flow)[0] + v(j2.flow)[0]) / 2.0;
+    assert!(close(v(c2.flow)[0], want));
+    // mismatched draws are an error, not a panic
+    assert!(joint_loss_cached::<ChaCha8Rng>(
+        &m,
+        &head,
+        &prefix(),
+        actions.clone(),
+        &[n1],
+        &[],
+        &[2, -1],
+        &lc,
+        None
+    )
+    .is_err());
 }

@@ -321,3 +321,50 @@ fn slots_are_the_runtime_resize_of_the_decoded_frame() {
         }
     }
 }
+
+#[test]
+fn random_shift_moves_every_slot_of_a_camera_alike_and_changes_nothing_else() {
+    let cfg = small("TapScoopPour");
+    let idx = index(xarm(), &cfg);
+    let mut sc = cfg.clone();
+    sc.shift_px = 3;
+    let plain = Loader::new(idx.clone(), cfg.clone(), 1, false).unwrap();
+    let shifted = Loader::new(idx.clone(), sc.clone(), 1, false).unwrap();
+    let (a, b) = (plain.batch(0).unwrap(), shifted.batch(0).unwrap());
+    let (w, h) = (a.width, a.height);
+    let mut moved = 0;
+    for (i, (pa, pb)) in a.plans.iter().zip(&b.plans).enumerate() {
+        // the augmentation is drawn last: every other choice of the draw is the same
+        let mut pb_plain = pb.clone();
+        pb_plain.shift.clear();
+        assert_eq!(pa, &pb_plain);
+        assert!(pa.shift.is_empty());
+        assert_eq!(pb.shift.len(), a.cameras);
+        for c in 0..a.cameras {
+            let [dx, dy] = pb.shift[c];
+            assert!(dx.abs() <= 3 && dy.abs() <= 3);
+            moved += (dx != 0 || dy != 0) as usize;
+            for s in 0..a.slots {
+                let mut want = a.image(i, c, s).to_vec();
+                unimem::dataset::image::shift_in_place(&mut want, w, h, dx, dy);
+                assert!(
+                    b.image(i, c, s) == want.as_slice(),
+                    "sample {i} camera {c} slot {s}"
+                );
+            }
+        }
+    }
+    assert!(moved > 0, "some camera of batch 0 must move");
+    // deterministic: the same seed and draw give the same bytes
+    let again = Loader::new(idx, sc, 2, false).unwrap().batch(0).unwrap();
+    assert!(again.images == b.images && again.plans == b.plans);
+}
+
+#[test]
+fn a_shift_of_half_the_image_is_refused_naming_the_key() {
+    let text = "image_size: [16, 16]\nshift_px: 8\n";
+    let err = unimem::samples::SamplesConfig::parse(text, std::path::Path::new("s.yaml"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("s.yaml") && err.contains("shift_px"), "{err}");
+}

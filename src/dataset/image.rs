@@ -153,6 +153,27 @@ pub fn pad_into(img: &[u8], w: u32, h: u32, dst: &mut [u8], tw: u32, th: u32) {
     }
 }
 
+/// Translates the `w`×`h` RGB frame `img` in place by `dx`, `dy` pixels (the content moves right
+/// and down for positive values), repeating the edge pixels into the uncovered border: the random
+/// shift augmentation of DrQ (pad by replication, then crop), without the padded copy.
+pub fn shift_in_place(img: &mut [u8], w: u32, h: u32, dx: i32, dy: i32) {
+    if dx == 0 && dy == 0 {
+        return;
+    }
+    let (w, h) = (w as usize, h as usize);
+    debug_assert!(img.len() == w * h * 3);
+    let src = img.to_vec();
+    let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
+    for y in 0..h {
+        let sy = clamp(y as i64 - dy as i64, h);
+        for x in 0..w {
+            let sx = clamp(x as i64 - dx as i64, w);
+            let (d, s) = ((y * w + x) * 3, (sy * w + sx) * 3);
+            img[d..d + 3].copy_from_slice(&src[s..s + 3]);
+        }
+    }
+}
+
 /// openpi's `resize_with_pad(image, th, tw)` of an RGB24 frame: [`fit_size`], [`resize_bilinear`],
 /// [`pad_into`]; a frame already `tw`×`th` is returned as it is. Returns `tw·th·3` bytes.
 pub fn resize_with_pad(src: &[u8], w: u32, h: u32, tw: u32, th: u32) -> Result<Vec<u8>> {
@@ -172,6 +193,23 @@ pub fn resize_with_pad(src: &[u8], w: u32, h: u32, tw: u32, th: u32) -> Result<V
 mod tests {
     use super::*;
     use std::path::PathBuf;
+
+    #[test]
+    fn shift_moves_content_and_repeats_the_edge() {
+        // 3x2 frame, pixel value = its index
+        let mut img: Vec<u8> = (0..6u8).flat_map(|i| [i, i, i]).collect();
+        shift_in_place(&mut img, 3, 2, 1, 0);
+        let px: Vec<u8> = img.chunks(3).map(|c| c[0]).collect();
+        assert_eq!(px, vec![0, 0, 1, 3, 3, 4]);
+        let mut img: Vec<u8> = (0..6u8).flat_map(|i| [i, i, i]).collect();
+        shift_in_place(&mut img, 3, 2, -1, -1);
+        let px: Vec<u8> = img.chunks(3).map(|c| c[0]).collect();
+        assert_eq!(px, vec![4, 5, 5, 4, 5, 5]);
+        let orig: Vec<u8> = (0..6u8).flat_map(|i| [i, i, i]).collect();
+        let mut same = orig.clone();
+        shift_in_place(&mut same, 3, 2, 0, 0);
+        assert_eq!(same, orig);
+    }
     use std::process::Command;
 
     /// Deterministic test content: smooth ramps (where a wrong filter shows as a shifted edge)

@@ -68,6 +68,74 @@ pub fn joint_loss<R: Rng>(
     })
 }
 
+/// [`joint_loss`] with several flow draws per sample: one traced prefix pass gives z_t (the event
+/// loss) and the KV cache; the expert then runs once per draw `(noises[i], ts[i])` on that cache
+/// and the flow loss is the mean over the draws. The prefix never attends to the suffix, so a
+/// single draw is the same loss as the joint pass; more draws lower the variance of the action
+/// head's gradient for the price of expert passes only, which are cheap next to the prefix.
+#[allow(clippy::too_many_arguments)]
+pub fn joint_loss_cached<R: Rng>(
+    model: &Pi05,
+    head: &EventHead,
+    prefix: &Prefix,
+    actions: Tensor<3>,
+    noises: &[Tensor<3>],
+    ts: &[Vec<f32>],
+    labels: &[i64],
+    cfg: &EventLossConfig,
+    dropout_rng: Option<&mut R>,
+) -> Result<JointLoss> {
+    ensure!(
+        !noises.is_empty() && noises.len() == ts.len(),
+        "{} noise draws and {} time draws: need the same number, at least one",
+        noises.len(),
+        ts.len()
+    );
+    let device = actions.device();
+    let out = model.prefix_pass(prefix, true);
+    let z = gather_z(
+        out.prefix
+            .context("prefix pass returned no prefix stream")?,
+        &prefix.valid,
+    )?;
+    let cache = out.cache.context("prefix pass returned no KV cache")?;
+    let mut flow: Option<Tensor<1>> = None;
+    let mut v_last = None;
+    for (noise, t) in noises.iter().zip(ts) {
+        ensure!(
+            actions.dims() == noise.dims(),
+            "actions {:?} and noise {:?} differ in shape",
+            actions.dims(),
+            noise.dims()
+        );
+        let tt = Tensor::<3>::from_data(
+            burn::tensor::TensorData::new(t.clone(), [t.len(), 1, 1]),
+            &device,
+        );
+        let x_t = noise.clone() * tt.clone() + actions.clone() * tt.neg().add_scalar(1.0);
+        let u_t = noise.clone() - actions.clone();
+        let v_t = model.denoise_step(&cache, x_t, t)?;
+        let f = (v_t.clone() - u_t).powi_scalar(2).mean();
+        flow = Some(match flow {
+            Some(acc) => acc + f,
+            None => f,
+        });
+        v_last = Some(v_t);
+    }
+    let flow = flow
+        .context("no flow draw")?
+        .div_scalar(noises.len() as f32);
+    let logits = head.logits(z, dropout_rng);
+    let event = event_loss(logits.clone(), labels, head.cfg.num_events, cfg)?;
+    Ok(JointLoss {
+        total: flow.clone() + event.clone(),
+        flow,
+        event,
+        logits,
+        v_t: v_last.context("no flow draw")?,
+    })
+}
+
 /// Single-frame convenience wrapper of [`joint_loss`].
 #[allow(clippy::too_many_arguments)]
 pub fn joint_loss_inputs<R: Rng>(

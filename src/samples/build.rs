@@ -66,6 +66,9 @@ pub struct SamplePlan {
     pub action_mask: Vec<bool>,
     pub task: String,
     pub decisive: bool,
+    /// Per camera, the `[dx, dy]` pixel shift of the random shift augmentation (empty when off).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub shift: Vec<[i32; 2]>,
 }
 
 /// The sample of draw `draw`: the sampler picks the frame, the same RNG stream the rest.
@@ -151,6 +154,14 @@ pub fn plan_at(
             (false, false) => Mode::NoMemory,
         },
     };
+    // Drawn last, so that turning the augmentation on changes no other choice of the draw.
+    let shift = if cfg.shift_px > 0 {
+        let span = 2 * cfg.shift_px as usize + 1;
+        let mut one = || rng.below(span) as i32 - cfg.shift_px as i32;
+        (0..ncam).map(|_| [one(), one()]).collect()
+    } else {
+        Vec::new()
+    };
     let (sd, ad, h) = (index.state_dim, index.action_dim, cfg.action_horizon);
     let mut actions = Vec::with_capacity(h * ad);
     let mut action_mask = Vec::with_capacity(h);
@@ -186,5 +197,6 @@ pub fn plan_at(
         action_mask,
         task: ep.task.clone(),
         decisive: ep.decisive[t],
+        shift,
     }
 }

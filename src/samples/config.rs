@@ -152,6 +152,10 @@ pub struct SamplesConfig {
     /// [width, height] of every output image.
     pub image_size: [u32; 2],
     pub resize: Resize,
+    /// Random shift augmentation: each camera of a training sample is translated by up to ±
+    /// `shift_px` pixels in x and y (edge pixels repeated), the same shift for all its slots. 0 =
+    /// off. Evaluation plans never shift, and neither does the runtime.
+    pub shift_px: u32,
     /// Camera features; default: every video feature.
     pub cameras: Option<Vec<String>>,
     /// State columns, concatenated; default `observation.state` or `state`.
@@ -185,6 +189,7 @@ impl Default for SamplesConfig {
             video_frames: None,
             image_size: [224, 224],
             resize: Resize::Letterbox,
+            shift_px: 0,
             cameras: None,
             state: None,
             action: None,
@@ -230,6 +235,15 @@ impl SamplesConfig {
     pub fn check(&self) -> Result<(), RuleError> {
         if self.num_frames == 0 {
             return Err(self.error_at(&["num_frames"], "num_frames (K) must be >= 1".into()));
+        }
+        if self.shift_px.saturating_mul(2) >= self.image_size[0].min(self.image_size[1]) {
+            return Err(self.error_at(
+                &["shift_px"],
+                format!(
+                    "shift_px {} would move the whole {}x{} image out of view; it must be under half the image size",
+                    self.shift_px, self.image_size[0], self.image_size[1]
+                ),
+            ));
         }
         if self.keyframe_window == 0 {
             return Err(self.error_at(&["keyframe_window"], "keyframe_window must be >= 1".into()));

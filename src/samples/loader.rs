@@ -320,12 +320,11 @@ impl Loader {
                                     episode: p.episode,
                                     frame: f,
                                 };
-                                place(
-                                    &ready[&k],
-                                    &mut out[(c * slots + j) * fb..(c * slots + j + 1) * fb],
-                                    w,
-                                    h,
-                                );
+                                let dst = &mut out[(c * slots + j) * fb..(c * slots + j + 1) * fb];
+                                place(&ready[&k], dst, w, h);
+                                if let Some(&[dx, dy]) = p.shift.get(c) {
+                                    image::shift_in_place(dst, w, h, dx, dy);
+                                }
                             }
                         }
                     }

@@ -216,6 +216,11 @@ pub struct TrainConfig {
     #[serde(default = "one_u")]
     pub grad_accum: usize,
     pub steps: u64,
+    /// Flow-matching draws (noise, time) per sample and step. 1 is the reference's single draw in
+    /// one joint pass; N > 1 runs the prefix once and the action expert N times on its KV cache,
+    /// averaging the flow loss: a lower-variance action gradient for the price of expert passes.
+    #[serde(default = "one_u")]
+    pub flow_samples: usize,
     pub checkpoint: CheckpointSection,
     pub eval: EvalSection,
     /// Recompute activations in the backward pass instead of keeping them (less memory).
@@ -318,6 +323,14 @@ impl TrainConfig {
         }
         ensure!(cfg.batch_size > 0, "{}", at("batch_size must be >= 1"));
         ensure!(cfg.grad_accum > 0, "{}", at("grad_accum must be >= 1"));
+        ensure!(
+            (1..=64).contains(&cfg.flow_samples),
+            "{}",
+            at(&format!(
+                "flow_samples is {}; it must be 1..=64",
+                cfg.flow_samples
+            ))
+        );
         ensure!(cfg.steps > 0, "{}", at("steps must be >= 1"));
         ensure!(
             cfg.eval.stride > 0 && cfg.eval.batch_size > 0,

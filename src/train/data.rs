@@ -228,11 +228,12 @@ impl Mixture {
         self.load(number, self.plans(number))
     }
 
-    /// Plans scoring every `stride`-th frame of episode `e` of source `s` (no dropout).
+    /// Plans scoring every `stride`-th frame of episode `e` of source `s` (no dropout, no shift).
     pub fn eval_plans(&self, s: usize, e: usize, stride: usize) -> Vec<SamplePlan> {
         let mut cfg = self.cfg.clone();
         cfg.text_dropout = 0.0;
         cfg.keyframe_dropout = 0.0;
+        cfg.shift_px = 0;
         let idx = &self.sources[s].index;
         (0..idx.episodes[e].len)
             .step_by(stride)

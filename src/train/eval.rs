@@ -1,13 +1,19 @@
-//! Scoring the event head on whole episodes: per-event precision/recall, the confusion with
-//! null, and the majority-class baseline it has to beat.
+//! Scoring a checkpoint on whole episodes: the event head (per-event precision/recall, the
+//! confusion with null, and the majority-class baseline it has to beat) and the action head (the
+//! sampled chunk against the demonstration, and the constant answer it has to beat).
 
 use anyhow::Result;
 use burn::tensor::Device;
 use serde::Serialize;
 
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
 use super::data::{prepare, Mixture};
+use crate::model::flow::sample_noise;
 use crate::policy::net::Net;
 use crate::policy::preprocess::Preprocess;
+use crate::samples::rng::hash3;
 use crate::util::argmax;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -40,6 +46,61 @@ pub struct EventEval {
     /// event frames, and event decisions on null frames.
     pub gated_event_recall: f64,
     pub gated_false_alarms: usize,
+    /// The action head on the same frames.
+    pub actions: ActionEval,
+}
+
+/// Sampled action chunks (the runtime's Euler integration from seeded noise) against the
+/// demonstrated ones, in the model's normalised space and over the real action dimensions only.
+/// The baseline is the best constant answer: the mean of the scored chunks per step and dimension,
+/// so `r2 <= 0` means the head has learned nothing a constant would not give, and a head that
+/// ignores the images scores low wherever the demonstration depends on where things are.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ActionEval {
+    pub frames: usize,
+    /// Mean squared error over every step of the chunk and every real dimension.
+    pub mse: f64,
+    /// The same for the mean chunk (the constant baseline).
+    pub baseline_mse: f64,
+    /// `1 - mse / baseline_mse`.
+    pub r2: f64,
+    /// R² of the chunk's first step, per real dimension (the step executed first).
+    pub first_step_r2: Vec<f64>,
+}
+
+/// Scores `predicted` against `truth`, both `frames × horizon × dim` row-major (`dim` real
+/// dimensions).
+pub fn score_actions(predicted: &[f32], truth: &[f32], horizon: usize, dim: usize) -> ActionEval {
+    let w = horizon * dim;
+    let n = if w == 0 { 0 } else { truth.len() / w };
+    let mut mean = vec![0f64; w];
+    for row in truth.chunks(w) {
+        for (m, &x) in mean.iter_mut().zip(row) {
+            *m += x as f64 / n as f64;
+        }
+    }
+    let (mut sse, mut sst) = (0f64, 0f64);
+    let (mut sse1, mut sst1) = (vec![0f64; dim], vec![0f64; dim]);
+    for (p, t) in predicted.chunks(w).zip(truth.chunks(w)) {
+        for k in 0..w {
+            let (e, d) = (p[k] as f64 - t[k] as f64, t[k] as f64 - mean[k]);
+            sse += e * e;
+            sst += d * d;
+            if k < dim {
+                sse1[k] += e * e;
+                sst1[k] += d * d;
+            }
+        }
+    }
+    let r2 = |e: f64, t: f64| if t > 0.0 { 1.0 - e / t } else { 0.0 };
+    let cells = (n * w).max(1) as f64;
+    ActionEval {
+        frames: n,
+        mse: sse / cells,
+        baseline_mse: sst / cells,
+        r2: r2(sse, sst),
+        first_step_r2: sse1.iter().zip(&sst1).map(|(&e, &t)| r2(e, t)).collect(),
+    }
 }
 
 pub fn score(
@@ -48,6 +109,7 @@ pub fn score(
     truth: &[usize],
     probs: &[Vec<f32>],
     threshold: f32,
+    actions: ActionEval,
 ) -> EventEval {
     let c = classes.len();
     let null = c - 1;
@@ -122,10 +184,12 @@ pub fn score(
             0.0
         },
         gated_false_alarms: false_alarms,
+        actions,
     }
 }
 
-/// Runs the event head over every `stride`-th frame of the chosen episodes.
+/// Runs the policy (events and a sampled action chunk, noise seeded by the frame) over every
+/// `stride`-th frame of the chosen episodes.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     net: &Net,
@@ -142,6 +206,10 @@ pub fn evaluate(
     let null = classes.len() - 1;
     let mut truth = Vec::new();
     let mut probs = Vec::new();
+    let (mut pred_actions, mut true_actions) = (Vec::new(), Vec::new());
+    let cfg = &net.pi05.cfg;
+    let (ah, ad) = (cfg.action_horizon, cfg.expert.action_dim);
+    let real = pre.norm.actions.q01.len();
     for &(s, e) in episodes {
         let plans = mix.eval_plans(s, e, stride);
         for chunk in plans.chunks(batch_size.max(1)) {
@@ -149,8 +217,20 @@ pub fn evaluate(
                 chunk.iter().map(|p| (s, p.clone())).collect();
             let batch = mix.load(0, tagged)?;
             let prep = prepare(pre, &batch)?;
-            let p = net.event_probs(&prep.inputs, device)?;
-            let [b, c] = p.dims();
+            let b = prep.labels.len();
+            let mut rng = ChaCha8Rng::seed_from_u64(hash3(s as u64, e as u64, chunk[0].t as u64));
+            let noise = sample_noise(&mut rng, [b, ah, ad], device);
+            let (a, p) = net.infer(&prep.inputs, noise, device)?;
+            let a = a
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            for (row_p, row_t) in a.chunks(ad).zip(prep.actions.chunks(ad)) {
+                pred_actions.extend_from_slice(&row_p[..real]);
+                true_actions.extend_from_slice(&row_t[..real]);
+            }
+            let [_, c] = p.dims();
             let v = p
                 .into_data()
                 .convert::<f32>()
@@ -163,7 +243,8 @@ pub fn evaluate(
             }
         }
     }
-    Ok(score(split, classes, &truth, &probs, threshold))
+    let actions = score_actions(&pred_actions, &true_actions, ah, real);
+    Ok(score(split, classes, &truth, &probs, threshold, actions))
 }
 
 #[cfg(test)]
@@ -188,7 +269,14 @@ mod tests {
             p(2, 0.9),
             p(2, 0.6),
         ];
-        let e = score("x", classes, &truth, &probs, 0.8);
+        let e = score(
+            "x",
+            classes,
+            &truth,
+            &probs,
+            0.8,
+            score_actions(&[], &[], 1, 1),
+        );
         assert_eq!(
             e.confusion,
             vec![vec![1, 0, 1], vec![0, 1, 0], vec![1, 0, 2]]
@@ -203,5 +291,32 @@ mod tests {
         // gated: frame 0 (a, 0.9 > 0.8) hit; frame 2 (b at 0.7) missed; frame 3 false alarm
         assert!((e.gated_event_recall - 1.0 / 3.0).abs() < 1e-12);
         assert_eq!(e.gated_false_alarms, 1);
+    }
+
+    #[test]
+    fn scores_actions_against_the_constant_answer() {
+        // 3 frames x 2 steps x 2 dims; truth per frame, dim 0 varies, dim 1 is constant
+        let truth = [
+            0.0, 1.0, 0.0, 1.0, //
+            1.0, 1.0, 1.0, 1.0, //
+            2.0, 1.0, 2.0, 1.0,
+        ];
+        let exact = score_actions(&truth, &truth, 2, 2);
+        assert_eq!(exact.mse, 0.0);
+        assert!((exact.r2 - 1.0).abs() < 1e-12);
+        // the mean chunk is the baseline itself: r2 = 0
+        let mean = [1.0f32, 1.0, 1.0, 1.0].repeat(3);
+        let m = score_actions(&mean, &truth, 2, 2);
+        assert!((m.mse - m.baseline_mse).abs() < 1e-12 && m.r2.abs() < 1e-12);
+        // baseline: dim 0 deviations 1, 0, 1 at both steps over 12 cells
+        assert!((m.baseline_mse - 4.0 / 12.0).abs() < 1e-12);
+        // a head off by 0.5 on dim 0's first step only
+        let mut off = truth;
+        off[0] += 0.5;
+        let o = score_actions(&off, &truth, 2, 2);
+        assert!((o.mse - 0.25 / 12.0).abs() < 1e-12);
+        assert!((o.first_step_r2[0] - (1.0 - 0.25 / 2.0)).abs() < 1e-12);
+        // a dimension that never varies scores 0, not NaN
+        assert_eq!(o.first_step_r2[1], 0.0);
     }
 }

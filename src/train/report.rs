@@ -14,6 +14,7 @@ pub fn write_curves(run: &Path) -> Result<PathBuf> {
     let names = ["loss", "flow", "event", "event_acc", "lr"];
     let mut cols: Vec<Vec<(f64, f64)>> = vec![Vec::new(); names.len()];
     let mut evals: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    let mut action_r2: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let v: serde_json::Value = serde_json::from_str(line)
             .with_context(|| format!("{}:{}: not JSON", path.display(), i + 1))?;
@@ -30,12 +31,19 @@ pub fn write_curves(run: &Path) -> Result<PathBuf> {
             }
             Some("eval") => {
                 let split = v["eval"]["split"].as_str().unwrap_or("eval").to_string();
+                let add = |to: &mut Vec<(String, Vec<(f64, f64)>)>, name: String, x| match to
+                    .iter_mut()
+                    .find(|(n, _)| *n == name)
+                {
+                    Some((_, pts)) => pts.push((step, x)),
+                    None => to.push((name, vec![(step, x)])),
+                };
                 if let Some(x) = v["eval"]["balanced_accuracy"].as_f64() {
-                    let name = format!("balanced acc ({split})");
-                    match evals.iter_mut().find(|(n, _)| *n == name) {
-                        Some((_, pts)) => pts.push((step, x)),
-                        None => evals.push((name, vec![(step, x)])),
-                    }
+                    add(&mut evals, format!("balanced acc ({split})"), x);
+                }
+                // older runs have no action scores
+                if let Some(x) = v["eval"]["actions"]["r2"].as_f64() {
+                    add(&mut action_r2, format!("action R² ({split})"), x);
                 }
             }
             _ => {}
@@ -70,6 +78,15 @@ pub fn write_curves(run: &Path) -> Result<PathBuf> {
                 y_label: "accuracy".into(),
                 log_y: false,
                 series: acc,
+            },
+            Panel {
+                title: "action head (sampled chunk vs. demonstration; 0 = the mean chunk)".into(),
+                y_label: "R²".into(),
+                log_y: false,
+                series: action_r2
+                    .into_iter()
+                    .map(|(name, points)| Series { name, points })
+                    .collect(),
             },
             Panel {
                 title: "learning rate".into(),

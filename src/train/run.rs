@@ -20,7 +20,7 @@ use super::eval::{evaluate, EventEval};
 use super::optim::{load_trainable, trainable_values, AdamW, GradAccum};
 use crate::model::flow::sample_noise;
 use crate::model::prompt::PromptBuilder;
-use crate::model::unimem::joint_loss;
+use crate::model::unimem::{joint_loss, joint_loss_cached};
 use crate::policy::net::{Net, HEAD_PATH};
 use crate::policy::preprocess::{Norm, Preprocess};
 use crate::samples::rng::hash3;
@@ -268,17 +268,39 @@ fn micro_step_on(
     let noise = sample_noise(&mut rng, shape(b), device);
     let actions = Tensor::<3>::from_data(TensorData::new(prep.actions.clone(), shape(b)), device);
     let prefix = net.prefix(&prep.inputs, device)?;
-    let out = joint_loss(
-        &net.pi05,
-        &net.head,
-        &prefix,
-        actions,
-        noise,
-        &t,
-        &prep.labels,
-        &c.loss,
-        Some(&mut rng),
-    )?;
+    let out = if c.flow_samples <= 1 {
+        joint_loss(
+            &net.pi05,
+            &net.head,
+            &prefix,
+            actions,
+            noise,
+            &t,
+            &prep.labels,
+            &c.loss,
+            Some(&mut rng),
+        )?
+    } else {
+        // the first draw is the single-draw run's; the others come from their own stream, so
+        // that the dropout draws below stay the same
+        let mut extra = ChaCha8Rng::seed_from_u64(hash3(c.seed, number, 0xf10e));
+        let (mut noises, mut ts) = (vec![noise], vec![t]);
+        for _ in 1..c.flow_samples {
+            ts.push(s.res.model.flow.sample_time(&mut extra, b));
+            noises.push(sample_noise(&mut extra, shape(b), device));
+        }
+        joint_loss_cached(
+            &net.pi05,
+            &net.head,
+            &prefix,
+            actions,
+            &noises,
+            &ts,
+            &prep.labels,
+            &c.loss,
+            Some(&mut rng),
+        )?
+    };
     let (l, f, e) = (
         scalar(out.total.clone()),
         scalar(out.flow.clone()),
@@ -426,6 +448,15 @@ pub fn print_eval(e: &EventEval) {
     let missed: usize = (0..null).map(|k| e.confusion[k][null]).sum();
     let alarms: usize = (0..null).map(|k| e.confusion[null][k]).sum();
     eprintln!("  confusion with null: {missed} event frame(s) called null, {alarms} null frame(s) called an event");
+    let a = &e.actions;
+    let dims: Vec<String> = a.first_step_r2.iter().map(|r| format!("{r:.2}")).collect();
+    eprintln!(
+        "  actions: mse {:.4} against {:.4} for the mean chunk, R² {:.3}; first step R² per dim [{}]",
+        a.mse,
+        a.baseline_mse,
+        a.r2,
+        dims.join(", ")
+    );
 }
 
 pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
