@@ -1,4 +1,4 @@
-# The `small` preset (configs/pi05_small.json): the same architecture as pi0.5 + UniMem (SigLIP-style
+# The `small` preset (configs/pi05_small32.json: 32 px; configs/pi05_small.json is the same at 64 px): the same architecture as pi0.5 + UniMem (SigLIP-style
 # encoder, Gemma-style prefix, action expert, event head, keyframe video encoder), sized to learn the
 # robosuite tasks from random init on 2 CPU cores. The train template of `unimem sim table`
 # (configs/sim-table-cpu.yaml): the table sets run_dir, task, datasets and samples.from per cell.
@@ -10,10 +10,10 @@ datasets:
   - {path: out/sim-table/labeled/UpDown, weight: 1.0}
 samples:
   from: configs/samples/UpDown.yaml
-  image_size: [64, 64]
+  image_size: [32, 32]         # the 64 px recordings, resized: 2.4x the samples/s of 64 px for the same R² per step
   action_horizon: 10
 model:
-  preset: configs/pi05_small.json
+  preset: configs/pi05_small32.json
   max_token_len: 96
   action_horizon: 10
   vocab_from_tokenizer: true
@@ -26,8 +26,8 @@ lora: null                    # from random init every weight trains
 loss: {lambda: 0.1, event_weight: 1.0, null_weight: 1.0, reduction: batch_mean}   # 0.02 (the reference, pretrained backbone) made the random-init head call every null frame an event
 optim:
   peak_lr: 1.0e-3
-  warmup_steps: 100
-  decay_steps: 3000
+  warmup_steps: 200
+  decay_steps: 10000
   end_lr: 1.0e-4
   b1: 0.9
   b2: 0.95
@@ -37,6 +37,7 @@ optim:
   head_lr_multiplier: 1.0
 batch_size: 16
 grad_accum: 1
-steps: 3000
-checkpoint: {interval: 1000, keep: 1, keep_every: 0}
-eval: {interval: 1000, holdout_episodes: [0], stride: 4, train_episodes: 2, batch_size: 16}
+steps: 10000
+flow_samples: 4               # 4 flow draws per sample on one prefix pass: the action head's R² per step rose (docs/results/sim-small.md) at no measurable cost
+checkpoint: {interval: 1250, keep: 1, keep_every: 2500}
+eval: {interval: 1250, holdout_episodes: [0, 1, 2, 3], stride: 4, train_episodes: 4, batch_size: 16}

@@ -169,3 +169,32 @@ fn bad_observations_are_refused() {
     let out = s.step(&obs(&src, 0), None).unwrap();
     assert_eq!(out.history, "History: none");
 }
+
+#[test]
+fn a_bundle_held_in_bf16_serves_close_to_the_stored_f32() {
+    use burn::tensor::{DType, FloatDType};
+    let dir = runtime_support::bundle();
+    let f32m = PolicyModel::load(dir, false).unwrap();
+    let held = PolicyModel::load_held(dir, false, "cpu", Some(FloatDType::BF16)).unwrap();
+    let q = |m: &PolicyModel| {
+        m.bundle.net.pi05.gemma.layers[0]
+            .block
+            .q
+            .weight
+            .val()
+            .dtype()
+    };
+    assert_eq!(q(&f32m), DType::F32);
+    assert_eq!(q(&held), DType::BF16);
+    let src = runtime_support::replay(0);
+    let mut a = Session::new(f32m, EncoderPath::Cached, 3).unwrap();
+    let mut b = Session::new(held, EncoderPath::Cached, 3).unwrap();
+    let (x, y) = (
+        a.step(&obs(&src, 0), None).unwrap(),
+        b.step(&obs(&src, 0), None).unwrap(),
+    );
+    let d = maxdiff(&x.actions_model, &y.actions_model);
+    // bf16 keeps 8 bits of mantissa: close, but not the same numbers
+    assert!(d > 0.0 && d < 0.1, "bf16-held actions differ by {d}");
+    assert!(maxdiff(&x.probs, &y.probs) < 0.05);
+}

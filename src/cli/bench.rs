@@ -44,6 +44,10 @@ pub struct BenchArgs {
     /// Device for `bench runtime`: `cpu`, or `cuda:N` in a build with `--features cuda`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// `bench runtime`: keep linear weights and the token embedding in this dtype in memory
+    /// (`bf16` halves an f32 bundle's resident weights). Default: as stored.
+    #[arg(long, value_enum, value_name = "DTYPE")]
+    pub hold: Option<super::infer::DtypeArg>,
 }
 
 fn best<T>(repeat: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
@@ -91,7 +95,12 @@ fn run_runtime(a: BenchArgs) -> Result<()> {
     use crate::runtime::source::ReplaySource;
     use crate::runtime::{EncoderPath, Observation, PolicyModel, Session};
     let mut o = super::stdout();
-    let model = PolicyModel::load_on(&a.bundle, false, &a.device)?;
+    let model = PolicyModel::load_held(
+        &a.bundle,
+        false,
+        &a.device,
+        a.hold.map(super::infer::DtypeArg::float),
+    )?;
     let p = model.bundle.policy.clone();
     let root = a.dataset.path();
     let labeled =

@@ -46,10 +46,19 @@ pub struct ServeArgs {
     /// `cpu`, or `cuda:N` in a build with `--features cuda`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Keep linear weights and the token embedding in this dtype in memory: `bf16` halves an f32
+    /// bundle's resident weights (computed in f32), `f32` widens a bf16 one. Default: as stored.
+    #[arg(long, value_enum, value_name = "DTYPE")]
+    pub hold: Option<super::infer::DtypeArg>,
 }
 
 pub fn run_serve(a: ServeArgs) -> Result<()> {
-    let model = PolicyModel::load_on(&a.bundle, false, &a.device)?;
+    let model = PolicyModel::load_held(
+        &a.bundle,
+        false,
+        &a.device,
+        a.hold.map(super::infer::DtypeArg::float),
+    )?;
     let cfg = ServeConfig {
         addr: format!("{}:{}", a.host, a.port),
         limits: crate::wire::Limits {
@@ -177,6 +186,10 @@ pub struct DeployArgs {
     /// `cpu`, or `cuda:N` in a build with `--features cuda`.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Keep linear weights and the token embedding in this dtype in memory: `bf16` halves an f32
+    /// bundle's resident weights (computed in f32), `f32` widens a bf16 one. Default: as stored.
+    #[arg(long, value_enum, value_name = "DTYPE")]
+    pub hold: Option<super::infer::DtypeArg>,
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -261,7 +274,12 @@ fn sim_summary(text: &mut String, r: &SimReport) -> Result<()> {
 }
 
 pub fn run_deploy(a: DeployArgs) -> Result<()> {
-    let model = PolicyModel::load_on(&a.bundle, a.rtc, &a.device)?;
+    let model = PolicyModel::load_held(
+        &a.bundle,
+        a.rtc,
+        &a.device,
+        a.hold.map(super::infer::DtypeArg::float),
+    )?;
     // The summary is printed after the report file is written: a reader that closes stdout
     // early (`| head`) ends the command, and must not cost the report that was asked for.
     let mut text = String::new();

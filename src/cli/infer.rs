@@ -28,6 +28,15 @@ pub enum DtypeArg {
     F32,
 }
 
+impl DtypeArg {
+    pub fn float(self) -> burn::tensor::FloatDType {
+        match self {
+            DtypeArg::Bf16 => burn::tensor::FloatDType::BF16,
+            DtypeArg::F32 => burn::tensor::FloatDType::F32,
+        }
+    }
+}
+
 #[derive(Args, Debug)]
 #[command(
     after_help = "Runs pi0.5 once on inputs stored as named tensors in a safetensors file and writes the \
@@ -162,10 +171,7 @@ pub fn run(a: InferArgs) -> Result<()> {
         a.trace,
         &burn::tensor::Device::flex(),
         &LoadOptions {
-            hold: a.hold.map(|h| match h {
-                DtypeArg::Bf16 => burn::tensor::FloatDType::BF16,
-                DtypeArg::F32 => burn::tensor::FloatDType::F32,
-            }),
+            hold: a.hold.map(DtypeArg::float),
             ..LoadOptions::default()
         },
     )?;

@@ -241,6 +241,16 @@ fn read_json<T: for<'de> Deserialize<'de>>(p: &Path) -> Result<T> {
 
 impl Bundle {
     pub fn load(dir: &Path, device: &Device) -> Result<Bundle> {
+        Self::load_held(dir, device, None)
+    }
+
+    /// [`Self::load`] keeping the linear weights and the token embedding in `hold` in memory
+    /// (`None`: as stored), as `unimem infer --hold` does.
+    pub fn load_held(
+        dir: &Path,
+        device: &Device,
+        hold: Option<burn::tensor::FloatDType>,
+    ) -> Result<Bundle> {
         let mp = dir.join(MANIFEST);
         ensure!(mp.is_file(), "{}: not an export bundle (no {MANIFEST}); make one with `unimem export --checkpoint RUN --out {}`", dir.display(), dir.display());
         let manifest: Manifest = read_json(&mp)?;
@@ -366,6 +376,8 @@ impl Bundle {
             &specs,
             &LoadOptions::default(),
         )?;
+        // as `load_pi05` does: the held dtype is applied where the weights become tensors
+        w.hold = hold;
         let pi05 = Pi05::from_weights(c, &mut w, device)?;
         let head = EventHead::from_weights(&model.event_head, &mut w, device)?;
         let net = Net {

@@ -42,9 +42,19 @@ impl PolicyModel {
 
     /// [`Self::load`] on a named device (`cpu`, or `cuda:N` in CUDA builds).
     pub fn load_on(dir: &Path, autodiff: bool, device: &str) -> Result<Arc<PolicyModel>> {
+        Self::load_held(dir, autodiff, device, None)
+    }
+
+    /// [`Self::load_on`] with the weights held in `hold` in memory ([`Bundle::load_held`]).
+    pub fn load_held(
+        dir: &Path,
+        autodiff: bool,
+        device: &str,
+        hold: Option<burn::tensor::FloatDType>,
+    ) -> Result<Arc<PolicyModel>> {
         let base = crate::model::device::parse(device)?;
         let device = if autodiff { base.autodiff() } else { base };
-        let mut bundle = Bundle::load(dir, &device)?;
+        let mut bundle = Bundle::load_held(dir, &device, hold)?;
         if autodiff {
             bundle.net = bundle.net.no_grad();
         }
