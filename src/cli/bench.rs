@@ -93,14 +93,9 @@ impl crate::runtime::deploy::Robot for NullRobot {
 fn run_runtime(a: BenchArgs) -> Result<()> {
     use crate::runtime::deploy::{self, percentile, DeployOptions};
     use crate::runtime::source::ReplaySource;
-    use crate::runtime::{EncoderPath, Observation, PolicyModel, Session};
+    use crate::runtime::{EncoderPath, Observation, Session};
     let mut o = super::stdout();
-    let model = PolicyModel::load_held(
-        &a.bundle,
-        false,
-        &a.device,
-        a.hold.map(super::infer::DtypeArg::float),
-    )?;
+    let model = super::infer::load_policy(&a.bundle, false, &a.device, a.hold)?;
     let p = model.bundle.policy.clone();
     let root = a.dataset.path();
     let labeled =

@@ -12,7 +12,7 @@ use crate::runtime::robots::{run_sim, SimOptions, SimReport, XArmRobot};
 use crate::runtime::rtc::RtcConfig;
 use crate::runtime::serve::{serve, ServeConfig};
 use crate::runtime::source::ReplaySource;
-use crate::runtime::{EncoderPath, PolicyModel, Session};
+use crate::runtime::{EncoderPath, Session};
 
 #[derive(Args, Debug)]
 #[command(after_help = "Examples:\n  \
@@ -53,12 +53,7 @@ pub struct ServeArgs {
 }
 
 pub fn run_serve(a: ServeArgs) -> Result<()> {
-    let model = PolicyModel::load_held(
-        &a.bundle,
-        false,
-        &a.device,
-        a.hold.map(super::infer::DtypeArg::float),
-    )?;
+    let model = super::infer::load_policy(&a.bundle, false, &a.device, a.hold)?;
     let cfg = ServeConfig {
         addr: format!("{}:{}", a.host, a.port),
         limits: crate::wire::Limits {
@@ -274,12 +269,7 @@ fn sim_summary(text: &mut String, r: &SimReport) -> Result<()> {
 }
 
 pub fn run_deploy(a: DeployArgs) -> Result<()> {
-    let model = PolicyModel::load_held(
-        &a.bundle,
-        a.rtc,
-        &a.device,
-        a.hold.map(super::infer::DtypeArg::float),
-    )?;
+    let model = super::infer::load_policy(&a.bundle, a.rtc, &a.device, a.hold)?;
     // The summary is printed after the report file is written: a reader that closes stdout
     // early (`| head`) ends the command, and must not cost the report that was asked for.
     let mut text = String::new();

@@ -37,6 +37,16 @@ impl DtypeArg {
     }
 }
 
+/// A bundle on `device` with its weights held as `--hold` asks (serve, deploy, bench).
+pub fn load_policy(
+    bundle: &std::path::Path,
+    autodiff: bool,
+    device: &str,
+    hold: Option<DtypeArg>,
+) -> Result<std::sync::Arc<crate::runtime::PolicyModel>> {
+    crate::runtime::PolicyModel::load_held(bundle, autodiff, device, hold.map(DtypeArg::float))
+}
+
 #[derive(Args, Debug)]
 #[command(
     after_help = "Runs pi0.5 once on inputs stored as named tensors in a safetensors file and writes the \

@@ -57,6 +57,19 @@ pub fn joint_loss<R: Rng>(
         out.prefix.context("joint pass returned no prefix stream")?,
         &prefix.valid,
     )?;
+    with_event_loss(head, z, flow, v_t, labels, cfg, dropout_rng)
+}
+
+/// Adds `λ·L_event` on z_t to a flow loss.
+fn with_event_loss<R: Rng>(
+    head: &EventHead,
+    z: Tensor<2>,
+    flow: Tensor<1>,
+    v_t: Tensor<3>,
+    labels: &[i64],
+    cfg: &EventLossConfig,
+    dropout_rng: Option<&mut R>,
+) -> Result<JointLoss> {
     let logits = head.logits(z, dropout_rng);
     let event = event_loss(logits.clone(), labels, head.cfg.num_events, cfg)?;
     Ok(JointLoss {
@@ -125,15 +138,8 @@ pub fn joint_loss_cached<R: Rng>(
     let flow = flow
         .context("no flow draw")?
         .div_scalar(noises.len() as f32);
-    let logits = head.logits(z, dropout_rng);
-    let event = event_loss(logits.clone(), labels, head.cfg.num_events, cfg)?;
-    Ok(JointLoss {
-        total: flow.clone() + event.clone(),
-        flow,
-        event,
-        logits,
-        v_t: v_last.context("no flow draw")?,
-    })
+    let v_t = v_last.context("no flow draw")?;
+    with_event_loss(head, z, flow, v_t, labels, cfg, dropout_rng)
 }
 
 /// Single-frame convenience wrapper of [`joint_loss`].

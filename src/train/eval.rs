@@ -72,7 +72,7 @@ pub struct ActionEval {
 /// dimensions).
 pub fn score_actions(predicted: &[f32], truth: &[f32], horizon: usize, dim: usize) -> ActionEval {
     let w = horizon * dim;
-    let n = if w == 0 { 0 } else { truth.len() / w };
+    let n = truth.len().checked_div(w).unwrap_or(0);
     let mut mean = vec![0f64; w];
     for row in truth.chunks(w) {
         for (m, &x) in mean.iter_mut().zip(row) {
