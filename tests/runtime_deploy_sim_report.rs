@@ -68,6 +68,8 @@ fn report_has_event_scores_and_episodes_are_recorded() {
             &max_steps.to_string(),
             "--event-tolerance",
             "3",
+            "--event-window",
+            "25:15",
         ])
         .arg("--report")
         .arg(&report)
@@ -96,6 +98,7 @@ fn report_has_event_scores_and_episodes_are_recorded() {
         (Some(5), Some(2))
     );
     assert_eq!(r["event_tolerance"], 3);
+    assert_eq!(r["event_window"], serde_json::json!([25, 15]));
     let rollouts = r["rollouts"].as_array().unwrap();
     assert_eq!(rollouts.len(), 2);
     let s = &r["summary"];
@@ -121,7 +124,27 @@ fn report_has_event_scores_and_episodes_are_recorded() {
     };
     for k in ["true_positives", "false_positives", "false_negatives"] {
         assert_eq!(s[k].as_i64(), Some(sum(k)), "summary.{k}");
+        // the window score pools its own per-rollout matches, and a window that reaches
+        // further than ±3 finds at least the hits ±3 found
+        let w: i64 = rollouts
+            .iter()
+            .map(|e| e["window_match"][k].as_i64().unwrap())
+            .sum();
+        assert_eq!(s["window"][k].as_i64(), Some(w), "summary.window.{k}");
     }
+    for e in rollouts {
+        let (n, w) = (&e["event_match"], &e["window_match"]);
+        assert!(
+            w["true_positives"].as_i64() >= n["true_positives"].as_i64(),
+            "{e}"
+        );
+        let pol = e["policy_events"].as_array().unwrap().len() as i64;
+        assert_eq!(
+            w["true_positives"].as_i64().unwrap() + w["false_positives"].as_i64().unwrap(),
+            pol
+        );
+    }
+    assert!(stdout.contains("25 steps before to 15 after"), "{stdout}");
     let empty = rollouts
         .iter()
         .filter(|e| e["policy_events"].as_array().unwrap().is_empty())

@@ -174,6 +174,11 @@ pub struct DeployArgs {
     /// the labels' gripper close and open (docs/deploy.md), so a small N is strict.
     #[arg(long, value_name = "N", default_value_t = 2)]
     pub event_tolerance: usize,
+    /// Also score the events within a window `BACK:FORWARD` steps around each true event: the
+    /// task's label window (UpDown: 25:15), where the head is trained to fire. It fires at the
+    /// window's start, so the ±tolerance score of a working head can be 0.
+    #[arg(long, value_name = "BACK:FORWARD", value_parser = parse_window)]
+    pub event_window: Option<(usize, usize)>,
     /// Write the report (JSON) here. robosuite: {task, bundle, seed, episodes, event_tolerance,
     /// summary (success, event precision/recall, episodes without events), rollouts}.
     #[arg(long, value_name = "FILE")]
@@ -205,6 +210,19 @@ fn rate(r: Option<f64>) -> String {
     r.map_or_else(|| "n/a".into(), |v| format!("{:.1} %", 100.0 * v))
 }
 
+/// `BACK:FORWARD` (steps) of `--event-window`.
+fn parse_window(v: &str) -> std::result::Result<(usize, usize), String> {
+    let (b, f) = v
+        .split_once(':')
+        .ok_or_else(|| format!("{v:?}: expected BACK:FORWARD, e.g. 25:15"))?;
+    let n = |x: &str| {
+        x.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("{v:?}: {x:?} is not a step count"))
+    };
+    Ok((n(b)?, n(f)?))
+}
+
 /// The human summary of a robosuite run.
 fn sim_summary(text: &mut String, r: &SimReport) -> Result<()> {
     let s = &r.summary;
@@ -230,6 +248,17 @@ fn sim_summary(text: &mut String, r: &SimReport) -> Result<()> {
         s.false_positives,
         s.false_negatives
     )?;
+    if let (Some([b, f]), Some(w)) = (r.event_window, &s.window) {
+        writeln!(
+            text,
+            "events (within {b} steps before to {f} after the env's): precision {}, recall {} ({} hits, {} false, {} missed)",
+            rate(w.precision),
+            rate(w.recall),
+            w.true_positives,
+            w.false_positives,
+            w.false_negatives
+        )?;
+    }
     if s.episodes_without_events > 0 {
         writeln!(
             text,
@@ -287,6 +316,7 @@ pub fn run_deploy(a: DeployArgs) -> Result<()> {
                 replan: a.execution_horizon,
                 max_steps: a.max_steps,
                 event_tolerance: a.event_tolerance,
+                event_window: a.event_window,
                 rerun: a.rerun.clone(),
                 rerun_episodes: a.rerun_episodes,
                 quiet: a.quiet,

@@ -51,6 +51,19 @@ pub fn match_events(
     truth: &[(usize, &str)],
     tolerance: usize,
 ) -> EventMatch {
+    match_events_within(policy, truth, tolerance, tolerance)
+}
+
+/// [`match_events`] with an asymmetric window: a policy event at step `s` fits a true event at
+/// `t` when `t - before <= s <= t + after`. With `before`/`after` set to the task's label window
+/// (e.g. UpDown's 25 back, 15 forward), a head that fires anywhere in the window it was trained on
+/// counts as a hit; it fires at the window's start, so at ±2 steps it scores 0 by construction.
+pub fn match_events_within(
+    policy: &[(usize, &str)],
+    truth: &[(usize, &str)],
+    before: usize,
+    after: usize,
+) -> EventMatch {
     let mut pol: Vec<(usize, &str)> = policy.to_vec();
     pol.sort_by_key(|&(s, _)| s);
     let mut tru: Vec<(usize, &str)> = truth.to_vec();
@@ -61,7 +74,7 @@ pub fn match_events(
         let hit = tru
             .iter()
             .enumerate()
-            .position(|(j, &(t, n))| !used[j] && n == name && t.abs_diff(s) <= tolerance);
+            .position(|(j, &(t, n))| !used[j] && n == name && s + before >= t && s <= t + after);
         if let Some(j) = hit {
             used[j] = true;
             tp += 1;
@@ -166,5 +179,27 @@ mod tests {
         );
         assert_eq!(s.precision, Some(2.0 / 3.0));
         assert_eq!(s.recall, Some(0.5));
+    }
+
+    #[test]
+    fn an_asymmetric_window_takes_early_detections_only_as_far_as_it_reaches() {
+        let t = [(40, "grab"), (70, "place")];
+        // fired 25 and 26 steps early, 15 and 16 late
+        let r = match_events_within(&[(15, "grab"), (85, "place")], &t, 25, 15);
+        assert_eq!(
+            (r.true_positives, r.false_positives, r.false_negatives),
+            (2, 0, 0)
+        );
+        let r = match_events_within(&[(14, "grab"), (86, "place")], &t, 25, 15);
+        assert_eq!(
+            (r.true_positives, r.false_positives, r.false_negatives),
+            (0, 2, 2)
+        );
+        // the symmetric form is the window with before = after
+        assert_eq!(
+            match_events(&[(38, "grab")], &t, 2),
+            match_events_within(&[(38, "grab")], &t, 2, 2)
+        );
+        assert_eq!(match_events(&[(37, "grab")], &t, 2).true_positives, 0);
     }
 }

@@ -8,7 +8,7 @@ use anyhow::{ensure, Context, Result};
 use serde::Serialize;
 
 use super::deploy::Robot;
-use super::events::{match_events, EventMatch};
+use super::events::{match_events_within, EventMatch};
 use super::image::Frame;
 use super::policy::{EncoderPath, Observation, PolicyModel, Session, StepOut};
 use crate::policy::bundle::PolicyFile;
@@ -112,6 +112,9 @@ pub struct SimOptions {
     pub max_steps: Option<u64>,
     /// Control steps a policy event may sit from a true event of its name and still match it.
     pub event_tolerance: usize,
+    /// Also score the events within `[frame - before, frame + after]` of a true event (the task's
+    /// label window, which the head is trained to fire in).
+    pub event_window: Option<(usize, usize)>,
     /// Folder for one Rerun recording per episode, `episode_NNN.rrd`.
     pub rerun: Option<PathBuf>,
     /// How many episodes (the first ones) get a recording.
@@ -129,6 +132,7 @@ impl Default for SimOptions {
             replan: 5,
             max_steps: None,
             event_tolerance: 2,
+            event_window: None,
             rerun: None,
             rerun_episodes: 2,
             quiet: false,
@@ -178,6 +182,8 @@ pub struct SimEpisode {
     pub policy_events: Vec<SimPolicyEvent>,
     /// `policy_events` against the `env_events` in the policy's vocabulary.
     pub event_match: EventMatch,
+    /// The same events scored within `SimOptions::event_window`, when one was given.
+    pub window_match: Option<EventMatch>,
     pub history: String,
     pub calls: usize,
     pub mean_call_ms: f64,
@@ -200,6 +206,8 @@ pub struct SimSummary {
     pub event_recall: Option<f64>,
     /// Episodes in which the memory never filled (no accepted event).
     pub episodes_without_events: usize,
+    /// Pooled event scores within the label window, when one was given.
+    pub window: Option<EventMatch>,
     /// Over all policy calls of the run.
     pub mean_call_ms: Option<f64>,
 }
@@ -223,6 +231,12 @@ impl SimSummary {
             event_precision: m.precision,
             event_recall: m.recall,
             episodes_without_events: eps.iter().filter(|e| e.policy_events.is_empty()).count(),
+            window: eps
+                .iter()
+                .map(|e| e.window_match)
+                .collect::<Option<Vec<EventMatch>>>()
+                .filter(|v| !v.is_empty())
+                .map(|v| v.iter().fold(EventMatch::default(), |acc, m| acc.add(m))),
             mean_call_ms: mean(
                 eps.iter().map(|e| e.mean_call_ms * e.calls as f64).sum(),
                 calls,
@@ -240,6 +254,8 @@ pub struct SimReport {
     pub seed: i64,
     pub episodes: usize,
     pub event_tolerance: usize,
+    /// `[before, after]` of the window score, when one was asked for.
+    pub event_window: Option<[usize; 2]>,
     pub summary: SimSummary,
     pub rollouts: Vec<SimEpisode>,
 }
@@ -252,6 +268,7 @@ impl SimReport {
             seed: opts.seed,
             episodes: rollouts.len(),
             event_tolerance: opts.event_tolerance,
+            event_window: opts.event_window.map(|(b, a)| [b, a]),
             summary: SimSummary::of(&rollouts),
             rollouts,
         }
@@ -265,7 +282,8 @@ pub fn score_events(
     policy: &PolicyFile,
     accepted: &[SimPolicyEvent],
     truth: &[TrueEvent],
-    tolerance: usize,
+    before: usize,
+    after: usize,
 ) -> EventMatch {
     let known = |n: &str| policy.events.iter().any(|e| e.phrase == n);
     let t: Vec<(usize, &str)> = truth
@@ -277,7 +295,7 @@ pub fn score_events(
         .iter()
         .map(|e| (e.step, e.phrase.as_str()))
         .collect();
-    match_events(&p, &t, tolerance)
+    match_events_within(&p, &t, before, after)
 }
 
 fn frame(i: &Image) -> Frame {
@@ -567,7 +585,11 @@ fn run_episodes(
                     .and_then(|(_, v)| v.as_i64()),
             })
             .collect();
-        let event_match = score_events(p, &events, &env_events, opts.event_tolerance);
+        let tol = opts.event_tolerance;
+        let event_match = score_events(p, &events, &env_events, tol, tol);
+        let window_match = opts
+            .event_window
+            .map(|(b, a)| score_events(p, &events, &env_events, b, a));
         if !opts.quiet {
             eprintln!(
                 "episode {ep} (seed {seed}): success {} metric {:.3} after {step} steps; events tp {} fp {} fn {}",
@@ -584,6 +606,7 @@ fn run_episodes(
             env_events,
             policy_events: events,
             event_match,
+            window_match,
             history: session.memory.history_string(),
             calls,
             mean_call_ms: ms / calls.max(1) as f64,
