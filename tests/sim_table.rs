@@ -34,6 +34,18 @@ fn table(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// Runs the table, which must succeed and print `summary` (its "N cell(s); …" line).
+fn table_ok(args: &[&str], summary: &str) -> Output {
+    let o = table(args);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains(summary),
+        "{}",
+        text(&o)
+    );
+    o
+}
+
 fn text(o: &Output) -> String {
     format!(
         "status {}\n--- stdout\n{}\n--- stderr\n{}",
@@ -135,15 +147,8 @@ fn the_table_runs_every_stage_then_skips_them_all() {
 
     // the first run does everything
     let t0 = Instant::now();
-    let o = table(&["--config", cfg_s]);
+    let o = table_ok(&["--config", cfg_s], "2 cell(s); 8 stage(s) run, 0 cached");
     let first = t0.elapsed();
-    assert!(o.status.success(), "{}", text(&o));
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    assert!(
-        stdout.contains("2 cell(s); 8 stage(s) run, 0 cached"),
-        "{}",
-        text(&o)
-    );
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(stderr.contains("[UpDown] demos UpDown-"), "{stderr}");
     assert!(stderr.contains("cell UpDown-full: finished in"), "{stderr}");
@@ -224,14 +229,11 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     let cfg2 = dir.path().join("table-jobs2.yaml");
     std::fs::write(&cfg2, config(&out2, &results2, 500_000, "")).unwrap();
     let t2 = Instant::now();
-    let o = table(&["--config", cfg2.to_str().unwrap(), "--jobs", "2"]);
-    let parallel = t2.elapsed();
-    assert!(o.status.success(), "{}", text(&o));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains("2 cell(s); 8 stage(s) run, 0 cached"),
-        "{}",
-        text(&o)
+    let o = table_ok(
+        &["--config", cfg2.to_str().unwrap(), "--jobs", "2"],
+        "2 cell(s); 8 stage(s) run, 0 cached",
     );
+    let parallel = t2.elapsed();
     let stderr2 = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(
         stderr2.contains("up to 2 stage chains at once"),
@@ -294,14 +296,8 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     let before = done_files(&out);
     assert_eq!(before.len(), 8, "{before:?}");
     let t1 = Instant::now();
-    let o = table(&["--config", cfg_s]);
+    table_ok(&["--config", cfg_s], "2 cell(s); 0 stage(s) run, 8 cached");
     let second = t1.elapsed();
-    assert!(o.status.success(), "{}", text(&o));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains("2 cell(s); 0 stage(s) run, 8 cached"),
-        "{}",
-        text(&o)
-    );
     assert_eq!(done_files(&out), before, "a cached stage was rewritten");
     assert!(
         second.as_secs_f64() < 15.0 && second < first / 3,
@@ -315,13 +311,7 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     std::fs::remove_file(train_full.join("DONE.json")).unwrap();
     std::fs::remove_dir_all(train_full.join("run/checkpoints/step_00000004")).unwrap();
     assert!(train_full.join("run/checkpoints/step_00000002").is_dir());
-    let o = table(&["--config", cfg_s]);
-    assert!(o.status.success(), "{}", text(&o));
-    assert!(
-        String::from_utf8_lossy(&o.stdout).contains("2 cell(s); 1 stage(s) run, 7 cached"),
-        "{}",
-        text(&o)
-    );
+    let o = table_ok(&["--config", cfg_s], "2 cell(s); 1 stage(s) run, 7 cached");
     assert!(
         String::from_utf8_lossy(&o.stderr).contains(": resume (log "),
         "{}",

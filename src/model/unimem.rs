@@ -8,7 +8,7 @@ use rand::Rng;
 
 use super::event_head::{event_loss, gather_z, EventHead, EventLossConfig};
 use super::flow::euler_times;
-use super::pi05::{Pi05, Pi05Inputs, Prefix};
+use super::pi05::{KvCache, Pi05, Pi05Inputs, Prefix};
 
 /// Output of [`joint_loss`].
 #[derive(Debug)]
@@ -105,13 +105,7 @@ pub fn joint_loss_cached<R: Rng>(
         ts.len()
     );
     let device = actions.device();
-    let out = model.prefix_pass(prefix, true);
-    let z = gather_z(
-        out.prefix
-            .context("prefix pass returned no prefix stream")?,
-        &prefix.valid,
-    )?;
-    let cache = out.cache.context("prefix pass returned no KV cache")?;
+    let (z, cache) = traced_prefix(model, prefix)?;
     let mut flow: Option<Tensor<1>> = None;
     let mut v_last = None;
     for (noise, t) in noises.iter().zip(ts) {
@@ -169,6 +163,19 @@ pub fn joint_loss_inputs<R: Rng>(
     )
 }
 
+/// z_t (the event head's input, `[B, width]`) and the KV cache from one prefix pass. The pass is
+/// traced: it runs the last layer fully, where the untraced one stops at its K/V.
+pub fn traced_prefix(model: &Pi05, prefix: &Prefix) -> Result<(Tensor<2>, KvCache)> {
+    let out = model.prefix_pass(prefix, true);
+    let z = gather_z(
+        out.prefix
+            .context("prefix pass returned no prefix stream")?,
+        &prefix.valid,
+    )?;
+    let cache = out.cache.context("prefix pass returned no KV cache")?;
+    Ok((z, cache))
+}
+
 /// Actions from `noise` plus event probabilities `[B, |E|+1]`, one prefix pass for both.
 pub fn sample_with_events(
     model: &Pi05,
@@ -179,15 +186,8 @@ pub fn sample_with_events(
 ) -> Result<(Tensor<3>, Tensor<2>)> {
     ensure!(num_steps > 0, "num_steps must be > 0");
     let b = noise.dims()[0];
-    // The traced prefix pass runs the last layer fully (the untraced one stops at its K/V).
-    let out = model.prefix_pass(prefix, true);
-    let z = gather_z(
-        out.prefix
-            .context("prefix pass returned no prefix stream")?,
-        &prefix.valid,
-    )?;
+    let (z, cache) = traced_prefix(model, prefix)?;
     let probs = head.probs(z);
-    let cache = out.cache.context("prefix pass returned no KV cache")?;
     let dt = -1.0f32 / num_steps as f32;
     let mut x = noise;
     for t in euler_times(num_steps) {

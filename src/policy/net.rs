@@ -1,12 +1,12 @@
 //! The trained network: pi0.5 (with LoRA adapters) plus the event head, and its forward passes
 //! over host batches. Shared by training, evaluation, export and the runtime.
 
-use anyhow::{anyhow, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::model::checkpoint::{load_pi05, LoadOptions};
-use crate::model::event_head::{gather_z, EventHead, EventHeadConfig};
+use crate::model::event_head::{EventHead, EventHeadConfig};
 use crate::model::pi05::Prefix;
 use crate::model::video::{video_prefix, VideoConfig};
 use crate::model::{Pi05, Pi05Config, Pi05Inputs};
@@ -139,12 +139,7 @@ impl Net {
     /// Event probabilities only (one prefix pass).
     pub fn event_probs(&self, h: &HostInputs, device: &Device) -> Result<Tensor<2>> {
         let prefix = self.prefix(h, device)?;
-        let out = self.pi05.prefix_pass(&prefix, true);
-        let z = gather_z(
-            out.prefix
-                .ok_or_else(|| anyhow!("prefix pass returned no prefix stream"))?,
-            &prefix.valid,
-        )?;
+        let (z, _) = crate::model::unimem::traced_prefix(&self.pi05, &prefix)?;
         Ok(self.head.probs(z))
     }
 }

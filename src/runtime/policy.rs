@@ -19,8 +19,8 @@ use super::image::{resize_with_pad, Frame};
 use super::memory::{Decision, Memory};
 use super::rtc::{guided_sample, prefix_weights, RtcConfig};
 use crate::model::cache::{KeyframeCache, SlideMode};
-use crate::model::event_head::gather_z;
 use crate::model::flow::{euler_times, sample_noise};
+use crate::model::unimem::traced_prefix;
 use crate::model::video::prefix_from_tower;
 use crate::policy::net::HostInputs;
 use crate::policy::preprocess::SampleIn;
@@ -363,14 +363,8 @@ impl Session {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(hash3(self.seed, self.calls, 0x5eed));
         self.calls += 1;
         let noise = sample_noise(&mut rng, [1, ah, ad], dev);
-        let out = net.pi05.prefix_pass(prefix, true);
-        let z = gather_z(
-            out.prefix
-                .context("prefix pass returned no prefix stream")?,
-            &prefix.valid,
-        )?;
+        let (z, cache_kv) = traced_prefix(&net.pi05, prefix)?;
         let probs = net.head.probs(z);
-        let cache_kv = out.cache.context("prefix pass returned no KV cache")?;
         let steps = c.flow.num_steps;
         let actions = match (prev, &self.rtc) {
             (Some(p), Some(r)) => {

@@ -15,6 +15,7 @@ use crate::policy::net::Net;
 use crate::policy::preprocess::Preprocess;
 use crate::samples::rng::hash3;
 use crate::util::argmax;
+use crate::util::tensor_io::host_f32;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct ClassScore {
@@ -221,21 +222,13 @@ pub fn evaluate(
             let mut rng = ChaCha8Rng::seed_from_u64(hash3(s as u64, e as u64, chunk[0].t as u64));
             let noise = sample_noise(&mut rng, [b, ah, ad], device);
             let (a, p) = net.infer(&prep.inputs, noise, device)?;
-            let a = a
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let a = host_f32(a, "sampled actions")?;
             for (row_p, row_t) in a.chunks(ad).zip(prep.actions.chunks(ad)) {
                 pred_actions.extend_from_slice(&row_p[..real]);
                 true_actions.extend_from_slice(&row_t[..real]);
             }
             let [_, c] = p.dims();
-            let v = p
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+            let v = host_f32(p, "event probabilities")?;
             for i in 0..b {
                 probs.push(v[i * c..(i + 1) * c].to_vec());
                 let l = prep.labels[i];
