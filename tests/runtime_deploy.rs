@@ -17,14 +17,28 @@ use unimem::runtime::deploy::{self, DeployOptions};
 use unimem::runtime::robots::{run_sim, SimOptions, XArmRobot};
 use unimem::runtime::{EncoderPath, PolicyModel, Session};
 
-fn arm(h: &sim::SimHandle) -> SafeArm {
+/// The tests in this file share two cores with each other and with the rest of CI; the loop is
+/// timed, so they run one at a time.
+static TIMED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn timed() -> std::sync::MutexGuard<'static, ()> {
+    TIMED.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// `stop_after_ms`: `None` keeps the shipped watchdog (45 ms).
+fn arm(h: &sim::SimHandle, stop_after_ms: Option<u64>) -> SafeArm {
     let a = h.addrs();
     let mut cfg = ClientConfig::new("127.0.0.1");
     cfg.port = a.command.port();
     cfg.report = Some((ReportKind::Real, a.real.unwrap().port()));
     let client = XArmClient::connect(&cfg).unwrap();
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/robots/xarm6.yaml");
-    SafeArm::new(client, Safety::new(SafetyConfig::load(&path).unwrap()))
+    let mut safety = SafetyConfig::load(&path).unwrap();
+    if let Some(ms) = stop_after_ms {
+        safety.watchdog.hold_after_ms = ms / 2;
+        safety.watchdog.stop_after_ms = ms;
+    }
+    SafeArm::new(client, Safety::new(safety))
 }
 
 fn opts(steps: usize, stall: Option<u64>) -> DeployOptions {
@@ -41,13 +55,17 @@ fn opts(steps: usize, stall: Option<u64>) -> DeployOptions {
 
 #[test]
 fn xarm_loop_streams_at_the_servo_rate_with_gated_events() {
+    let _t = timed();
     let h = sim::start(SimConfig {
         real_hz: 100.0,
         ..SimConfig::ephemeral()
     })
     .unwrap();
     let model = PolicyModel::load(runtime_support::bundle(), false).unwrap();
-    let mut robot = XArmRobot::start(arm(&h), true).unwrap();
+    // This test is about the stream, not the watchdog (the next test trips that one). A loaded CI
+    // runner once descheduled the servo thread for 31 ms, past the shipped 45 ms stop; 250 ms
+    // still stops a stream that has really stalled.
+    let mut robot = XArmRobot::start(arm(&h, Some(250)), true).unwrap();
     let mut src = runtime_support::replay(0);
     let task = src.task.clone();
     h.clear_requests();
@@ -99,13 +117,14 @@ fn xarm_loop_streams_at_the_servo_rate_with_gated_events() {
 
 #[test]
 fn the_watchdog_stops_the_arm_when_inference_stalls() {
+    let _t = timed();
     let h = sim::start(SimConfig {
         real_hz: 100.0,
         ..SimConfig::ephemeral()
     })
     .unwrap();
     let model = PolicyModel::load(runtime_support::bundle(), false).unwrap();
-    let arm = arm(&h);
+    let arm = arm(&h, None);
     let mut robot = XArmRobot::start(arm, false).unwrap();
     let mut src = runtime_support::replay(0);
     let task = src.task.clone();
@@ -143,6 +162,7 @@ fn the_watchdog_stops_the_arm_when_inference_stalls() {
 
 #[test]
 fn robosuite_episodes_run_and_are_scored() {
+    let _t = timed();
     let dir = tempfile::tempdir().unwrap();
     let bundle = runtime_support::updown_bundle(dir.path(), 60);
     let env = runtime_support::SimEnvServer::start();
