@@ -278,3 +278,99 @@ fn merged_equals_unmerged_and_adapters_round_trip() {
     let rebuilt = Pi05::from_weights(&cfg, &mut w, &d).unwrap();
     assert!(maxdiff(&v_t(&rebuilt, &inp, x), &mv) < 1e-6);
 }
+
+/// LoRA on a bf16 checkpoint (what the hub's pi0.5 files store): the frozen Gemma and expert
+/// weights and the embedding stay bf16 in memory, what trains is f32 (adapters, SigLIP, the
+/// projectors), one step changes only what trains, and the frozen base is bitwise the file's.
+#[test]
+fn lora_on_a_bf16_base_keeps_it_bf16_and_trains_in_f32() {
+    use burn::tensor::DType;
+    use unimem::model::checkpoint::{save_pi05, KeyLayout, StoreDtype};
+    use unimem::policy::Net;
+
+    let d = Device::flex().autodiff();
+    let (cfg, base, inp, _) = setup(&d);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("base_bf16.safetensors");
+    save_pi05(&base, &path, KeyLayout::Lerobot, StoreDtype::BF16).unwrap();
+    let head_cfg = EventHeadConfig {
+        hidden: 16,
+        ..EventHeadConfig::reference(cfg.gemma.width, 3)
+    };
+    let lora = small_ranks();
+    let net = Net::build(&cfg, Some(&path), 0, Some(&lora), &head_cfg, 1, None, &d).unwrap();
+    let m = net.pi05;
+    let q = &m.gemma.layers[0].block.q.weight;
+    assert_eq!(q.base().dtype(), DType::BF16, "frozen Gemma q");
+    assert_eq!(m.gemma.embed.val().dtype(), DType::BF16, "frozen embedding");
+    assert_eq!(
+        m.expert.layers[0].block.down.weight.base().dtype(),
+        DType::BF16,
+        "frozen expert down"
+    );
+    let ad = q.adapter().unwrap();
+    assert_eq!(
+        (ad.a.val().dtype(), ad.b.val().dtype()),
+        (DType::F32, DType::F32)
+    );
+    assert_eq!(
+        q.val().dtype(),
+        DType::F32,
+        "the adapted weight composes in f32"
+    );
+    assert_eq!(
+        m.siglip.layers[0].q.weight.val().dtype(),
+        DType::F32,
+        "SigLIP trains"
+    );
+    assert_eq!(
+        m.siglip.proj.weight.val().dtype(),
+        DType::F32,
+        "projector trains"
+    );
+    assert_eq!(m.expert.action_in.weight.val().dtype(), DType::F32);
+
+    let q_base = host(q.base());
+    let down_base = host(m.expert.layers[1].block.down.weight.base());
+    let sig_q = host(m.siglip.layers[0].q.weight.val());
+    let a0 = host(ad.a.val());
+    let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let actions = sample_noise(&mut rng, shape, &d);
+    let noise = sample_noise(&mut rng, shape, &d);
+    let out = joint_loss_inputs(
+        &m,
+        &net.head,
+        &inp,
+        actions,
+        noise,
+        &[0.3, 0.6],
+        &[1, -1],
+        &EventLossConfig::default(),
+        Some(&mut rng),
+    )
+    .unwrap();
+    let loss = host(out.total.clone())[0];
+    assert!(loss.is_finite(), "loss {loss}");
+    let mut raw = out.total.backward();
+    let g = GradientsParams::from_module(&mut raw, &m);
+    let m = AdamConfig::new().init().step(1e-2, m, g);
+    assert_eq!(host(m.gemma.layers[0].block.q.weight.base()), q_base);
+    assert_eq!(host(m.expert.layers[1].block.down.weight.base()), down_base);
+    assert_eq!(m.gemma.layers[0].block.q.weight.base().dtype(), DType::BF16);
+    assert_ne!(
+        host(m.siglip.layers[0].q.weight.val()),
+        sig_q,
+        "SigLIP did not train"
+    );
+    assert_ne!(
+        host(m.gemma.layers[0].block.q.weight.adapter().unwrap().a.val()),
+        a0,
+        "the adapter did not train"
+    );
+    // the file's values exactly: bf16 -> f32 is exact
+    let (file, _) =
+        unimem::model::checkpoint::load_pi05(&path, &cfg, &Device::flex(), &Default::default())
+            .unwrap();
+    assert_eq!(host(file.gemma.layers[0].block.q.weight.val()), q_base);
+}

@@ -379,8 +379,8 @@ fn every_shipped_training_config_parses() {
     }
     assert_eq!(
         n,
-        5 + 9 + 5,
-        "tiny-cpu, tiny-cpu-updown, mid-cpu, gpu-bench, sim-small, nine pi05-lora configs, five ablation arms"
+        6 + 9 + 5,
+        "tiny-cpu, tiny-cpu-updown, mid-cpu, gpu-bench, full-lora-cpu, sim-small, nine pi05-lora configs, five ablation arms"
     );
 }
 

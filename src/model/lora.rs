@@ -16,7 +16,7 @@ use std::path::Path;
 
 use anyhow::{bail, ensure, Context, Result};
 use burn::module::{LoraAdapter, Module, Param, Reparameterizer};
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{DType, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -155,7 +155,10 @@ impl Attach<'_> {
         like: &Tensor<2>,
     ) -> Option<(Tensor<2>, Tensor<2>)> {
         let device = like.device();
-        let dt = like.dtype();
+        // f32 whatever the base holds: the factors train (AdamW on bf16 factors would lose the
+        // small updates), and burn's LoraAdapter casts a narrower frozen base up to the factors'
+        // dtype per call, so a bf16 base stays bf16 in memory.
+        let dt = DType::F32;
         if let Some(given) = self.given {
             return match given.get(path) {
                 Some((a, b)) if a.dims() == [d_in, rank] && b.dims() == [rank, d_out] => {
@@ -207,6 +210,12 @@ impl Reparameterizer for Attach<'_> {
             } else {
                 true
             };
+            // A trainable parameter needs f32 master weights; a frozen one keeps what it holds.
+            let param = if train {
+                param.map(widen_to_f32)
+            } else {
+                param
+            };
             return (param.set_require_grad(train), None);
         }
         let base = param.set_require_grad(false);
@@ -238,6 +247,17 @@ impl Reparameterizer for Attach<'_> {
                 scale: p.alpha / p.rank as f64,
             }),
         )
+    }
+}
+
+/// A float tensor narrower than f32 (a bf16 checkpoint's), as a fresh f32 leaf. Through the
+/// host: on an autodiff device a cast is an op, and its result cannot become a trainable leaf.
+fn widen_to_f32<const D: usize>(t: Tensor<D>) -> Tensor<D> {
+    if t.dtype().is_float() && t.dtype().size() < DType::F32.size() {
+        let device = t.device();
+        Tensor::from_data(t.into_data().convert::<f32>(), &device)
+    } else {
+        t
     }
 }
 

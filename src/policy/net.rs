@@ -68,11 +68,17 @@ impl Net {
     ) -> Result<Net> {
         let pi05 = match base {
             Some(p) => {
-                // f32 in memory whatever the file stores: trainable parameters and the LoRA
-                // factors (created in the weight's dtype) must be f32
+                // A full fine-tune trains every weight, so all of them are widened to f32 here.
+                // With LoRA the base is frozen and stays as stored (a bf16 file: bf16, memory-
+                // mapped); `apply_lora` widens only what trains (SigLIP, the projections) and
+                // makes its factors f32.
+                let hold = match lora {
+                    Some(_) => None,
+                    None => Some(burn::tensor::FloatDType::F32),
+                };
                 let opts = LoadOptions {
                     init_seed,
-                    hold: Some(burn::tensor::FloatDType::F32),
+                    hold,
                     ..LoadOptions::default()
                 };
                 load_pi05(p, cfg, device, &opts)
