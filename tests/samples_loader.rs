@@ -1,5 +1,6 @@
 //! The loader on real AV1 video: decode + letterbox resize, batches, determinism across thread
-//! counts, the frame cache, the endless stream and its shutdown, the contact sheet and the CLI.
+//! counts, the frame cache, the endless stream and its shutdown, the contact sheet and the CLI;
+//! and on image columns (PNG in parquet, as lerobot writes with use_videos=False).
 
 mod samples_support;
 
@@ -307,6 +308,7 @@ fn slots_are_the_runtime_resize_of_the_decoded_frame() {
         let b = l.load(vec![plan_at(&idx, &cfg, e, t, 0)]).unwrap();
         let ep = &idx.episodes[e];
         for (c, seg) in ep.videos.iter().enumerate() {
+            let seg = seg.as_ref().expect("the xArm sample stores videos");
             let mut r =
                 unimem::dataset::video::VideoReader::open(&idx.root.join(&seg.path)).unwrap();
             let f = r
@@ -367,4 +369,51 @@ fn a_shift_of_half_the_image_is_refused_naming_the_key() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("s.yaml") && err.contains("shift_px"), "{err}");
+}
+
+/// lerobot's own image-dtype fixture (PNG frames in the data parquet): the loader reads both
+/// cameras without a video decoder, and each slot is the planned frame, as the pixels encode
+/// `frame_index` (rows 0-15, 8 cells of 8 px, leftmost = bit 7; tests/fixtures/lerobot/README.md).
+#[test]
+fn image_column_cameras_load_the_planned_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let lab = dir.path().join("images");
+    label_path(
+        &root().join("tests/fixtures/lerobot/v30_images"),
+        "UpDown",
+        // its one episode has 20 frames: windows of 11
+        &[("tb", "5"), ("tf", "5"), ("history_delay", "2")],
+        &lab,
+    );
+    let mut cfg = small("UpDown");
+    cfg.image_size = [64, 64];
+    let idx = index(&lab, &cfg);
+    assert_eq!(
+        idx.cameras,
+        [
+            "observation.images.agentview",
+            "observation.images.eye_in_hand"
+        ]
+    );
+    assert!(idx.episodes[0].videos.iter().all(Option::is_none));
+    let l = Loader::new(idx.clone(), cfg.clone(), 1, false).unwrap();
+    for t in [3, 17, 19] {
+        let b = l.load(vec![plan_at(&idx, &cfg, 0, t, 0)]).unwrap();
+        for c in 0..2 {
+            let img = b.image(0, c, b.slots - 1);
+            let bits = (0..8).fold(0usize, |v, j| {
+                let px = &img[(8 * 64 + 8 * j + 4) * 3..][..3];
+                (v << 1) | (px[0] > 127) as usize
+            });
+            assert_eq!(
+                bits, t,
+                "camera {c}: the slot shows frame {bits}, planned {t}"
+            );
+        }
+    }
+    // the replayed observation reads the same column
+    let src = unimem::runtime::source::ReplaySource::open(&lab, 0, None).unwrap();
+    assert_eq!(src.cameras, idx.cameras);
+    assert_eq!(src.len(), 20);
+    assert_eq!((src.frames[5][1].width, src.frames[5][1].height), (64, 64));
 }

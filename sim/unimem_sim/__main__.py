@@ -23,6 +23,9 @@ def _parser():
     r.add_argument("--columns", default="lerobot", choices=["lerobot", "openpi"], help="column names")
     r.add_argument("--version", default="v3.0", choices=["v3.0", "v2.1"])
     r.add_argument("--video-codec", default=None, help="passed to the writer (its default if unset)")
+    r.add_argument("--images", action="store_true",
+                   help="store the cameras as PNG images in the parquet files (lerobot's use_videos=False), "
+                        "for readers without a video decoder")
 
     c = sub.add_parser("check", help="demo success rate by the task's scoring (no cameras)")
     c.add_argument("--task", choices=TASK_NAMES, action="append", help="repeatable; default all")
@@ -102,7 +105,8 @@ def main(argv=None) -> int:
             from .record import record
 
             info = record(args.task, args.episodes, args.out, seed=args.seed, camera_size=args.camera_size,
-                          layout=args.columns, version=args.version, video_codec=args.video_codec)
+                          layout=args.columns, version=args.version, video_codec=args.video_codec,
+                          use_videos=not args.images)
             print(json.dumps(info, sort_keys=True))
         elif args.cmd == "check":
             from .record import check

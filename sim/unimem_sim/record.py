@@ -78,6 +78,7 @@ def record(
     video_codec: str | None = None,
     max_attempts_factor: int = 3,
     log=print,
+    use_videos: bool = True,
 ) -> dict:
     if layout not in LAYOUTS:
         raise ValueError(f"unknown column layout {layout!r}; expected one of {sorted(LAYOUTS)}")
@@ -87,6 +88,8 @@ def record(
     names = LAYOUTS[layout]
     root = Path(out)
     kwargs = {} if video_codec is None else {"video_codec": video_codec}
+    if not use_videos:
+        kwargs["use_videos"] = False
     env = make_env(task, seed=seed, camera_size=camera_size)
     try:
         writer = Writer(str(root), version, 10, "panda", features(layout, camera_size), **kwargs)

@@ -1,5 +1,5 @@
 //! Where camera frames come from. `FrameSource` is the whole interface a camera backend needs;
-//! `ReplaySource` plays a LeRobot episode's videos (and its recorded state and task) for tests,
+//! `ReplaySource` plays a LeRobot episode's cameras, videos or images (and its recorded state and task) for tests,
 //! dry runs and the simulator. A V4L2/RealSense backend would implement the same trait.
 
 use std::path::Path;
@@ -36,13 +36,9 @@ impl ReplaySource {
         let info = &ds.meta.info;
         let cams: Vec<String> = match cameras {
             Some(c) => c.to_vec(),
-            None => info.video_keys(),
+            None => info.camera_keys(),
         };
-        ensure!(
-            !cams.is_empty(),
-            "{}: no video cameras to replay",
-            root.display()
-        );
+        ensure!(!cams.is_empty(), "{}: no cameras to replay", root.display());
         let em = ds
             .episode_meta(episode)
             .with_context(|| format!("{}: episode {episode}", root.display()))?
@@ -62,6 +58,21 @@ impl ReplaySource {
             .collect();
         let mut frames: Vec<Vec<Frame>> = (0..n).map(|_| Vec::with_capacity(cams.len())).collect();
         for c in &cams {
+            if info.feature(c).is_some_and(|f| f.is_image()) {
+                // PNG frames in the episode's parquet (lerobot's use_videos=False)
+                let col = ds.read_episode_columns(episode, Some(&[c.as_str()]))?;
+                for (i, f) in frames.iter_mut().enumerate() {
+                    let (width, height, data) = col.image_rgb(c, i).with_context(|| {
+                        format!("{}: camera {c:?} of episode {episode}", root.display())
+                    })?;
+                    f.push(Frame {
+                        width,
+                        height,
+                        data,
+                    });
+                }
+                continue;
+            }
             let seg = em.videos.get(c).with_context(|| {
                 format!(
                     "{}: episode {episode} has no video for camera {c:?} (cameras: {:?})",

@@ -98,8 +98,9 @@ pub struct EpisodeIndex {
     pub windows: Vec<Window>,
     pub events: Vec<EventRow>,
     pub decisive: Vec<bool>,
-    /// Per camera (same order as `SampleIndex::cameras`).
-    pub videos: Vec<VideoSegment>,
+    /// Per camera (same order as `SampleIndex::cameras`); `None` for a camera stored as images
+    /// (PNG in the episode's parquet, lerobot's `use_videos=False`).
+    pub videos: Vec<Option<VideoSegment>>,
 }
 
 /// Every episode of a labeled dataset, plus the weighted sampler's table.
@@ -203,9 +204,10 @@ impl SampleIndex {
         }
         let cameras = match &cfg.cameras {
             Some(c) => c.clone(),
-            None => info.video_keys(),
+            None => info.camera_keys(),
         };
         let mut camera_sizes = Vec::new();
+        let mut image_cameras = Vec::new();
         for c in &cameras {
             let f = info.feature(c).ok_or_else(|| {
                 anyhow!(
@@ -214,9 +216,14 @@ impl SampleIndex {
                     info.camera_keys()
                 )
             })?;
-            if !f.is_video() {
-                bail!("{}: camera {c:?} is stored as {:?}; the samples loader reads video features only (not implemented for image columns)", root.display(), f.dtype);
+            if !f.is_camera() {
+                bail!(
+                    "{}: camera {c:?} is stored as {:?}, not as video or image",
+                    root.display(),
+                    f.dtype
+                );
             }
+            image_cameras.push(f.is_image());
             let (h, w) = (
                 f.shape.first().copied().unwrap_or(0),
                 f.shape.get(1).copied().unwrap_or(0),
@@ -305,10 +312,11 @@ impl SampleIndex {
                 };
                 let videos = cameras
                     .iter()
-                    .map(|c| {
-                        ep.meta.videos.get(c).cloned().ok_or_else(|| {
-                            anyhow!("episode {i}: no video segment for camera {c:?}")
-                        })
+                    .zip(&image_cameras)
+                    .map(|(c, &image)| match ep.meta.videos.get(c) {
+                        _ if image => Ok(None),
+                        Some(v) => Ok(Some(v.clone())),
+                        None => Err(anyhow!("episode {i}: no video segment for camera {c:?}")),
                     })
                     .collect::<Result<Vec<_>>>()?;
                 let mut decisive = vec![false; n];

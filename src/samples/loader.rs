@@ -136,6 +136,8 @@ pub struct Loader {
     /// The same frames resized to fit the output (resizing costs about as much as decoding).
     resized: Mutex<FrameCache>,
     readers: Mutex<HashMap<PathBuf, Vec<VideoReader>>>,
+    /// Opened on the first image-column camera (PNG frames are read from the episode's parquet).
+    dataset: Mutex<Option<Arc<crate::dataset::Dataset>>>,
     skip_bad_frames: bool,
     pub stats: LoaderStats,
 }
@@ -167,6 +169,7 @@ impl Loader {
             cache: Mutex::new(FrameCache::new(budget)),
             resized: Mutex::new(FrameCache::new(resized_budget)),
             readers: Mutex::new(HashMap::new()),
+            dataset: Mutex::new(None),
             skip_bad_frames,
             stats: LoaderStats::default(),
         })
@@ -369,7 +372,9 @@ impl Loader {
     /// Decodes ascending `frames` of one camera of one episode in one forward pass.
     fn decode_group(&self, camera: usize, episode: usize, frames: &[usize]) -> Result<Decoded> {
         let ep = &self.index.episodes[episode];
-        let seg = &ep.videos[camera];
+        let Some(seg) = &ep.videos[camera] else {
+            return self.decode_images(camera, episode, frames);
+        };
         let cam = &self.index.cameras[camera];
         let path = self.index.root.join(&seg.path);
         let ts: Vec<f64> = frames
@@ -459,6 +464,70 @@ impl Loader {
             .decoded
             .fetch_add(frames.len() as u64, Ordering::Relaxed);
         self.give_reader(reader);
+        Ok((out, skipped))
+    }
+
+    /// `frames` of an image-column camera: the episode's PNG column, decoded row by row.
+    fn decode_images(&self, camera: usize, episode: usize, frames: &[usize]) -> Result<Decoded> {
+        let cam = &self.index.cameras[camera];
+        let ds = {
+            let mut g = self
+                .dataset
+                .lock()
+                .map_err(|_| anyhow!("dataset lock poisoned"))?;
+            match &*g {
+                Some(d) => d.clone(),
+                None => {
+                    let d = Arc::new(crate::dataset::Dataset::open(&self.index.root)?);
+                    *g = Some(d.clone());
+                    d
+                }
+            }
+        };
+        let ep = ds
+            .read_episode_columns(episode, Some(&[cam.as_str()]))
+            .with_context(|| format!("episode {episode}, camera {cam}"))?;
+        let mut out = Vec::with_capacity(frames.len());
+        let mut skipped = 0;
+        let mut size = None;
+        for &f in frames {
+            let frame = match ep.image_rgb(cam, f) {
+                Ok((width, height, data)) => {
+                    size = Some((width, height));
+                    Native {
+                        width,
+                        height,
+                        data,
+                    }
+                }
+                Err(e) if !self.skip_bad_frames => {
+                    return Err(e.context(
+                        "use --skip-bad-frames to replace bad frames with black and count them",
+                    ))
+                }
+                Err(_) => {
+                    skipped += 1;
+                    let (w, h) = size.unwrap_or(self.index.camera_sizes[camera]);
+                    Native {
+                        width: w,
+                        height: h,
+                        data: vec![0u8; (w * h * 3) as usize],
+                    }
+                }
+            };
+            let key = FrameKey {
+                camera,
+                episode,
+                frame: f,
+            };
+            out.push((key, Arc::new(frame)));
+        }
+        self.stats
+            .skipped
+            .fetch_add(skipped as u64, Ordering::Relaxed);
+        self.stats
+            .decoded
+            .fetch_add(frames.len() as u64, Ordering::Relaxed);
         Ok((out, skipped))
     }
 

@@ -14,8 +14,20 @@ pub fn root() -> PathBuf {
 
 /// Labels `data-samples/<src>` with `task` into `dst` (the library path of `unimem label`).
 pub fn label_into(src: &str, task: &str, dst: &Path) {
-    let ds = Dataset::open(&root().join("data-samples").join(src)).unwrap();
-    let t = label::load_task(&root().join("tasks"), task).unwrap();
+    label_path(&root().join("data-samples").join(src), task, &[], dst)
+}
+
+/// Labels the dataset at `src` with `task`, its parameters overridden by `sets` (`--set`), into `dst`.
+pub fn label_path(src: &Path, task: &str, sets: &[(&str, &str)], dst: &Path) {
+    let ds = Dataset::open(src).unwrap();
+    let mut t = label::load_task(&root().join("tasks"), task).unwrap();
+    if !sets.is_empty() {
+        let sets: Vec<(String, String)> = sets
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        t = t.configure(None, &sets).unwrap();
+    }
     let labs = label::load_labelers(&root().join("labelers")).unwrap();
     let l = label::detect_labeler(&labs, &run::feature_names(&ds), Some(&t))
         .unwrap()
