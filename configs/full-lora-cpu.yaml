@@ -35,6 +35,7 @@ lora:
   seed: 0
   train_vision: true
   train_action_projections: true
+  frozen_matmul: stored       # the frozen bf16 base multiplies in bf16: the backward keeps no f32 copies (docs/training.md)
 loss: {lambda: 0.1, event_weight: 1.0, null_weight: 0.02, reduction: batch_mean}
 optim:
   peak_lr: 2.5e-5

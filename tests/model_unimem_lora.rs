@@ -373,4 +373,71 @@ fn lora_on_a_bf16_base_keeps_it_bf16_and_trains_in_f32() {
         unimem::model::checkpoint::load_pi05(&path, &cfg, &Device::flex(), &Default::default())
             .unwrap();
     assert_eq!(host(file.gemma.layers[0].block.q.weight.val()), q_base);
+
+    // frozen_matmul: stored multiplies the frozen bf16 weights in bf16 (the backward keeps the
+    // mapped bf16 weights, not f32 copies) and the adapters in f32: the same loss to bf16
+    // rounding, and what trains still trains
+    let stored = LoraConfig {
+        frozen_matmul: unimem::model::lora::FrozenMatmul::Stored,
+        ..small_ranks()
+    };
+    let losses: Vec<f32> = [&lora, &stored]
+        .iter()
+        .map(|l| {
+            let net = Net::build(&cfg, Some(&path), 0, Some(l), &head_cfg, 1, None, &d).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(6);
+            let actions = sample_noise(&mut rng, shape, &d);
+            let noise = sample_noise(&mut rng, shape, &d);
+            let out = joint_loss_inputs(
+                &net.pi05,
+                &net.head,
+                &inp,
+                actions,
+                noise,
+                &[0.3, 0.6],
+                &[1, -1],
+                &EventLossConfig::default(),
+                Some(&mut rng),
+            )
+            .unwrap();
+            let loss = host(out.total.clone())[0];
+            if l.frozen_matmul == unimem::model::lora::FrozenMatmul::Stored {
+                assert!(net.pi05.gemma.layers[0].block.q.frozen_narrow);
+                assert!(net.pi05.expert.layers[1].block.down.frozen_narrow);
+                let a0 = host(
+                    net.pi05.gemma.layers[0]
+                        .block
+                        .q
+                        .weight
+                        .adapter()
+                        .unwrap()
+                        .a
+                        .val(),
+                );
+                let sig = host(net.pi05.siglip.layers[0].q.weight.val());
+                let base0 = host(net.pi05.gemma.layers[0].block.q.weight.base());
+                let mut raw = out.total.backward();
+                let g = GradientsParams::from_module(&mut raw, &net.pi05);
+                let m = AdamConfig::new().init().step(1e-2, net.pi05, g);
+                let q = &m.gemma.layers[0].block.q.weight;
+                assert_ne!(
+                    host(q.adapter().unwrap().a.val()),
+                    a0,
+                    "adapter did not train"
+                );
+                assert_ne!(host(m.siglip.layers[0].q.weight.val()), sig);
+                assert_eq!(host(q.base()), base0, "the frozen base changed");
+            }
+            loss
+        })
+        .collect();
+    let rel = (losses[0] - losses[1]).abs() / losses[0].abs().max(1e-6);
+    assert!(
+        rel < 1e-2,
+        "losses {losses:?}: bf16 frozen matmuls moved it by {rel}"
+    );
+    assert_ne!(
+        losses[0], losses[1],
+        "the stored path must be a different computation"
+    );
 }

@@ -46,3 +46,19 @@ def test_score_cli_reads_a_recorded_dataset(tmp_path, capsys):
     record("OccludedTap", 1, str(out), seed=1, camera_size=32, video_codec="libx264", log=lambda *_: None)
     assert main(["score", str(out)]) == 0
     assert "| OccludedTap | 100 (n=1) |" in capsys.readouterr().out
+
+
+def test_record_images_stores_png_frames(tmp_path):
+    """`record --images`: the cameras are PNG images inside the data parquet, no mp4 at all."""
+    from unimem_sim.__main__ import main
+
+    out = tmp_path / "ds"
+    assert main(["record", "--task", "UpDown", "--episodes", "1", "--seed", "2", "--camera-size", "32",
+                 "--images", "--out", str(out)]) == 0
+    meta = json.loads((out / "meta/info.json").read_text())
+    for key in ("observation.images.image", "observation.images.wrist_image"):
+        assert meta["features"][key]["dtype"] == "image"
+    assert not (out / "videos").exists()
+    table = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    png = table.column("observation.images.image")[0].as_py()["bytes"]
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"

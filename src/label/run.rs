@@ -188,7 +188,10 @@ fn write_labeled(
     let wopts = WriteOptions {
         overwrite: opts.overwrite,
         extra_files: vec![
-            (PathBuf::from("meta/events.jsonl"), events.into_bytes()),
+            (
+                PathBuf::from(super::summary::EVENTS_FILE),
+                events.into_bytes(),
+            ),
             (
                 PathBuf::from(summary::LABELS_META_FILE),
                 format!("{}\n", serde_json::to_string_pretty(&meta)?).into_bytes(),

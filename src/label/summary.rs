@@ -26,6 +26,9 @@ pub struct EventRow {
     pub history_from: i64,
 }
 
+/// Where a labeled dataset keeps its event table ([`EventRow`] lines).
+pub const EVENTS_FILE: &str = "meta/events.jsonl";
+
 /// Where a labeled dataset keeps [`LabelsMeta`], beside `meta/events.jsonl`.
 pub const LABELS_META_FILE: &str = "meta/unimem_labels.json";
 

@@ -22,6 +22,13 @@ pub struct Linear {
     /// exists at a time. `None` = compute in the weight's dtype.
     #[module(skip)]
     pub compute: Option<DType>,
+    /// Multiply a frozen weight stored narrower than `compute` (a bf16 base under LoRA) in its
+    /// stored dtype, and only the adapter's low-rank path in `compute`. The backward pass then
+    /// keeps the stored weight (a view of the mapped checkpoint) instead of a cast copy, which
+    /// for the full pi0.5 is ~9 GB of f32; the frozen part's output is rounded to bf16, as in
+    /// openpi's bf16 training. Set by `lora::apply_lora` for `frozen_matmul: stored`.
+    #[module(skip)]
+    pub frozen_narrow: bool,
 }
 
 impl Linear {
@@ -48,6 +55,11 @@ impl Linear {
         let dims = x.dims();
         let d_in = dims[D - 1];
         let n: usize = dims[..D - 1].iter().product();
+        if let Some(y) = self.forward_frozen_narrow(&x, n, d_in) {
+            let mut out = dims;
+            out[D - 1] = y.dims()[1];
+            return y.reshape(out);
+        }
         let w = self.weight_compute();
         let x = cast_to(x, w.dtype());
         let d_out = w.dims()[1];
@@ -58,6 +70,31 @@ impl Linear {
         let mut out = dims;
         out[D - 1] = d_out;
         y.reshape(out)
+    }
+
+    /// [`Linear::frozen_narrow`]'s path, `[n, d_out]`; `None` when it does not apply.
+    fn forward_frozen_narrow<const D: usize>(
+        &self,
+        x: &Tensor<D>,
+        n: usize,
+        d_in: usize,
+    ) -> Option<Tensor<2>> {
+        let compute = self.compute?;
+        let base = self.weight.base();
+        if !self.frozen_narrow || base.dtype().size() >= compute.size() {
+            return None;
+        }
+        let x = x.clone().reshape([n, d_in]);
+        let mut y = cast_to(cast_to(x.clone(), base.dtype()).matmul(base), compute);
+        if let Some(ad) = self.weight.adapter() {
+            let x = cast_to(x, ad.a.val().dtype());
+            let low = x.matmul(ad.a.val()).matmul(ad.b.val()).mul_scalar(ad.scale);
+            y = y + cast_to(low, compute);
+        }
+        if let Some(b) = &self.bias {
+            y = y + cast_to(b.val(), compute).unsqueeze::<2>();
+        }
+        Some(y)
     }
 
     pub fn d_in(&self) -> usize {

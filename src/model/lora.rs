@@ -59,6 +59,22 @@ pub struct LoraConfig {
     pub train_vision: bool,
     /// action_in/out and the time MLP train fully (reference: yes).
     pub train_action_projections: bool,
+    /// How the frozen Gemma/expert weights multiply when the base is stored narrower than the
+    /// compute dtype (a bf16 checkpoint).
+    #[serde(default)]
+    pub frozen_matmul: FrozenMatmul,
+}
+
+/// See [`crate::model::layers::Linear::frozen_narrow`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrozenMatmul {
+    /// Cast to the compute dtype per call (exact; the backward keeps the f32 copies).
+    #[default]
+    Compute,
+    /// In the stored dtype (bf16 output for the frozen part, the adapters in f32): the
+    /// backward keeps the stored weights, not f32 copies (~9 GB less at full size).
+    Stored,
 }
 
 impl Default for LoraConfig {
@@ -81,6 +97,7 @@ impl Default for LoraConfig {
             seed: 0,
             train_vision: true,
             train_action_projections: true,
+            frozen_matmul: FrozenMatmul::Compute,
         }
     }
 }
@@ -265,11 +282,37 @@ fn widen_to_f32<const D: usize>(t: Tensor<D>) -> Tensor<D> {
 pub fn apply_lora(model: Pi05, cfg: &LoraConfig) -> Result<Pi05> {
     cfg.validate()?;
     let missing = RefCell::new(Vec::new());
-    Ok(model.apply_reparameterization(Attach {
+    let mut m = model.apply_reparameterization(Attach {
         cfg,
         given: None,
         missing: &missing,
-    }))
+    });
+    set_frozen_matmul(&mut m, cfg.frozen_matmul);
+    Ok(m)
+}
+
+/// Marks every Gemma/expert block projection for `frozen_matmul`.
+fn set_frozen_matmul(model: &mut Pi05, how: FrozenMatmul) {
+    let on = how == FrozenMatmul::Stored;
+    let blocks = model
+        .gemma
+        .layers
+        .iter_mut()
+        .map(|l| &mut l.block)
+        .chain(model.expert.layers.iter_mut().map(|l| &mut l.block));
+    for b in blocks {
+        for l in [
+            &mut b.q,
+            &mut b.k,
+            &mut b.v,
+            &mut b.o,
+            &mut b.gate,
+            &mut b.up,
+            &mut b.down,
+        ] {
+            l.frozen_narrow = on;
+        }
+    }
 }
 
 /// Visits `(module path, openpi key prefix, linear)` for every Gemma/expert block projection.
@@ -408,11 +451,12 @@ pub fn load_adapters(model: Pi05, cfg: &LoraConfig, path: &Path) -> Result<Pi05>
         given.insert(mp, (at, bt));
     }
     let missing = RefCell::new(Vec::new());
-    let m = model.apply_reparameterization(Attach {
+    let mut m = model.apply_reparameterization(Attach {
         cfg,
         given: Some(&given),
         missing: &missing,
     });
+    set_frozen_matmul(&mut m, cfg.frozen_matmul);
     let missing = missing.into_inner();
     if !missing.is_empty() {
         bail!(

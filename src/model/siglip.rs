@@ -170,6 +170,7 @@ impl Siglip {
             weight: Param::from_tensor(kernel.reshape([d, 3 * p * p]).transpose()),
             bias: Some(bias),
             compute: None,
+            frozen_narrow: false,
         };
         let pos = Param::from_tensor(w.tensor::<2>(
             &format!("{prefix}.embeddings.position_embedding.weight"),

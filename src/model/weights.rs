@@ -251,6 +251,7 @@ impl Weights {
             weight: Param::from_tensor(w.transpose()),
             bias,
             compute,
+            frozen_narrow: false,
         })
     }
 

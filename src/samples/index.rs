@@ -136,7 +136,7 @@ fn not_labeled(root: &Path, what: &str) -> anyhow::Error {
 
 /// Reads `meta/events.jsonl`; a missing file means the dataset was not labeled by `unimem label`.
 pub fn read_events(root: &Path) -> Result<Vec<EventRow>> {
-    let p = root.join("meta/events.jsonl");
+    let p = root.join(crate::label::summary::EVENTS_FILE);
     if !p.is_file() {
         return Err(not_labeled(root, "no meta/events.jsonl"));
     }

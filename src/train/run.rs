@@ -19,6 +19,7 @@ use super::data::{prepare, Mixture, Prefetch};
 use super::eval::{evaluate, EventEval};
 use super::optim::{load_trainable, trainable_values, AdamW, GradAccum};
 use crate::model::flow::sample_noise;
+use crate::model::infer::Rss;
 use crate::model::prompt::PromptBuilder;
 use crate::model::unimem::{joint_loss, joint_loss_cached};
 use crate::policy::net::{Net, HEAD_PATH};
@@ -249,6 +250,8 @@ struct Micro {
     samples: usize,
     grads: Option<GradAccum>,
     bad: Option<String>,
+    /// Resident memory after the forward and after the backward pass.
+    mem: Vec<(&'static str, Option<Rss>)>,
 }
 
 /// Forward + backward of batch `number` on `net` (which lives on `device`).
@@ -301,6 +304,7 @@ fn micro_step_on(
             Some(&mut rng),
         )?
     };
+    let after_forward = Rss::now();
     let (l, f, e) = (
         scalar(out.total.clone()),
         scalar(out.flow.clone()),
@@ -326,6 +330,7 @@ fn micro_step_on(
         samples: b,
         grads: None,
         bad: None,
+        mem: vec![("forward", after_forward)],
     };
     if !l.is_finite() {
         let where_: Vec<String> = (0..b)
@@ -342,6 +347,7 @@ fn micro_step_on(
         return Ok(m);
     }
     let grads = out.total.backward();
+    m.mem.push(("backward", Rss::now()));
     let mut acc = GradAccum::default();
     acc.add(net, &grads);
     m.grads = Some(acc);
@@ -541,6 +547,12 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
     let mut peak: Option<u64> = None;
     let (horizon, adim) = (s.res.model.action_horizon, s.res.model.expert.action_dim);
     let shape = move |b: usize| [b, horizon, adim];
+    // What the process holds at each stage of the first step: the model built, the forward
+    // pass (activations kept for the backward), the backward (gradients), the optimizer
+    // (its moments). Written to metrics.jsonl and printed, because memory is what decides
+    // whether a configuration fits.
+    let mut mem: Vec<(&'static str, Option<Rss>)> = vec![("setup", Rss::now())];
+    let first_step = s.step;
     while s.step < end {
         let mut acc = GradAccum::default();
         let (mut loss_sum, mut flow_sum, mut event_sum) = (0.0, 0.0, 0.0);
@@ -613,6 +625,9 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         };
         // merge in micro-batch order: the same float operations as one device with accumulation
         for o in outs {
+            if s.step == first_step && mem.len() == 1 {
+                mem.extend(o.mem.iter().copied());
+            }
             if let Some(msg) = o.bad {
                 bad = Some(msg);
                 break;
@@ -645,6 +660,24 @@ pub fn train(res: Resolved, opts: &TrainOptions) -> Result<Summary> {
         }
         let (net, info) = s.opt.step(s.net, &acc, HEAD_PATH)?;
         s.net = net;
+        if s.step == first_step {
+            mem.push(("optimizer", Rss::now()));
+            let shown: Vec<String> = mem
+                .iter()
+                .filter_map(|(k, r)| r.map(|r| format!("{k}: {r}")))
+                .collect();
+            if !shown.is_empty() && !opts.quiet {
+                pb.suspend(|| eprintln!("memory at step {}: {}", s.step + 1, shown.join("; ")));
+            }
+            for (k, r) in mem.iter().filter_map(|(k, r)| r.map(|r| (k, r))) {
+                writeln!(
+                    metrics,
+                    "{}",
+                    json!({"kind": "memory", "step": s.step + 1, "stage": k, "rss_bytes": r.total,
+                           "file_bytes": r.file, "anon_bytes": r.anon, "peak_bytes": r.peak})
+                )?;
+            }
+        }
         if let Some(b) = crate::model::device::reserved_bytes(&device) {
             peak = Some(peak.unwrap_or(0).max(b));
         }

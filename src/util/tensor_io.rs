@@ -93,25 +93,53 @@ pub fn host_tensor<const D: usize>(t: Tensor<D>, name: &str) -> Result<HostTenso
 }
 
 pub fn write_tensors(path: &Path, map: &TensorMap) -> Result<()> {
-    let mut bufs = Vec::with_capacity(map.len());
+    // Streamed: each tensor's little-endian bytes are made when the writer reaches it, so a
+    // file of N GB costs one tensor's copy, not two copies of the whole map (a full-size LoRA
+    // checkpoint's optimizer state is 3.6 GB).
     for (k, t) in map {
-        let (dtype, bytes): (Dtype, Vec<u8>) = match &t.data {
-            HostData::F32(v) => (Dtype::F32, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-            HostData::I64(v) => (Dtype::I64, v.iter().flat_map(|x| x.to_le_bytes()).collect()),
-            HostData::U8(v) => (Dtype::U8, v.clone()),
+        let n = match &t.data {
+            HostData::F32(v) => v.len(),
+            HostData::I64(v) => v.len(),
+            HostData::U8(v) => v.len(),
         };
-        bufs.push((k.clone(), dtype, t.shape.clone(), bytes));
+        ensure!(
+            t.shape.iter().product::<usize>() == n,
+            "tensor {k}: shape {:?} does not hold {n} values",
+            t.shape
+        );
     }
-    let mut views = Vec::with_capacity(bufs.len());
-    for (k, dtype, shape, bytes) in &bufs {
-        views.push((
-            k.clone(),
-            safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes)
-                .with_context(|| format!("tensor {k}"))?,
-        ));
+    safetensors::serialize_to_file(map.iter(), None, path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+impl safetensors::View for &HostTensor {
+    fn dtype(&self) -> Dtype {
+        match self.data {
+            HostData::F32(_) => Dtype::F32,
+            HostData::I64(_) => Dtype::I64,
+            HostData::U8(_) => Dtype::U8,
+        }
     }
-    let out = safetensors::serialize(views, None).context("serialising tensors")?;
-    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
+
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        match &self.data {
+            HostData::F32(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            HostData::I64(v) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            HostData::U8(v) => std::borrow::Cow::Borrowed(v.as_slice()),
+        }
+    }
+
+    fn data_len(&self) -> usize {
+        match &self.data {
+            HostData::F32(v) => v.len() * 4,
+            HostData::I64(v) => v.len() * 8,
+            HostData::U8(v) => v.len(),
+        }
+    }
 }
 
 pub fn read_tensors(path: &Path) -> Result<TensorMap> {

@@ -173,7 +173,7 @@ pub fn record(
         bail!("{}", not_labeled_message(root, &opts.label_column));
     }
     let stored_events = if labeled {
-        let p = root.join("meta/events.jsonl");
+        let p = root.join(crate::label::summary::EVENTS_FILE);
         if p.is_file() {
             Some(read_events(&p)?)
         } else {

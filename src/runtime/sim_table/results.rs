@@ -28,6 +28,15 @@ pub struct Cell {
     pub event_tolerance: u64,
     pub event_precision: Option<f64>,
     pub event_recall: Option<f64>,
+    /// `[before, after]` steps: the label windows of the task's demos. The event head learns to
+    /// fire anywhere in an event's window (at its start, in practice), so this score says whether
+    /// it fired for the right event at all; the ±tolerance one, whether it fired on the frame.
+    #[serde(default)]
+    pub event_window: Option<[u64; 2]>,
+    #[serde(default)]
+    pub window_precision: Option<f64>,
+    #[serde(default)]
+    pub window_recall: Option<f64>,
     /// Rollouts in which the memory never accepted an event.
     pub episodes_without_events: usize,
     pub mean_events_per_rollout: f64,
@@ -155,6 +164,24 @@ pub fn results_markdown(
             c.n
         )
     });
+    let windows: BTreeSet<[u64; 2]> = cells.values().filter_map(|c| c.event_window).collect();
+    if !windows.is_empty() {
+        let w = windows
+            .iter()
+            .map(|[b, f]| format!("{b} before to {f} after"))
+            .collect::<Vec<_>>()
+            .join("; ");
+        s.push_str(&format!(
+            "\nEvents within the label window ({w} the env's event, as the demos' labels were made; the event head is trained on the whole window, so it may fire anywhere in it):\n\n"
+        ));
+        grid(&mut s, &|c| {
+            format!(
+                "{} / {}",
+                fmt_rate(c.window_precision),
+                fmt_rate(c.window_recall)
+            )
+        });
+    }
     s.push_str("\nPer cell:\n\n| task | mode | N | successes | interval counts | events / rollout | params | train steps | train time | commit |\n|---|---|---|---|---|---|---|---|---|---|\n");
     for t in tasks {
         for m in modes {
@@ -417,6 +444,9 @@ pub(super) fn build_cell(task: &str, mode: &str, cfg: &TableConfig, d: [&Done; 5
         event_tolerance: rep.event_tolerance,
         event_precision: rep.summary.event_precision,
         event_recall: rep.summary.event_recall,
+        event_window: rep.event_window,
+        window_precision: rep.summary.window.as_ref().and_then(|w| w.precision),
+        window_recall: rep.summary.window.as_ref().and_then(|w| w.recall),
         episodes_without_events: rep.summary.episodes_without_events,
         mean_events_per_rollout: events as f64 / n.max(1) as f64,
         train_steps: u(dt, "train_steps"),
@@ -532,6 +562,9 @@ mod tests {
             event_tolerance: 2,
             event_precision: Some(0.5),
             event_recall: None,
+            event_window: None,
+            window_precision: None,
+            window_recall: None,
             episodes_without_events: 2,
             mean_events_per_rollout: 1.5,
             train_steps: 3000,
@@ -579,6 +612,32 @@ mod tests {
         );
         assert!(md.contains("| UpDown3Times | — | — |"), "{md}");
         assert!(md.contains("| UpDown | 0.50 / n/a, never 2/25 |"), "{md}");
+        assert!(
+            !md.contains("within the label window"),
+            "no window asked: no grid\n{md}"
+        );
+        let mut w = cells.clone();
+        for c in w.values_mut() {
+            c.event_window = Some([25, 15]);
+            c.window_precision = Some(0.36);
+            c.window_recall = Some(0.83);
+        }
+        let mdw = results_markdown(
+            &tasks,
+            &modes,
+            &w,
+            &ResultsNotes {
+                title: "T".into(),
+                command: "c".into(),
+                commit: "abc1234".into(),
+                config: "c.yaml".into(),
+            },
+        );
+        assert!(mdw.contains("label window (25 before to 15 after"), "{mdw}");
+        assert!(
+            mdw.contains("| UpDown | 0.36 / 0.83 | 0.36 / 0.83 |"),
+            "{mdw}"
+        );
         assert!(md.contains("3N Bernoulli trials"), "{md}");
         assert!(md.contains("12.35 M parameters"), "{md}");
         assert!(md.contains("| 3000 | 1h02m |"), "{md}");

@@ -537,6 +537,26 @@ fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<Tas
 
 /// A cell's chain: train (the template with the task's and the mode's overrides), export,
 /// eval against its own `serve-env`, then the cell file.
+/// The widest `[before, after]` window (frames around the trigger) among the events of a labeled
+/// dataset's `meta/events.jsonl`; `None` when it has no windowed event.
+fn label_window(labeled: &Path) -> Result<Option<[u64; 2]>> {
+    let rows =
+        crate::label::summary::read_event_rows(&labeled.join(crate::label::summary::EVENTS_FILE))?;
+    let mut w: Option<[u64; 2]> = None;
+    for r in &rows {
+        if let (Some(s), Some(e)) = (r.window_start, r.window_end) {
+            let (b, f) = (
+                r.trigger.saturating_sub(s) as u64,
+                e.saturating_sub(r.trigger) as u64,
+            );
+            let [wb, wf] = w.get_or_insert([0, 0]);
+            *wb = (*wb).max(b);
+            *wf = (*wf).max(f);
+        }
+    }
+    Ok(w)
+}
+
 fn cell_chain(
     r: &Runner,
     p: &Plan,
@@ -694,6 +714,10 @@ fn cell_chain(
     ]));
     deploy_args.push(report.clone().into());
     deploy_args.extend(os(&["--event-tolerance", &e.event_tolerance.to_string()]));
+    // Also score the events within the label windows of this task's demos.
+    if let Some([b, f]) = label_window(labeled_ds)? {
+        deploy_args.extend(os(&["--event-window", &format!("{b}:{f}")]));
+    }
     if e.rerun_episodes > 0 {
         deploy_args.push("--rerun".into());
         deploy_args.push(rerun.clone().into());

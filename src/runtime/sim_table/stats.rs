@@ -150,6 +150,9 @@ pub struct DeployReport {
     pub seed: i64,
     pub episodes: usize,
     pub event_tolerance: u64,
+    /// `[before, after]` of the window score (`deploy --event-window`), when one was asked for.
+    #[serde(default)]
+    pub event_window: Option<[u64; 2]>,
     pub summary: ReportSummary,
     pub rollouts: Vec<ReportRollout>,
 }
@@ -164,6 +167,17 @@ pub struct ReportSummary {
     #[serde(default)]
     pub event_recall: Option<f64>,
     pub episodes_without_events: usize,
+    /// The pooled score within the label window (`deploy --event-window`).
+    #[serde(default)]
+    pub window: Option<WindowScore>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct WindowScore {
+    #[serde(default)]
+    pub precision: Option<f64>,
+    #[serde(default)]
+    pub recall: Option<f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
