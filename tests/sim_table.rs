@@ -178,6 +178,12 @@ fn the_table_runs_every_stage_then_skips_them_all() {
         assert!(bundle.join("manifest.json").exists(), "{c}");
         let report = json(Path::new(c["report"].as_str().unwrap()));
         assert_eq!(report["rollouts"][0]["seed"], 500_000);
+        // events are also scored within the demos' label windows (UpDown: 25 back, 15 forward,
+        // clipped at the episode ends)
+        let w = c["event_window"].as_array().expect("a label window");
+        let (b, f) = (w[0].as_u64().unwrap(), w[1].as_u64().unwrap());
+        assert!((1..=25).contains(&b) && (1..=15).contains(&f), "{c}");
+        assert_eq!(report["event_window"], c["event_window"]);
         assert_eq!(report["rollouts"][0]["steps"], 10);
         let rerun = c["rerun"].as_array().unwrap();
         assert_eq!(rerun.len(), 1, "{c}");
@@ -214,6 +220,7 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     assert!(md.contains("| task | full | no_memory |"), "{md}");
     assert!(md.contains("| UpDown | "), "{md}");
     assert!(md.contains(" % ["), "{md}");
+    assert!(md.contains("Events within the label window ("), "{md}");
     assert!(
         md.contains("- Command: `unimem sim --python ")
             && md.contains(&format!(" table --config {cfg_s}`\n")),
