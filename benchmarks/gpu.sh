@@ -65,24 +65,34 @@ HEADERS=$(for d in "${CUDA_PATH:-}" /usr/local/cuda /opt/cuda; do [[ -n "$d" && 
 echo "nvrtc=$NVRTC" >> "$OUT_DIR/probe.txt"
 echo "headers=$HEADERS" >> "$OUT_DIR/probe.txt"
 
-# 2. the base checkpoint
-log "random $CONFIG checkpoint (bf16)"
-BASE=$WORK/base_bf16.safetensors
-T0=$(date +%s%N)
-"$BIN" infer --config "$CONFIG" --write-random-checkpoint "$BASE" > "$OUT_DIR/checkpoint.txt" 2>&1
-RC=$?; echo "rc=$RC seconds=$(( ($(date +%s%N) - T0) / 1000000 ))e-3" >> "$OUT_DIR/checkpoint.txt"
-
-# 3. latency: 2 and 4 cameras x K = 4 and 16
-for CAMS in 2 4; do
-  CFG_JSON=$WORK/$CONFIG-$CAMS.json
-  "$PY" - "$CONFIG" "$CAMS" "$CFG_JSON" <<'EOF'
+# the model config at CAMS cameras (and, for a dry run at a small size, a vocab with room for the
+# carried tokenizer's ids; the real one has it)
+write_cfg() {
+  "$PY" - "$CONFIG" "$1" "$2" <<'EOF'
 import json, sys
 name, cams, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
 files = {"pi05_base": "configs/pi05_base.json", "tiny": "configs/pi05_tiny.json"}
 cfg = json.load(open(files.get(name, name)))
 cfg["num_cameras"] = max(cams, cfg["num_cameras"])
+if name != "pi05_base":
+    cfg["gemma"]["vocab"] = max(cfg["gemma"]["vocab"], 1024)
 json.dump(cfg, open(out, "w"), indent=1)
 EOF
+}
+
+# 2. the base checkpoint
+log "random $CONFIG checkpoint (bf16)"
+BASE=$WORK/base_bf16.safetensors
+BASE_CFG=$WORK/$CONFIG-base.json
+write_cfg 3 "$BASE_CFG"
+T0=$(date +%s%N)
+"$BIN" infer --config "$BASE_CFG" --write-random-checkpoint "$BASE" > "$OUT_DIR/checkpoint.txt" 2>&1
+RC=$?; echo "rc=$RC seconds=$(( ($(date +%s%N) - T0) / 1000000 ))e-3" >> "$OUT_DIR/checkpoint.txt"
+
+# 3. latency: 2 and 4 cameras x K = 4 and 16
+for CAMS in 2 4; do
+  CFG_JSON=$WORK/$CONFIG-$CAMS.json
+  write_cfg "$CAMS" "$CFG_JSON"
   for K in 4 16; do
     V=c${CAMS}_k$K
     log "latency $V"
@@ -118,7 +128,7 @@ sed -e "s#^run_dir: .*#run_dir: $WORK/lora-run#" \
     -e "s#^task: TapScoopPour#task: UpDown#" \
     -e "s#  - {path: out/labeled/xarm_tapscooppour_v21, weight: 1.0}#  - {path: $CARRY/updown-img, weight: 1.0}#" \
     -e "s#  from: configs/samples/TapScoopPour.yaml.*#  from: configs/samples/UpDown.yaml\n  num_frames: 4#" \
-    -e "s#  preset: pi05_base#  preset: $CONFIG#" \
+    -e "s#  preset: pi05_base#  preset: $BASE_CFG#" \
     -e "s#  base_checkpoint: .*#  base_checkpoint: $BASE#" \
     -e "s#^batch_size: 1#batch_size: $BATCH#" \
     -e "s#^steps: 1#steps: $STEPS#" \

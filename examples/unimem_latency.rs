@@ -2,7 +2,7 @@
 //! vs the cached keyframe encoder vs the uncached re-encode of all K frames, each followed by the
 //! same prefix pass and Euler steps. Random weights, batch 1, flex backend (CPU).
 //!
-//!   cargo run --example unimem_latency -- [--iters N] [--full] [--siglip-depth D] [--device cpu|cuda:N]
+//!   cargo run --example unimem_latency -- [--iters N] [--full] [--siglip-depth D] [--device cpu|cuda:N] [--cases 4x2,16x4]
 //!
 //! Default: the `mid` preset with an 8-layer SigLIP (temporal blocks at 3 and 7); `--full` uses
 //! pi05_base sizes (27 SigLIP layers, blocks 3..23), meant for a GPU build.
@@ -75,7 +75,23 @@ fn main() -> Result<()> {
     );
     println!("| K | cams | single-frame | cached | uncached | cached/single | uncached/cached | enc single | enc cached | enc uncached |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
-    for (k, cams) in [(4usize, 2usize), (16, 4)] {
+    // `--cases 4x2,16x4` (K x cameras): the default sweep; one case keeps a CPU run short
+    let cases: Vec<(usize, usize)> = match args.iter().position(|a| a == "--cases") {
+        Some(i) => args
+            .get(i + 1)
+            .map(|v| {
+                v.split(',')
+                    .map(|c| {
+                        let (k, n) = c.split_once('x').unwrap_or((c, "2"));
+                        Ok((k.parse()?, n.parse()?))
+                    })
+                    .collect::<Result<Vec<_>>>()
+            })
+            .transpose()?
+            .unwrap_or_default(),
+        None => vec![(4, 2), (16, 4)],
+    };
+    for (k, cams) in cases {
         let cfg = Pi05Config {
             num_cameras: cams,
             ..base.clone()

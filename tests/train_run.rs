@@ -431,3 +431,32 @@ fn data_parallel_workers_give_the_single_device_steps() {
     .unwrap_err();
     assert!(e.to_string().contains("tpu"), "{e}");
 }
+
+/// Gradient checkpointing over several steps: the optimizer's updated weights keep the device's
+/// checkpointing strategy (they once came back with the default one, and the second step's
+/// forward panicked on the mix), and the losses are those of the run without it.
+#[test]
+fn gradient_checkpointing_trains_past_the_first_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, ck: bool| {
+        let res = tiny(&dir.path().join(name), |v| {
+            set(v, &["steps"], 3);
+            set(v, &["gradient_checkpointing"], ck);
+            set(v, &["checkpoint", "interval"], 0);
+            set(v, &["eval", "interval"], 0);
+            set(v, &["eval", "train_episodes"], 0);
+        });
+        unimem::train::train(res, &quiet()).unwrap();
+        train_lines(&dir.path().join(name))
+    };
+    let (plain, ck) = (run("plain", false), run("ck", true));
+    assert_eq!(ck.len(), 3);
+    for (a, b) in plain.iter().zip(&ck) {
+        let (x, y) = (a["loss"].as_f64().unwrap(), b["loss"].as_f64().unwrap());
+        assert!(
+            (x - y).abs() <= 1e-5 * x.abs().max(1.0),
+            "step {}: {x} vs {y}",
+            a["step"]
+        );
+    }
+}

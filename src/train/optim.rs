@@ -190,6 +190,9 @@ impl ModuleMapper for Apply<'_> {
         }
         let (id, value, mapper) = param.consume();
         let dims = value.dims();
+        // `from_inner` below gives the default strategy; the updated weight must keep the
+        // device's (gradient checkpointing), or the next step's ops mix the two and panic
+        let strategy = value.gradient_checkpointing_strategy();
         let p = value.inner().reshape([n]);
         let g = g.clone().mul_scalar(self.gscale);
         let c = &self.opt.cfg;
@@ -220,7 +223,11 @@ impl ModuleMapper for Apply<'_> {
         let newp = p - upd.mul_scalar(lr);
         self.opt.state.insert(key, Moments::Live { m, v });
         self.updated += 1;
-        let t = Tensor::from_inner(newp.reshape(dims)).require_grad();
+        let mut t = Tensor::from_inner(newp.reshape(dims));
+        if let Some(st) = strategy {
+            t = t.with_gradient_checkpointing_strategy(st);
+        }
+        let t = t.require_grad();
         Param::from_mapped_value(id, t, mapper)
     }
 }
