@@ -279,6 +279,32 @@ fn merged_equals_unmerged_and_adapters_round_trip() {
     assert!(maxdiff(&v_t(&rebuilt, &inp, x), &mv) < 1e-6);
 }
 
+/// The joint loss of a batch-2 step on seeded actions, noise and times.
+fn seeded_loss(
+    m: &Pi05,
+    head: &EventHead,
+    inp: &Pi05Inputs,
+    cfg: &Pi05Config,
+    d: &Device,
+) -> unimem::model::unimem::JointLoss {
+    let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let actions = sample_noise(&mut rng, shape, d);
+    let noise = sample_noise(&mut rng, shape, d);
+    joint_loss_inputs(
+        m,
+        head,
+        inp,
+        actions,
+        noise,
+        &[0.3, 0.6],
+        &[1, -1],
+        &EventLossConfig::default(),
+        Some(&mut rng),
+    )
+    .unwrap()
+}
+
 /// LoRA on a bf16 checkpoint (what the hub's pi0.5 files store): the frozen Gemma and expert
 /// weights and the embedding stay bf16 in memory, what trains is f32 (adapters, SigLIP, the
 /// projectors), one step changes only what trains, and the frozen base is bitwise the file's.
@@ -334,22 +360,7 @@ fn lora_on_a_bf16_base_keeps_it_bf16_and_trains_in_f32() {
     let down_base = host(m.expert.layers[1].block.down.weight.base());
     let sig_q = host(m.siglip.layers[0].q.weight.val());
     let a0 = host(ad.a.val());
-    let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
-    let mut rng = ChaCha8Rng::seed_from_u64(6);
-    let actions = sample_noise(&mut rng, shape, &d);
-    let noise = sample_noise(&mut rng, shape, &d);
-    let out = joint_loss_inputs(
-        &m,
-        &net.head,
-        &inp,
-        actions,
-        noise,
-        &[0.3, 0.6],
-        &[1, -1],
-        &EventLossConfig::default(),
-        Some(&mut rng),
-    )
-    .unwrap();
+    let out = seeded_loss(&m, &net.head, &inp, &cfg, &d);
     let loss = host(out.total.clone())[0];
     assert!(loss.is_finite(), "loss {loss}");
     let mut raw = out.total.backward();
@@ -385,21 +396,7 @@ fn lora_on_a_bf16_base_keeps_it_bf16_and_trains_in_f32() {
         .iter()
         .map(|l| {
             let net = Net::build(&cfg, Some(&path), 0, Some(l), &head_cfg, 1, None, &d).unwrap();
-            let mut rng = ChaCha8Rng::seed_from_u64(6);
-            let actions = sample_noise(&mut rng, shape, &d);
-            let noise = sample_noise(&mut rng, shape, &d);
-            let out = joint_loss_inputs(
-                &net.pi05,
-                &net.head,
-                &inp,
-                actions,
-                noise,
-                &[0.3, 0.6],
-                &[1, -1],
-                &EventLossConfig::default(),
-                Some(&mut rng),
-            )
-            .unwrap();
+            let out = seeded_loss(&net.pi05, &net.head, &inp, &cfg, &d);
             let loss = host(out.total.clone())[0];
             if l.frozen_matmul == unimem::model::lora::FrozenMatmul::Stored {
                 assert!(net.pi05.gemma.layers[0].block.q.frozen_narrow);
