@@ -106,10 +106,6 @@ fn frozen_base_is_bitwise_unchanged_and_adapters_train() {
         &d,
     )
     .unwrap();
-    let shape = [2, cfg.action_horizon, cfg.expert.action_dim];
-    let mut rng = ChaCha8Rng::seed_from_u64(6);
-    let actions = sample_noise(&mut rng, shape, &d);
-    let noise = sample_noise(&mut rng, shape, &d);
     let q_base = host(m.gemma.layers[0].block.q.weight.base());
     let down_base = host(m.expert.layers[1].block.down.weight.base());
     let norm = host(m.gemma.layers[0].pre_attn.weight.val());
@@ -132,18 +128,7 @@ fn frozen_base_is_bitwise_unchanged_and_adapters_train() {
     let fc1 = host(head.fc1.weight.val());
     let mut opt = AdamConfig::new().init();
     let mut opt_h = AdamConfig::new().init();
-    let out = joint_loss_inputs(
-        &m,
-        &head,
-        &inp,
-        actions,
-        noise,
-        &[0.3, 0.6],
-        &[1, -1],
-        &EventLossConfig::default(),
-        Some(&mut rng),
-    )
-    .unwrap();
+    let out = seeded_loss(&m, &head, &inp, &cfg, &d);
     let mut raw = out.total.backward();
     let g = GradientsParams::from_module(&mut raw, &m);
     let gh = GradientsParams::from_module(&mut raw, &head);

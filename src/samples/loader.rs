@@ -456,13 +456,8 @@ impl Loader {
                     }
                 }
             }
-            self.stats
-                .skipped
-                .fetch_add(skipped as u64, Ordering::Relaxed);
         }
-        self.stats
-            .decoded
-            .fetch_add(frames.len() as u64, Ordering::Relaxed);
+        self.count_decoded(frames.len(), skipped);
         self.give_reader(reader);
         Ok((out, skipped))
     }
@@ -522,13 +517,16 @@ impl Loader {
             };
             out.push((key, Arc::new(frame)));
         }
+        self.count_decoded(frames.len(), skipped);
+        Ok((out, skipped))
+    }
+
+    /// The loader's counters after decoding `n` frames, `skipped` of them replaced by black.
+    fn count_decoded(&self, n: usize, skipped: usize) {
         self.stats
             .skipped
             .fetch_add(skipped as u64, Ordering::Relaxed);
-        self.stats
-            .decoded
-            .fetch_add(frames.len() as u64, Ordering::Relaxed);
-        Ok((out, skipped))
+        self.stats.decoded.fetch_add(n as u64, Ordering::Relaxed);
     }
 
     /// An endless stream of batches from `first`, decoded up to `cfg.loader.prefetch` ahead on a

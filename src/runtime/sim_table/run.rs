@@ -535,8 +535,6 @@ fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<Tas
     })
 }
 
-/// A cell's chain: train (the template with the task's and the mode's overrides), export,
-/// eval against its own `serve-env`, then the cell file.
 /// The widest `[before, after]` window (frames around the trigger) among the events of a labeled
 /// dataset's `meta/events.jsonl`; `None` when it has no windowed event.
 fn label_window(labeled: &Path) -> Result<Option<[u64; 2]>> {
@@ -557,6 +555,8 @@ fn label_window(labeled: &Path) -> Result<Option<[u64; 2]>> {
     Ok(w)
 }
 
+/// A cell's chain: train (the template with the task's and the mode's overrides), export,
+/// eval against its own `serve-env`, then the cell file.
 fn cell_chain(
     r: &Runner,
     p: &Plan,
