@@ -144,17 +144,21 @@ pub struct MatchSpec {
     pub none: Vec<String>,
 }
 
+/// One file as written; with `extends`, an absent key means "the parent's".
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct LabelerFile {
     labeler: String,
     #[serde(default)]
+    extends: Option<String>,
+    #[serde(default)]
     description: Option<String>,
     #[serde(default)]
     fps: Option<f64>,
     #[serde(rename = "match", default)]
-    matching: MatchSpec,
-    signals: BTreeMap<String, SignalSpec>,
+    matching: Option<MatchSpec>,
+    #[serde(default)]
+    signals: Option<BTreeMap<String, SignalSpec>>,
 }
 
 /// A loaded robot signal map.
@@ -167,6 +171,8 @@ pub struct Labeler {
     pub fps: Option<f64>,
     pub matching: MatchSpec,
     pub signals: BTreeMap<String, SignalSpec>,
+    /// the labeler this one `extends:` (its file is `path`'s sibling)
+    pub extends: Option<String>,
 }
 
 pub const UNITS: &[&str] = &["mm", "m", "deg", "rad", "gripper", "flag", "cmd", "raw"];
@@ -174,34 +180,129 @@ pub const UNITS: &[&str] = &["mm", "m", "deg", "rad", "gripper", "flag", "cmd", 
 impl Labeler {
     pub fn load(path: &Path) -> Result<Labeler, RuleError> {
         let text = std::fs::read_to_string(path).map_err(|e| RuleError::io(path, &e))?;
-        let l = Self::parse(&text, path)?;
+        Self::resolve(&text, path, true, &mut Vec::new())
+    }
+
+    /// Parse and validate a labeler from text; `path` names it in errors, and its folder
+    /// holds the labeler it `extends:`.
+    pub fn parse(text: &str, path: &Path) -> Result<Labeler, RuleError> {
+        Self::resolve(text, path, false, &mut Vec::new())
+    }
+
+    /// One file, then its `extends:` parent applied beneath it. `chain` names the labelers
+    /// that led here (the loaded one first), so a cycle is an error, not endless recursion.
+    fn resolve(
+        text: &str,
+        path: &Path,
+        check_stem: bool,
+        chain: &mut Vec<String>,
+    ) -> Result<Labeler, RuleError> {
+        let f = Self::parse_file(text, path)?;
+        let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-        if l.name != stem {
-            return Err(RuleError::at(
-                path,
-                &text,
+        if check_stem && f.labeler != stem {
+            return Err(err(
                 &["labeler"],
                 format!(
                     "labeler `{}` must live in {}.yaml (the file is {stem}.yaml)",
-                    l.name, l.name
+                    f.labeler, f.labeler
                 ),
             ));
         }
-        Ok(l)
+        let Some(parent) = f.extends.clone() else {
+            let Some(signals) = f.signals else {
+                return Err(err(
+                    &["labeler"],
+                    "a labeler needs `signals:` (or `extends:` another labeler)".into(),
+                ));
+            };
+            return Ok(Labeler {
+                name: f.labeler,
+                description: f.description,
+                path: path.to_path_buf(),
+                fps: f.fps,
+                matching: f.matching.unwrap_or_default(),
+                signals,
+                extends: None,
+            });
+        };
+        if parent == f.labeler {
+            return Err(err(
+                &["extends"],
+                format!("labeler `{parent}` extends itself"),
+            ));
+        }
+        chain.push(f.labeler.clone());
+        if chain.contains(&parent) {
+            return Err(err(
+                &["extends"],
+                format!(
+                    "`extends:` makes a cycle: {} extends {parent}",
+                    chain.join(" extends ")
+                ),
+            ));
+        }
+        // the same lookup as `load_labeler`: a file stem in the same folder
+        let dir = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d,
+            _ => Path::new("."),
+        };
+        let all = super::list_labelers(dir).map_err(|e| {
+            err(
+                &["extends"],
+                format!("cannot look up labeler `{parent}`: {e:#}"),
+            )
+        })?;
+        let Some((_, parent_path)) = all.iter().find(|(n, _)| *n == parent) else {
+            let names: Vec<_> = all
+                .iter()
+                .map(|(n, _)| n.as_str())
+                .filter(|n| *n != f.labeler && *n != stem)
+                .collect();
+            return Err(err(
+                &["extends"],
+                format!(
+                    "no labeler `{parent}` to extend in {} (available: {})",
+                    dir.display(),
+                    if names.is_empty() {
+                        "none".into()
+                    } else {
+                        names.join(", ")
+                    }
+                ),
+            ));
+        };
+        let parent_text =
+            std::fs::read_to_string(parent_path).map_err(|e| RuleError::io(parent_path, &e))?;
+        let base = Self::resolve(&parent_text, parent_path, true, chain)?;
+        let mut signals = base.signals;
+        // a child's entry replaces the parent's whole entry: fields never mix across files
+        signals.extend(f.signals.unwrap_or_default());
+        Ok(Labeler {
+            name: f.labeler,
+            description: f.description.or(base.description),
+            path: path.to_path_buf(),
+            fps: f.fps.or(base.fps),
+            matching: f.matching.unwrap_or(base.matching),
+            signals,
+            extends: Some(parent),
+        })
     }
 
-    /// Parse and validate a labeler from text; `path` names it in errors.
-    pub fn parse(text: &str, path: &Path) -> Result<Labeler, RuleError> {
+    /// One file's own keys, its signals validated against its own text (so errors point
+    /// into the file that wrote them).
+    fn parse_file(text: &str, path: &Path) -> Result<LabelerFile, RuleError> {
         let f: LabelerFile =
             serde_norway::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
-        if f.signals.is_empty() {
+        let signals = f.signals.as_ref();
+        if f.extends.is_none() && signals.is_some_and(BTreeMap::is_empty) {
             return Err(err(
                 &["signals"],
                 "a labeler needs at least one signal".into(),
             ));
         }
-        for (name, s) in &f.signals {
+        for (name, s) in signals.into_iter().flatten() {
             if !UNITS.contains(&s.unit.as_str()) {
                 return Err(err(
                     &["signals", name, "unit"],
@@ -247,14 +348,7 @@ impl Labeler {
                 ));
             }
         }
-        Ok(Labeler {
-            name: f.labeler,
-            description: f.description,
-            path: path.to_path_buf(),
-            fps: f.fps,
-            matching: f.matching,
-            signals: f.signals,
-        })
+        Ok(f)
     }
 
     /// Does a dataset with these columns fit this labeler's `match` rule?
