@@ -30,7 +30,7 @@ steps:
   opens:
     threshold_crossings: {signal: grip, threshold: close_threshold, edge: open}
   grab:
-    plateau: {signal: grip, at: "closes[0]", length: 60, tol: 0.01}
+    plateau: {signal: grip, from: "closes[0]", length: 60, tol: 0.01}
   pour_groups:                       # POUR_GAP = 30, first 3 groups
     mask_groups:
       from: coalesce(grab, 0)        # the reference falls back to frame 0 without a grab
@@ -38,12 +38,10 @@ steps:
         - {signal: roll, lt: pour_roll_max}
         - {signal: y, lt: pour_y_max}
       gap: 30
-      max_groups: 3
   cycles:
     repeat:
       over: pour_groups
-      max: 3
-      expect: 3                      # missing groups are padded with "not found"
+      count: 3                       # the first 3 groups; missing ones are padded with "not found"
       carry:
         prev: {init: "coalesce(grab, 0)", next: item.end}
       steps:
@@ -58,17 +56,13 @@ steps:
         pour:
           argmin: {signal: roll, from: item.start, to: item.end + 1}
   place:
-    first_after: {list: opens, after: "coalesce(last(cycles.pour), grab, 0)"}
+    first_of: {list: opens, from: "coalesce(last(cycles.pour), grab, 0) + 1"}
 emit:
   - {event: grab, at: grab}
   - interleave:
       - {event: scoop, at: cycles.scoop}
       - {event: pour, at: cycles.pour}
   - {event: place, at: place}
-expected_order:
-  - {at: grab}
-  - interleave: [{at: cycles.scoop}, {at: cycles.pour}]
-  - {at: place}
 windows:
   default: {back: tb, forward: tf}
 history:
@@ -80,4 +74,4 @@ profiles:
     description: the paper appendix prompt's window (5 before, 20 after), phrase right after it
     windows:
       default: {back: 5, forward: 20}
-    history_delay: 21
+    history: {delay: 21}

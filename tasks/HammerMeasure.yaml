@@ -29,7 +29,7 @@ steps:
   opens:
     threshold_crossings: {signal: grip, threshold: close_threshold, edge: open}
   grab:
-    plateau: {signal: grip, at: "closes[0]", length: 60, tol: 0.01}
+    plateau: {signal: grip, from: "closes[0]", length: 60, tol: 0.01}
   x_smooth:
     smooth: {signal: x, width: 5}
   dx:
@@ -54,16 +54,16 @@ steps:
   extend:
     argmin: {signal: x, from: attach, to: region_end}
   retract:
-    rise_onset: {signal: z_smooth, start: extend, end: region_end + 1, min_rise: 20, base_band: 10, drop_tol: 8}
+    rise_onset: {signal: z_smooth, from: extend, to: region_end + 1, min_rise: 20, base_band: 10, drop_tol: 8}
   place:
-    first_after: {list: opens, after: extend}
+    first_of: {list: opens, from: extend + 1}
 emit:
   - {event: grab, at: grab}
   - {event: attach, at: attach}
   - {event: extend, at: extend}
   - {event: retract, at: retract}
   - {event: place, at: place, optional: true}   # often absent in the reference data
-expected_order: [{at: grab}, {at: attach}, {at: extend}, {at: retract}]
+expected_order: [{at: grab}, {at: attach}, {at: extend}, {at: retract}]   # not the place: often absent, and it may come before the retract
 windows:
   default: {back: tb, forward: tf}
 history:
@@ -75,4 +75,4 @@ profiles:
     description: the paper appendix prompt's window (5 before, 20 after), phrase right after it
     windows:
       default: {back: 5, forward: 20}
-    history_delay: 21
+    history: {delay: 21}

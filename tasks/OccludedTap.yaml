@@ -32,29 +32,20 @@ steps:
   opens:
     sign_flips: {signal: grip_cmd, edge: pos_to_neg}
   grab:
-    nth: {list: closes, k: 0}
+    frame: "closes[0]"
   drop:
-    first_after: {list: opens, after: grab}
+    first_of: {list: opens, from: grab + 1}
   retract:                              # the most -x point after the drop
     argmin: {signal: x, from: drop + 1}
-  tap:
-    from_end: {frames: tap_from_end}
-  drop_left:                            # the drop, when the eef is on the left then
-    first_where: {from: drop, to: drop + 1, where: [{signal: y, gt: left_min_y}]}
-  drop_right:
-    first_where: {from: drop, to: drop + 1, where: [{signal: y, le: left_min_y}]}
-  tap_left:
-    first_where: {from: tap, to: tap + 1, where: [{signal: y, gt: left_min_y}]}
-  tap_right:
-    first_where: {from: tap, to: tap + 1, where: [{signal: y, le: left_min_y}]}
-emit:                                   # one of each side pair is found
+  tap:                                  # fixed at 20 frames before the end, not detected
+    frame: max(n - tap_from_end, 0)
+emit:                                   # the side is the eef's y at the trigger frame
   - {event: grab, at: grab}
-  - {event: drop_left, at: drop_left, optional: true}
-  - {event: drop_right, at: drop_right, optional: true}
+  - {event: drop_left, at: drop, when: [{signal: y, gt: left_min_y}], optional: true}
+  - {event: drop_right, at: drop, when: [{signal: y, le: left_min_y}], optional: true}
   - {event: retract, at: retract}
-  - {event: tap_left, at: tap_left, optional: true}
-  - {event: tap_right, at: tap_right, optional: true}
-expected_order: [{at: grab}, {at: drop}, {at: retract}, {at: tap}]
+  - {event: tap_left, at: tap, when: [{signal: y, gt: left_min_y}], optional: true}
+  - {event: tap_right, at: tap, when: [{signal: y, le: left_min_y}], optional: true}
 windows:
   default: {back: tb, forward: tf}
   tap_left: {back: tb, forward: 0}
@@ -67,4 +58,4 @@ out_of_order: warn                      # the tap is fixed at n-20, not detected
 profiles:
   after_window:
     description: show each phrase right after its window ends (the xArm and paper convention)
-    history_delay: after_window
+    history: {delay: after_window}

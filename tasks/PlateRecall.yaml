@@ -18,13 +18,12 @@ steps:
   closes:
     sign_flips: {signal: grip_cmd, edge: neg_to_pos}
   got_butter:
-    nth: {list: closes, k: 0}
+    frame: "closes[0]"
   tap_plate:                           # lowest z over the last 30 frames
     argmin: {signal: z, from: n - tail}
 emit:
   - {event: got_butter, at: got_butter}
   - {event: tap_plate, at: tap_plate}
-expected_order: [{at: got_butter}, {at: tap_plate}]
 windows:
   default: {back: tb, forward: tf}
 history:
@@ -34,4 +33,4 @@ missing: warn
 profiles:
   after_window:
     description: show each phrase right after its window ends (the xArm and paper convention)
-    history_delay: after_window
+    history: {delay: after_window}

@@ -22,19 +22,18 @@ steps:
   opens:
     threshold_crossings: {signal: grip, threshold: close_threshold, edge: open}
   grab_bottle:
-    plateau: {signal: grip, at: "closes[0]", length: 60, tol: 0.01}
+    plateau: {signal: grip, from: "closes[0]", length: 60, tol: 0.01}
   grab_sponge:
-    plateau: {signal: grip, at: "closes[1]", length: 60, tol: 0.01}
+    plateau: {signal: grip, from: "closes[1]", length: 60, tol: 0.01}
   wipe:                              # global minimum z after the sponge is grabbed
     argmin: {signal: z, from: grab_sponge}
   place:
-    first_after: {list: opens, after: wipe}
+    first_of: {list: opens, from: wipe + 1}
 emit:
   - {event: grab_bottle, at: grab_bottle}
   - {event: grab_sponge, at: grab_sponge}
   - {event: wipe, at: wipe}
   - {event: place, at: place}
-expected_order: [{at: grab_bottle}, {at: grab_sponge}, {at: wipe}, {at: place}]
 windows:
   default: {back: tb, forward: tf}
 history:
@@ -46,4 +45,4 @@ profiles:
     description: the paper appendix prompt's window (5 before, 20 after), phrase right after it
     windows:
       default: {back: 5, forward: 20}
-    history_delay: 21
+    history: {delay: 21}

@@ -36,9 +36,9 @@ steps:
   opens:
     threshold_crossings: {signal: grip, threshold: close_threshold, edge: open}
   grab_close:
-    first_after: {list: closes, after: tap}
+    first_of: {list: closes, from: tap + 1}
   grab:
-    plateau: {signal: grip, at: grab_close, length: 60, tol: 0.01}
+    plateau: {signal: grip, from: grab_close, length: 60, tol: 0.01}
   pitch_smooth:
     smooth: {signal: pitch, width: 5}
   dpitch:
@@ -59,14 +59,13 @@ steps:
   pour:
     argmin: {signal: roll, from: scoop + 150, to: "min(scoop + 450, n)"}
   place:                            # after the scoop, or after the grab when no scoop was found
-    first_after: {list: opens, after: "coalesce(scoop, grab)"}
+    first_of: {list: opens, from: "coalesce(scoop, grab) + 1"}
 emit:
   - {event: tap, at: tap}
   - {event: grab, at: grab}
   - {event: scoop, at: scoop}
   - {event: pour, at: pour}
   - {event: place, at: place}
-expected_order: [{at: tap}, {at: grab}, {at: scoop}, {at: pour}, {at: place}]
 windows:
   tap: {back: tap_back, forward: tap_forward}
   grab: {back: tb - 5, forward: tf - 30}

@@ -18,16 +18,15 @@ steps:
   closes:
     sign_flips: {signal: grip_cmd, edge: neg_to_pos}
   grab:
-    nth: {list: closes, k: 0}
+    frame: "closes[0]"
   retract:                              # lift apex after the grab, unbounded
-    lift_apex: {signal: dz, after: grab}
-  place:
-    settle: {signal: dz, after: retract, tol: 0.000001}   # Z_ACTION_ZERO_TOLERANCE
+    lift_apex: {signal: dz, from: grab + 1}
+  place:                                # dz back at zero after the apex
+    first_where: {from: retract + 1, where: [{signal: dz, abs: true, le: 0.000001}]}   # Z_ACTION_ZERO_TOLERANCE
 emit:
   - {event: grab, at: grab}
   - {event: retract, at: retract}
   - {event: place, at: place}
-expected_order: [{at: grab}, {at: retract}, {at: place}]
 windows:
   default: {back: tb, forward: tf}
 history:
@@ -37,4 +36,4 @@ missing: warn
 profiles:
   after_window:
     description: show each phrase right after its window ends (the xArm and paper convention)
-    history_delay: after_window
+    history: {delay: after_window}

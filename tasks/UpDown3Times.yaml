@@ -1,7 +1,7 @@
 # UpDown3Times (sim, code id mem2). Follows the reference's generic repeated pick/place
 # (`kitchen2`, _label_repeated_pick_place) in examples/libero/label_dataset_libero.py.
 # Code vs comments: the docstring says "2 times" and the experiment yaml 3; the code uses up to
-# 4 cycles (min(len(ids))). This file allows 4 and requires 3.
+# 4 cycles (min(len(ids))). This file runs 4 and requires 3.
 # Windows are written all grabs, then all retracts, then all places.
 task: UpDown3Times
 description: Pick up the box and put it back down three times.
@@ -25,7 +25,6 @@ steps:
   cycles:
     repeat:
       count: 4
-      max: 4
       expect: 3
       steps:
         grab:
@@ -33,12 +32,12 @@ steps:
         place:
           frame: "opens[k]"
         retract:                      # lift apex strictly inside (grab_k, place_k)
-          lift_apex: {signal: dz, after: grab, before: "coalesce(place, n)"}
+          lift_apex: {signal: dz, from: grab + 1, to: "coalesce(place, n)"}
 emit:
   - {event: grab, at: cycles.grab}
   - {event: retract, at: cycles.retract}
   - {event: place, at: cycles.place}
-expected_order:
+expected_order:                         # emit writes all grabs first; the order is per cycle
   - interleave: [{at: cycles.grab}, {at: cycles.retract}, {at: cycles.place}]
 windows:
   default: {back: tb, forward: tf}
@@ -49,4 +48,4 @@ missing: warn
 profiles:
   after_window:
     description: show each phrase right after its window ends (the xArm and paper convention)
-    history_delay: after_window
+    history: {delay: after_window}

@@ -22,19 +22,18 @@ steps:
   cycles:
     repeat:
       count: 1
-      max: 1
       steps:
         grab:
           frame: "closes[k]"
         place:
           frame: "opens[k]"
         retract:
-          lift_apex: {signal: dz, after: grab, before: "coalesce(place, n)"}
+          lift_apex: {signal: dz, from: grab + 1, to: "coalesce(place, n)"}
 emit:
   - {event: grab, at: cycles.grab}
   - {event: retract, at: cycles.retract}
   - {event: place, at: cycles.place}
-expected_order:
+expected_order:                         # emit writes all grabs first; the order is per cycle
   - interleave: [{at: cycles.grab}, {at: cycles.retract}, {at: cycles.place}]
 windows:
   default: {back: tb, forward: tf}
@@ -45,4 +44,4 @@ missing: warn
 profiles:
   after_window:
     description: show each phrase right after its window ends (the xArm and paper convention)
-    history_delay: after_window
+    history: {delay: after_window}

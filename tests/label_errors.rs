@@ -96,6 +96,123 @@ fn typo_in_a_primitive_and_an_expression() {
     );
 }
 
+/// Each retired spelling, written into a shipped task file, fails at load with its own line
+/// and column and a message that names the replacement.
+#[test]
+fn retired_spellings_name_their_replacement() {
+    let cases: &[(&str, &str, &str, &str, &str)] = &[
+        // (task, shipped text, retired text, the key the error points at, the message part)
+        (
+            "UpDown",
+            "    frame: \"closes[0]\"",
+            "    nth: {list: closes, k: 0}",
+            "nth:",
+            "use `frame: \"LIST[K]\"`",
+        ),
+        (
+            "TapScoopPour",
+            "    first_of: {list: closes, from: tap + 1}",
+            "    first_after: {list: closes, after: tap}",
+            "first_after:",
+            "renamed `first_of`",
+        ),
+        (
+            "UpDown",
+            "    lift_apex: {signal: dz, from: grab + 1}",
+            "    lift_apex: {signal: dz, after: grab}",
+            "after:",
+            "`after: X` became `from: X + 1`",
+        ),
+        (
+            "HammerMeasure",
+            "{signal: z_smooth, from: extend,",
+            "{signal: z_smooth, start: extend,",
+            "start: extend",
+            "`start` became `from`",
+        ),
+        (
+            "TableClean",
+            "{signal: grip, from: \"closes[0]\"",
+            "{signal: grip, at: \"closes[0]\"",
+            "at: \"closes[0]\"",
+            "`at` became `from`",
+        ),
+        (
+            "OccludedTap",
+            "    frame: max(n - tap_from_end, 0)",
+            "    from_end: {frames: tap_from_end}",
+            "from_end: {",
+            "use `frame: max(n - K, 0)`",
+        ),
+        (
+            "BeanScoop",
+            "      gap: 30\n",
+            "      gap: 30\n      max_groups: 3\n",
+            "max_groups:",
+            "takes the first `count`",
+        ),
+        (
+            "UpDown3Times",
+            "      count: 4\n",
+            "      count: 4\n      max: 4\n",
+            "max: 4",
+            "`max` was removed",
+        ),
+        (
+            "UpDown",
+            "    history: {delay: after_window}",
+            "    history_delay: after_window",
+            "history_delay: after_window",
+            "use `history: {delay: ...}`",
+        ),
+        (
+            "UpDown",
+            "    first_where: {from: retract + 1, where: [{signal: dz, abs: true, le: 0.000001}]}",
+            "    settle: {signal: dz, after: retract, tol: 0.000001}",
+            "settle:",
+            "`settle` was removed: use `first_where",
+        ),
+    ];
+    for (task, new, old, key, msg) in cases {
+        let shipped = task_text(task);
+        assert!(
+            shipped.contains(new),
+            "{task}: `{new}` is not in the shipped file"
+        );
+        parse_task(&shipped, task).unwrap_or_else(|e| panic!("{task}: {e}"));
+        let text = shipped.replacen(new, old, 1);
+        let e = parse_task(&text, task).unwrap_err();
+        let (line, col) = pos_of(&text, key);
+        assert_eq!((e.line, e.column), (line, col), "{task} `{old}`: {e}");
+        assert!(e.message.contains(msg), "{task} `{old}`: {e}");
+        assert!(
+            e.to_string()
+                .starts_with(&format!("tasks/{task}.yaml:{line}:{col}: ")),
+            "{e}"
+        );
+    }
+}
+
+#[test]
+fn a_bad_when_guard_points_at_its_line() {
+    let text = task_text("OccludedTap").replacen(
+        "when: [{signal: y, gt: left_min_y}]",
+        "when: [{signal: yy, gt: left_min_y}]",
+        1,
+    );
+    let e = parse_task(&text, "OccludedTap").unwrap_err();
+    assert_eq!(e.line, line_of(&text, "signal: yy"), "{e}");
+    assert!(e.message.contains("unknown signal `yy`"), "{e}");
+    let text = task_text("OccludedTap").replacen(
+        "when: [{signal: y, gt: left_min_y}]",
+        "when: [{signal: y}]",
+        1,
+    );
+    let e = parse_task(&text, "OccludedTap").unwrap_err();
+    assert_eq!(e.line, line_of(&text, "when: [{signal: y}]"), "{e}");
+    assert!(e.message.contains("has no bound"), "{e}");
+}
+
 #[test]
 fn unknown_event_cycle_and_bad_parameter() {
     let text = task_text("TapScoopPour").replace(
@@ -110,8 +227,8 @@ fn unknown_event_cycle_and_bad_parameter() {
     );
 
     let text = task_text("TapScoopPour").replace(
-        "    first_after: {list: closes, after: tap}",
-        "    first_after: {list: closes, after: grab}",
+        "    first_of: {list: closes, from: tap + 1}",
+        "    first_of: {list: closes, from: grab + 1}",
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
     // steps are visited by name, so the cycle is found from `grab` and reported at its key

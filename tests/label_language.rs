@@ -85,25 +85,32 @@ fn sign_flips() {
 }
 
 #[test]
-fn nth() {
+fn frame_indexes_a_list() {
     let f = ramp_frames(
-        &format!("{FLIPS}  first_flip: {{nth: {{list: flips, k: k0}}}}\n"),
+        &format!(
+            "{FLIPS}  first_flip: {{frame: \"flips[k0]\"}}\n  none: {{frame: \"flips[1]\"}}\n"
+        ),
         "first_flip",
     );
     assert_eq!(f["first_flip"], Some(5));
+    assert_eq!(f["none"], None); // one flip only: index 1 is not found
 }
 
 #[test]
-fn first_after() {
+fn first_of_is_half_open() {
     let f = ramp_frames(
         &format!(
-            "{FLIPS}  first_flip: {{nth: {{list: flips, k: k0}}}}
-  next_unflip: {{first_after: {{list: unflips, after: first_flip}}}}
+            "{FLIPS}  first_flip: {{frame: \"flips[k0]\"}}
+  next_unflip: {{first_of: {{list: unflips, from: first_flip + 1}}}}
+  at_from: {{first_of: {{list: unflips, from: 15}}}}
+  before_to: {{first_of: {{list: unflips, from: 0, to: 15}}}}
 "
         ),
         "next_unflip",
     );
     assert_eq!(f["next_unflip"], Some(15));
+    assert_eq!(f["at_from"], Some(15)); // from is inclusive
+    assert_eq!(f["before_to"], None); // to is exclusive
 }
 
 #[test]
@@ -155,30 +162,27 @@ fn first_where() {
 }
 
 #[test]
-fn return_to_start() {
+fn first_where_relative_to_the_first_frame() {
+    // what `return_to_start` did: back within 3 of a[0] after the peak
     let f = ramp_frames(
-        &format!("{PEAK}  back: {{return_to_start: {{signal: a, after: peak, tol: 3}}}}\n"),
+        &format!("{PEAK}  back: {{first_where: {{from: peak + 1, where: [{{signal: a, relative_to: 0, abs: true, le: 3}}]}}}}\n"),
         "back",
     );
-    assert_eq!(f["back"], Some(18)); // |a - a[0]| <= 3 after 9: a[18] = 3
+    assert_eq!(f["back"], Some(18)); // a[18] = 3
 }
 
 #[test]
-fn from_end() {
-    let f = ramp_frames("  tail: {from_end: {frames: 5}}\n", "tail");
-    assert_eq!(f["tail"], Some(15));
-}
-
-#[test]
-fn offset() {
+fn frame_expressions_replace_from_end_and_offset() {
     let f = ramp_frames(
         &format!(
-            "{PEAK}  shifted: {{offset: {{at: peak, add: 30}}}}
-  shifted_lo: {{offset: {{at: peak, add: -30}}}}
+            "{PEAK}  tail: {{frame: \"max(n - 5, 0)\"}}
+  shifted: {{frame: \"clamp(peak + 30, 0, n - 1)\"}}
+  shifted_lo: {{frame: \"clamp(peak - 30, 0, n - 1)\"}}
 "
         ),
-        "shifted",
+        "tail",
     );
+    assert_eq!(f["tail"], Some(15));
     assert_eq!(f["shifted"], Some(19)); // clamped to n-1
     assert_eq!(f["shifted_lo"], Some(0));
 }
@@ -186,28 +190,28 @@ fn offset() {
 #[test]
 fn rise_peak() {
     let f = ramp_frames(
-        "  rp: {rise_peak: {signal: a, start: 0, min_rise: 10, drop_tol: 4}}\n",
+        "  rp: {rise_peak: {signal: a, from: 0, min_rise: 10, drop_tol: 4}}\n  late: {rise_peak: {signal: a, from: 0, to: 5, min_rise: 10, drop_tol: 4}}\n",
         "rp",
     );
     assert_eq!(f["rp"], Some(9));
+    assert_eq!(f["late"], Some(4)); // to is exclusive: the running max of [0, 5)
 }
 
 #[test]
 fn rise_onset() {
     let f = ramp_frames(
-        "  onset: {rise_onset: {signal: a, start: 0, min_rise: 10, base_band: 3, drop_tol: 4}}\n",
+        "  onset: {rise_onset: {signal: a, from: 0, min_rise: 10, base_band: 3, drop_tol: 4}}\n",
         "onset",
     );
     assert_eq!(f["onset"], Some(1)); // valley 0, band 3: last frame <= 3 before the apex
 }
 
 #[test]
-fn value_and_frame_expressions() {
+fn frame_expressions_read_scalars() {
     let d = run(
         "{k0: 0}",
         &format!(
-            "{PEAK}{BAND}  half: {{value: \"band / 2\"}}
-  halfway: {{frame: \"round(half / 3)\"}}
+            "{PEAK}{BAND}  halfway: {{frame: \"round(band / 2 / 3)\"}}
 "
         ),
         "{event: e0, at: halfway}",
@@ -215,11 +219,10 @@ fn value_and_frame_expressions() {
     )
     .diagnostics
     .unwrap();
-    assert_eq!(d.values["half"], Some(10.5));
     assert_eq!(d.frames["halfway"], Some(4)); // band 21 → 10.5 → /3 → 3.5 → round 4
 }
 
-// ---- activity stop, settle, lift apex, plateau, crossings, run start on their own signals ----
+// ---- activity stop, lift apex, plateau, crossings, run start on their own signals ----
 
 fn short_signals() -> Signals {
     let a = vec![0.0, 0.0, 0.6, 0.9, 1.0, 1.0, 0.2, 0.2, 0.9, 0.1];
@@ -235,8 +238,9 @@ fn short_run(steps: &str, emit_at: &str) -> EpisodeLabels {
 }
 
 const CLOSES: &str = "  closes: {threshold_crossings: {signal: a, threshold: 0.5, edge: close}}\n";
-const APEX: &str = "  apex: {lift_apex: {signal: b, after: 0}}\n";
-const STILL: &str = "  still: {settle: {signal: b, after: apex, tol: 0.0}}\n";
+const APEX: &str = "  apex: {lift_apex: {signal: b, from: 1}}\n";
+const STILL: &str =
+    "  still: {first_where: {from: apex + 1, where: [{signal: b, abs: true, le: 0.0}]}}\n";
 
 #[test]
 fn threshold_crossings() {
@@ -244,6 +248,7 @@ fn threshold_crossings() {
         "steps:
 {CLOSES}  opens: {{threshold_crossings: {{signal: a, threshold: 0.5, edge: open}}}}
 emit: [{{event: e0, at: closes}}, {{event: e1, at: \"opens\"}}]
+expected_order: []
 windows: {{default: {{back: 0, forward: 0}}}}
 "
     ));
@@ -264,7 +269,7 @@ windows: {{default: {{back: 0, forward: 0}}}}
 #[test]
 fn plateau() {
     let r = short_run(
-        &format!("{CLOSES}  plat: {{plateau: {{signal: a, at: \"closes[0]\", length: 10, tol: 0.05}}}}\n"),
+        &format!("{CLOSES}  plat: {{plateau: {{signal: a, from: \"closes[0]\", length: 10, tol: 0.05}}}}\n"),
         "plat",
     );
     assert_eq!(r.diagnostics.unwrap().frames["plat"], Some(4)); // max 1.0 in [2, 12): first >= 0.95
@@ -272,12 +277,17 @@ fn plateau() {
 
 #[test]
 fn lift_apex() {
-    let r = short_run(APEX, "apex");
-    assert_eq!(r.diagnostics.unwrap().frames["apex"], Some(3));
+    let r = short_run(
+        &format!("{APEX}  cut: {{lift_apex: {{signal: b, from: 1, to: 3}}}}\n"),
+        "apex",
+    );
+    let f = r.diagnostics.unwrap().frames;
+    assert_eq!(f["apex"], Some(3));
+    assert_eq!(f["cut"], None); // to is exclusive: the fall at 3 is outside [1, 3)
 }
 
 #[test]
-fn settle() {
+fn first_where_settles() {
     let r = short_run(&format!("{APEX}{STILL}"), "still");
     assert_eq!(r.diagnostics.unwrap().frames["still"], Some(5));
 }
@@ -286,7 +296,7 @@ fn settle() {
 fn activity_stop() {
     let r = short_run(
         &format!(
-            "{APEX}{STILL}  stop: {{activity_stop: {{signals: [b], anchor: still, after: 0, width: 40, threshold: 0.1}}}}\n"
+            "{APEX}{STILL}  stop: {{activity_stop: {{signals: [b], from: 0, to: still, width: 40, threshold: 0.1}}}}\n"
         ),
         "stop",
     );
@@ -300,6 +310,108 @@ fn run_start() {
         "fall",
     );
     assert_eq!(r.diagnostics.unwrap().frames["fall"], Some(2)); // b[3], b[4] < 0 and a[4] - a[2] = 0.4 >= 0.1
+}
+
+#[test]
+fn repeat_over_groups_takes_the_first_count() {
+    let n = 40;
+    let a: Vec<f64> = (0..n)
+        .map(|i| if i % 10 < 2 { 10.0 } else { 0.0 })
+        .collect();
+    let t = task(
+        r#"steps:
+  groups: {mask_groups: {where: [{signal: a, gt: 5}], gap: 2}}
+  cyc:
+    repeat:
+      over: groups
+      count: 2
+      steps:
+        start: {frame: item.start}
+emit: [{event: e0, at: cyc.start}]
+windows: {default: {back: 0, forward: 0}}
+"#,
+    );
+    let s = signals(n, &[("a", a.clone()), ("b", a)]);
+    let r = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
+    let d = r.diagnostics.unwrap();
+    assert_eq!(d.groups["groups"].len(), 4);
+    assert_eq!(d.lists["cyc.start"], vec![0, 10]);
+    assert!(r.missing.is_empty());
+}
+
+#[test]
+fn when_picks_one_event_of_a_pair_at_the_same_trigger() {
+    // a: 0..20 rising; b: +1 on [5, 15)
+    let t = task(
+        "params: {mid: 10}
+steps:
+  flips: {sign_flips: {signal: b, edge: neg_to_pos}}
+  unflips: {sign_flips: {signal: b, edge: pos_to_neg}}
+  up: {frame: \"flips[0]\"}
+  down: {frame: \"unflips[0]\"}
+emit:
+  - {event: e0, at: up, when: [{signal: a, lt: mid}]}
+  - {event: e1, at: up, when: [{signal: a, ge: mid}]}
+  - {event: e0, at: down, when: [{signal: a, lt: mid}]}
+  - {event: e1, at: down, when: [{signal: a, ge: mid}]}
+windows: {default: {back: 0, forward: 0}}
+",
+    );
+    let a: Vec<f64> = (0..20).map(|i| i as f64).collect();
+    let b: Vec<f64> = (0..20)
+        .map(|i| if (5..15).contains(&i) { 1.0 } else { -1.0 })
+        .collect();
+    let r = label_signals(
+        &t,
+        &signals(20, &[("a", a), ("b", b)]),
+        &LabelOptions::default(),
+    )
+    .unwrap();
+    let got: Vec<(&str, usize)> = r
+        .events
+        .iter()
+        .map(|e| (e.event.as_str(), e.trigger))
+        .collect();
+    assert_eq!(got, vec![("e0", 5), ("e1", 15)]); // a[5] = 5 < 10, a[15] = 15 >= 10
+    assert!(r.missing.is_empty(), "{:?}", r.missing); // a guard that fails is not missing
+}
+
+#[test]
+fn expected_order_defaults_to_the_emit_order() {
+    let body = |order: &str| {
+        format!(
+            "steps:
+  flips: {{sign_flips: {{signal: b, edge: neg_to_pos}}}}
+  unflips: {{sign_flips: {{signal: b, edge: pos_to_neg}}}}
+  up: {{frame: \"flips[0]\"}}
+  down: {{frame: \"unflips[0]\"}}
+emit: [{{event: e0, at: down}}, {{event: e1, at: up}}]
+{order}windows: {{default: {{back: 0, forward: 0}}}}
+"
+        )
+    };
+    let a: Vec<f64> = (0..20).map(|i| i as f64).collect();
+    let b: Vec<f64> = (0..20)
+        .map(|i| if (5..15).contains(&i) { 1.0 } else { -1.0 })
+        .collect();
+    let s = signals(20, &[("a", a), ("b", b)]);
+    // emit says down (15) then up (5): out of order by default
+    let e = label_signals(&task(&body("")), &s, &LabelOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("out of order"), "{e}");
+    // an explicit order, or none, overrides it
+    let ok = label_signals(
+        &task(&body("expected_order: [{at: up}, {at: down}]\n")),
+        &s,
+        &LabelOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(ok.events.len(), 2);
+    assert!(label_signals(
+        &task(&body("expected_order: []\n")),
+        &s,
+        &LabelOptions::default()
+    )
+    .is_ok());
 }
 
 #[test]
@@ -318,12 +430,11 @@ fn repeat_over_groups_with_carry_and_sliding_window_stats() {
     let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.5).sin()).collect();
     let t = task(
         r#"steps:
-  groups: {mask_groups: {where: [{signal: a, gt: 5}], gap: 2, max_groups: 2}}
+  groups: {mask_groups: {where: [{signal: a, gt: 5}], gap: 2}}
   cyc:
     repeat:
       over: groups
-      max: 3
-      expect: 3
+      count: 4
       carry: {prev: {init: 0, next: item.end}}
       steps:
         top: {argmax: {signal: a, from: item.start, to: item.end + 1}}
@@ -338,24 +449,35 @@ fn repeat_over_groups_with_carry_and_sliding_window_stats() {
         - {signal: a, stat: mean, within: [10, 12], either_sign: true}
 emit:
   - interleave: [{event: e0, at: cyc.top}, {event: e1, at: cyc.gap_start}]
+expected_order: []
 windows: {default: {back: 0, forward: 0}}
 "#,
     );
     let s = signals(n, &[("a", a), ("b", b)]);
     let r = label_signals(&t, &s, &LabelOptions { diagnostics: true }).unwrap();
     let d = r.diagnostics.as_ref().unwrap();
-    assert_eq!(d.groups["groups"], vec![[10, 14], [30, 33]]); // max_groups 2
-    assert_eq!(d.lists["cyc.top"], vec![11, 32]); // 10 + i%3 peaks at i%3 == 2 → 11, 32
-    assert_eq!(d.lists["cyc.gap_start"], vec![0, 14]); // carry: init 0, then the previous group's end
+    assert_eq!(d.groups["groups"], vec![[10, 14], [30, 33], [50, 52]]);
+    assert_eq!(d.lists["cyc.top"], vec![11, 32, 50]); // 10 + i%3 peaks at i%3 == 2
+    assert_eq!(d.lists["cyc.gap_start"], vec![0, 14, 33]); // carry: init 0, then the previous group's end
     assert_eq!(d.frames["win"], Some(10));
     let order: Vec<(&str, usize)> = r
         .events
         .iter()
         .map(|e| (e.event.as_str(), e.trigger))
         .collect();
-    assert_eq!(order, vec![("e0", 11), ("e1", 0), ("e0", 32), ("e1", 14)]);
-    // expect 3 but only 2 groups: the third occurrence is missing
-    assert_eq!(r.missing, vec!["e0#2", "e1#2"]);
+    assert_eq!(
+        order,
+        vec![
+            ("e0", 11),
+            ("e1", 0),
+            ("e0", 32),
+            ("e1", 14),
+            ("e0", 50),
+            ("e1", 33)
+        ]
+    );
+    // count 4 (and so expect 4) but only 3 groups: the fourth occurrence is missing
+    assert_eq!(r.missing, vec!["e0#3", "e1#3"]);
     assert!(d
         .series
         .keys()

@@ -7,8 +7,8 @@ use serde::Serialize;
 
 use super::expr;
 use super::history::{self, History};
-use super::primitives::{crossings, extrema, filters, plateaus, rises, runs, selection, windows};
-use super::rules::{Cond, EmitDef, ExprSrc, Kind, MissingPolicy, StepDef, Task, WriteOrder};
+use super::primitives::{test::all_at, Cx, Inputs, Kind, StepDef, Stop, Val};
+use super::rules::{EmitDef, ExprSrc, MissingPolicy, Task, WriteOrder};
 use super::signals::Signals;
 use super::LabelError;
 
@@ -70,19 +70,6 @@ pub struct LabelOptions {
     pub diagnostics: bool,
 }
 
-#[derive(Debug, Clone)]
-enum Val {
-    Series(Vec<f64>),
-    Frame(Option<usize>),
-    Scalar(Option<f64>),
-    Frames(Vec<usize>),
-    Groups(Vec<(usize, usize)>),
-    /// per inner step, one entry per iteration; `expect` = required iterations
-    Repeat(BTreeMap<String, Vec<Option<f64>>>, usize),
-    /// derived from an absent optional signal
-    Absent,
-}
-
 struct Env<'a> {
     task: &'a Task,
     sig: &'a Signals,
@@ -141,18 +128,7 @@ impl<'a> Env<'a> {
             None => expr::parse(&t).ok().and_then(|a| expr::eval(&a, self)),
         }
     }
-    fn opt_num(&self, e: &Option<ExprSrc>, default: f64) -> Option<f64> {
-        match e {
-            None => Some(default),
-            Some(x) => self.num(x),
-        }
-    }
-    /// A range bound: rounded down, clamped to `[0, n]`.
-    fn bound(&self, e: &Option<ExprSrc>, default: usize) -> Option<usize> {
-        self.opt_num(e, default as f64)
-            .map(|v| v.floor().clamp(0.0, self.n as f64) as usize)
-    }
-    fn series(&self, name: &str) -> Option<&'a [f64]> {
+    fn series_of(&self, name: &str) -> Option<&'a [f64]> {
         match self
             .local
             .get(name)
@@ -163,6 +139,15 @@ impl<'a> Env<'a> {
             None => self.sig.map.get(name).map(|v| v.as_slice()),
         }
     }
+}
+
+impl Inputs for Env<'_> {
+    fn num(&self, e: &ExprSrc) -> Option<f64> {
+        Env::num(self, e)
+    }
+    fn series(&self, name: &str) -> Option<&[f64]> {
+        self.series_of(name)
+    }
     fn frames(&self, name: &str) -> Vec<usize> {
         expr::Scope::list(self, name)
             .into_iter()
@@ -170,71 +155,6 @@ impl<'a> Env<'a> {
             .map(|x| x as usize)
             .collect()
     }
-}
-
-/// A condition resolved to numbers for one step evaluation.
-struct RCond<'a> {
-    sig: &'a [f64],
-    rel: f64,
-    abs: bool,
-    bounds: Vec<(&'static str, f64)>,
-    ok: bool,
-}
-
-impl RCond<'_> {
-    fn test(&self, i: usize) -> bool {
-        if !self.ok {
-            return false;
-        }
-        let mut v = self.sig[i] - self.rel;
-        if self.abs {
-            v = v.abs();
-        }
-        self.bounds.iter().all(|(op, b)| match *op {
-            "lt" => v < *b,
-            "le" => v <= *b,
-            "gt" => v > *b,
-            "ge" => v >= *b,
-            _ => v == *b,
-        })
-    }
-}
-
-fn resolve_conds<'a>(env: &Env<'a>, conds: &[Cond]) -> Option<Vec<RCond<'a>>> {
-    let mut out = Vec::new();
-    for c in conds {
-        let sig = env.series(&c.signal)?;
-        let mut ok = true;
-        let rel = match &c.relative_to {
-            None => 0.0,
-            Some(e) => match env.num(e) {
-                Some(f) if f >= 0.0 && (f as usize) < sig.len() => sig[f as usize],
-                _ => {
-                    ok = false;
-                    0.0
-                }
-            },
-        };
-        let mut bounds = Vec::new();
-        for (k, e) in c.bounds() {
-            match env.num(e) {
-                Some(v) => bounds.push((k, v)),
-                None => ok = false,
-            }
-        }
-        out.push(RCond {
-            sig,
-            rel,
-            abs: c.abs,
-            bounds,
-            ok,
-        });
-    }
-    Some(out)
-}
-
-fn mask_of<'b>(conds: &'b [RCond<'b>]) -> impl Fn(usize) -> bool + 'b {
-    move |i| conds.iter().all(|c| c.test(i))
 }
 
 struct Run<'t> {
@@ -252,20 +172,6 @@ impl<'t> Run<'t> {
             task: self.task.name.clone(),
             step: step.to_string(),
             detail,
-        }
-    }
-
-    fn frame_out(&self, step: &str, v: Option<f64>) -> Result<Option<usize>, LabelError> {
-        match v {
-            None => Ok(None),
-            Some(x) if x.fract() != 0.0 || x < 0.0 || x >= self.n as f64 => Err(self.fail(
-                step,
-                format!(
-                    "frame {x} is outside the episode (frames 0..={})",
-                    self.n as i64 - 1
-                ),
-            )),
-            Some(x) => Ok(Some(x as usize)),
         }
     }
 
@@ -296,7 +202,7 @@ impl<'t> Run<'t> {
                     local: vals,
                     bind,
                 };
-                if let StepDef::Repeat { .. } = step {
+                if let StepDef::Repeat(_) = step {
                     None
                 } else {
                     Some(self.eval_step(&env, &full, step)?)
@@ -340,18 +246,11 @@ impl<'t> Run<'t> {
         outer_vals: &BTreeMap<String, Val>,
         outer_bind: &BTreeMap<String, f64>,
     ) -> Result<Val, LabelError> {
-        let StepDef::Repeat {
-            count,
-            over,
-            max,
-            expect,
-            carry,
-            steps,
-        } = step
-        else {
-            unreachable!()
+        let StepDef::Repeat(rep) = step else {
+            unreachable!("eval_repeat runs repeat steps only")
         };
-        let (iters, groups) = {
+        let (carry, steps) = (&rep.carry, &rep.steps);
+        let (count, groups) = {
             let env = Env {
                 task: self.task,
                 sig: self.sig,
@@ -360,17 +259,20 @@ impl<'t> Run<'t> {
                 local: outer_vals,
                 bind: outer_bind,
             };
-            match (count, over) {
-                (Some(c), _) => (env.num(c).map(|v| v.max(0.0) as usize).unwrap_or(0), None),
-                (_, Some(o)) => match outer_vals.get(o) {
-                    Some(Val::Groups(g)) => (g.len(), Some(g.clone())),
-                    _ => (0, None),
+            let count = rep
+                .count
+                .as_ref()
+                .map(|c| env.num(c).map(|v| v.max(0.0) as usize).unwrap_or(0));
+            let groups = match &rep.over {
+                Some(o) => match outer_vals.get(o) {
+                    Some(Val::Groups(g)) => Some(g.clone()),
+                    _ => Some(Vec::new()),
                 },
-                _ => (0, None),
-            }
+                None => None,
+            };
+            (count, groups)
         };
-        let iters = max.map_or(iters, |m| iters.min(m));
-        let need = expect.or(*max).unwrap_or(iters);
+        let (iters, need) = rep.plan(count, groups.as_ref().map(|g| g.len()));
         // a carry whose value is not found is simply unbound: expressions using it are not found
         let mut carried: BTreeMap<String, f64> = BTreeMap::new();
         {
@@ -465,433 +367,48 @@ impl<'t> Run<'t> {
         Val::Absent
     }
 
-    fn eval_step<'e>(
-        &mut self,
-        env: &Env<'e>,
-        name: &str,
-        step: &StepDef,
-    ) -> Result<Val, LabelError> {
-        use StepDef::*;
-        let n = self.n;
-        macro_rules! sig {
-            ($s:expr) => {
-                match env.series($s) {
-                    Some(x) => x,
-                    None => {
-                        let a = self.absent(name, $s);
-                        return Ok(match step.kind() {
-                            Kind::Frame => Val::Frame(None),
-                            Kind::Scalar => Val::Scalar(None),
-                            Kind::Frames => Val::Frames(vec![]),
-                            Kind::Groups => Val::Groups(vec![]),
-                            _ => a,
-                        });
-                    }
-                }
+    fn eval_step(&mut self, env: &Env<'_>, name: &str, step: &StepDef) -> Result<Val, LabelError> {
+        let prim = step
+            .as_primitive()
+            .expect("repeat steps are run by eval_repeat");
+        let kind = prim.kind();
+        let mut extra = BTreeMap::new();
+        let diag_on = self.diag.is_some();
+        let res = {
+            let mut cx = Cx {
+                inputs: env,
+                n: self.n,
+                step: name,
+                episode: self.sig.episode_index,
+                task: &self.task.name,
+                warnings: &mut self.warnings,
+                diag: diag_on.then_some(&mut extra),
             };
+            prim.eval(&mut cx)
+        };
+        if let Some(d) = self.diag.as_mut() {
+            d.series.extend(extra);
         }
-        macro_rules! num_or_none {
-            ($e:expr) => {
-                match env.num($e) {
-                    Some(v) => v,
-                    None => return Ok(none_of(step.kind())),
+        match res {
+            Ok(v) => Ok(v),
+            Err(Stop::NotFound) => Ok(Val::none_of(kind)),
+            Err(Stop::Absent(signals)) => {
+                for s in &signals {
+                    self.absent(name, s);
                 }
-            };
-        }
-        macro_rules! bound_or_none {
-            ($e:expr, $d:expr) => {
-                match env.bound($e, $d) {
-                    Some(v) => v,
-                    None => return Ok(none_of(step.kind())),
-                }
-            };
-        }
-        macro_rules! conds_or_none {
-            ($c:expr) => {
-                match resolve_conds(env, $c) {
-                    Some(v) => v,
-                    None => {
-                        for c in $c.iter() {
-                            if env.series(&c.signal).is_none() {
-                                self.absent(name, &c.signal);
-                            }
-                        }
-                        return Ok(none_of(step.kind()));
-                    }
-                }
-            };
-        }
-        let at = |v: f64| -> usize { v.floor().clamp(0.0, n as f64) as usize };
-        Ok(match step {
-            ThresholdCrossings {
-                signal,
-                threshold,
-                closed_is_high,
-                edge,
-            } => {
-                let s = sig!(signal);
-                let t = num_or_none!(threshold);
-                Val::Frames(crossings::threshold_crossings(
-                    s,
-                    t,
-                    *closed_is_high,
-                    edge.edge(),
-                ))
-            }
-            SignFlips { signal, edge } => {
-                Val::Frames(crossings::sign_flips(sig!(signal), edge.flip()))
-            }
-            Flag { signal, value } => {
-                let (first, count) = crossings::flag_first(sig!(signal), *value);
-                if count > 1 {
-                    let frames: Vec<String> = sig!(signal)
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, &v)| v == *value)
-                        .map(|(i, _)| i.to_string())
-                        .take(10)
-                        .collect();
-                    self.warnings.push(format!(
-                        "episode {}: {count} `{signal}` markers (frames {}); {} expects 1, using the first (frame {})",
-                        self.sig.episode_index,
-                        frames.join(", "),
-                        self.task.name,
-                        first.unwrap_or(0)
-                    ));
-                }
-                Val::Frame(first)
-            }
-            Plateau {
-                signal,
-                at: c,
-                length,
-                tol,
-            } => {
-                let s = sig!(signal);
-                let c = num_or_none!(c);
-                Val::Frame(plateaus::plateau(s, at(c), *length, *tol))
-            }
-            Smooth { signal, width } => Val::Series(filters::smooth(sig!(signal), *width)),
-            Velocity { signal } => Val::Series(filters::velocity(sig!(signal))),
-            LiftApex {
-                signal,
-                after,
-                before,
-            } => {
-                let s = sig!(signal);
-                let a = num_or_none!(after);
-                let b = bound_or_none!(before, n);
-                Val::Frame(plateaus::lift_apex(s, at(a), b))
-            }
-            Settle { signal, after, tol } => {
-                let s = sig!(signal);
-                Val::Frame(plateaus::settle(s, at(num_or_none!(after)), *tol))
-            }
-            ReturnToStart { signal, after, tol } => {
-                let s = sig!(signal);
-                Val::Frame(plateaus::return_to_start(s, at(num_or_none!(after)), *tol))
-            }
-            RisePeak {
-                signal,
-                start,
-                end,
-                min_rise,
-                drop_tol,
-            } => {
-                let s = sig!(signal);
-                let a = at(num_or_none!(start));
-                let b = bound_or_none!(end, n);
-                Val::Frame(rises::first_rise_peak(s, a, b, *min_rise, *drop_tol))
-            }
-            RiseOnset {
-                signal,
-                start,
-                end,
-                min_rise,
-                base_band,
-                drop_tol,
-            } => {
-                let s = sig!(signal);
-                let a = at(num_or_none!(start));
-                let b = bound_or_none!(end, n);
-                Val::Frame(rises::large_rise_onset(
-                    s, a, b, *min_rise, *base_band, *drop_tol,
-                ))
-            }
-            RunStart {
-                from,
-                to,
-                conds,
-                run,
-                net,
-            } => {
-                let a = at(num_or_none!(from));
-                let b = bound_or_none!(to, n);
-                let cs = conds_or_none!(conds);
-                let rs = sig!(&run.signal);
-                let mut rb = Vec::new();
-                for (k, e) in [
-                    ("lt", &run.lt),
-                    ("le", &run.le),
-                    ("gt", &run.gt),
-                    ("ge", &run.ge),
-                ] {
-                    if let Some(e) = e {
-                        rb.push((k, num_or_none!(e)));
-                    }
-                }
-                let rc = RCond {
-                    sig: rs,
-                    rel: 0.0,
-                    abs: false,
-                    bounds: rb,
-                    ok: true,
-                };
-                let netv = match net {
-                    None => None,
-                    Some(nd) => {
-                        let x = sig!(&nd.signal);
-                        let (dir, e) = match (&nd.drop, &nd.rise) {
-                            (Some(d), _) => (runs::Net::Drop, d),
-                            (_, Some(r)) => (runs::Net::Rise, r),
-                            _ => unreachable!("validated"),
-                        };
-                        Some((x, dir, num_or_none!(e)))
-                    }
-                };
-                let point = mask_of(&cs);
-                Val::Frame(runs::run_start(
-                    n,
-                    a,
-                    b,
-                    run.length,
-                    &point,
-                    &|j| rc.test(j),
-                    netv,
-                ))
-            }
-            ExtremumBand {
-                signal,
-                from,
-                to,
-                extremum,
-                band,
-            } => {
-                let s = sig!(signal);
-                let a = bound_or_none!(from, 0);
-                let b = bound_or_none!(to, n);
-                Val::Scalar(runs::extremum_band(s, a, b, extremum.ext(), *band))
-            }
-            FirstWhere {
-                from,
-                to,
-                conds,
-                default,
-            } => {
-                let a = bound_or_none!(from, 0);
-                let b = bound_or_none!(to, n);
-                let cs = conds_or_none!(conds);
-                let m = mask_of(&cs);
-                if let Some(d) = self.diag.as_mut() {
-                    d.series.insert(
-                        format!("{name}.mask"),
-                        (0..n)
-                            .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
-                            .collect(),
-                    );
-                }
-                match (a..b).find(|&i| m(i)) {
-                    Some(i) => Val::Frame(Some(i)),
-                    None => match default {
-                        None => Val::Frame(None),
-                        Some(e) => Val::Frame(self.frame_out(name, env.num(e))?),
-                    },
-                }
-            }
-            Argmin {
-                signal,
-                from,
-                to,
-                conds,
-            }
-            | Argmax {
-                signal,
-                from,
-                to,
-                conds,
-            } => {
-                let s = sig!(signal);
-                let a = bound_or_none!(from, 0);
-                let b = bound_or_none!(to, n);
-                let cs = conds_or_none!(conds);
-                let ext = if matches!(step, Argmin { .. }) {
-                    runs::Extremum::Min
-                } else {
-                    runs::Extremum::Max
-                };
-                let m = mask_of(&cs);
-                let mask: Option<&dyn Fn(usize) -> bool> =
-                    if cs.is_empty() { None } else { Some(&m) };
-                Val::Frame(extrema::arg_extremum(s, a, b, ext, mask))
-            }
-            MaskGroups {
-                from,
-                to,
-                conds,
-                gap,
-                max_groups,
-            } => {
-                let a = bound_or_none!(from, 0);
-                let b = bound_or_none!(to, n);
-                let cs = conds_or_none!(conds);
-                let m = mask_of(&cs);
-                if let Some(d) = self.diag.as_mut() {
-                    d.series.insert(
-                        format!("{name}.mask"),
-                        (0..n)
-                            .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
-                            .collect(),
-                    );
-                }
-                Val::Groups(runs::mask_groups(n, a, b, &m, *gap, *max_groups))
-            }
-            SlidingWindow {
-                from,
-                to,
-                width,
-                tests,
-            } => {
-                if n < *width {
-                    return Err(LabelError::TooShort {
-                        episode: self.sig.episode_index,
-                        len: n,
-                        needed: *width,
-                        what: format!("the {width}-frame window of step `{name}`"),
-                    });
-                }
-                let a = bound_or_none!(from, 0);
-                let b = bound_or_none!(to, n);
-                let mut preds: Vec<Box<dyn Fn(f64) -> bool>> = Vec::new();
-                let mut sigs = Vec::new();
-                for t in tests {
-                    let s = sig!(&t.signal);
-                    let mut bs = Vec::new();
-                    for (k, e) in [("lt", &t.lt), ("le", &t.le), ("gt", &t.gt), ("ge", &t.ge)] {
-                        if let Some(e) = e {
-                            bs.push((k, num_or_none!(e)));
-                        }
-                    }
-                    let within = t.within;
-                    let es = t.either_sign;
-                    preds.push(Box::new(move |v: f64| {
-                        let rc = bs.iter().all(|(op, b)| match *op {
-                            "lt" => v < *b,
-                            "le" => v <= *b,
-                            "gt" => v > *b,
-                            _ => v >= *b,
-                        });
-                        rc && within.is_none_or(|[lo, hi]| windows::in_band(v, lo, hi, es))
-                    }));
-                    sigs.push((s, t.stat.stat()));
-                }
-                let tests_v: Vec<windows::WindowTest> = sigs
-                    .iter()
-                    .zip(&preds)
-                    .map(|(&(s, st), p)| windows::WindowTest {
-                        sig: s,
-                        stat: st,
-                        pred: p.as_ref(),
-                    })
-                    .collect();
-                let found = windows::sliding_first(n, a, b, *width, &tests_v);
-                if let Some(d) = self.diag.as_mut() {
-                    for (i, (t, (s, st))) in tests.iter().zip(&sigs).enumerate() {
-                        let ser: Vec<f64> = (0..n)
-                            .map(|f| {
-                                if f >= a && f < b {
-                                    windows::window_stat(s, f, *width, *st)
-                                } else {
-                                    f64::NAN
-                                }
-                            })
-                            .collect();
-                        d.series.insert(
-                            format!("{name}.tests.{i}.{}({})", t.stat.as_str(), t.signal),
-                            ser,
-                        );
-                    }
-                }
-                Val::Frame(found)
-            }
-            FirstAfter { list, after } => {
-                let l = env.frames(list);
-                let a = num_or_none!(after);
-                Val::Frame(selection::first_after(&l, at(a)))
-            }
-            Nth { list, k } => {
-                let l = env.frames(list);
-                let k = num_or_none!(k);
-                Val::Frame(if k < 0.0 {
-                    None
-                } else {
-                    selection::nth(&l, k as usize)
+                Ok(match kind {
+                    Kind::Series => Val::Absent,
+                    k => Val::none_of(k),
                 })
             }
-            FromEnd { frames } => Val::Frame(selection::from_end(
-                n,
-                num_or_none!(frames).max(0.0) as usize,
-            )),
-            Offset {
-                at: a,
-                add,
-                min,
-                max,
-            } => {
-                let raw = num_or_none!(a) as i64;
-                let add = num_or_none!(add) as i64;
-                let lo = env.opt_num(min, 0.0);
-                let hi = env.opt_num(max, n as f64 - 1.0);
-                match (lo, hi) {
-                    (Some(lo), Some(hi)) => Val::Frame(
-                        selection::offset_clamped(raw, add, lo as i64, hi as i64)
-                            .map(|v| v as usize)
-                            .and_then(|v| (v < n).then_some(v)),
-                    ),
-                    _ => Val::Frame(None),
-                }
-            }
-            ActivityStop {
-                signals,
-                anchor,
-                after,
-                width,
-                threshold,
-            } => {
-                let mut ss = Vec::new();
-                for s in signals {
-                    ss.push(sig!(s));
-                }
-                let a = at(num_or_none!(anchor));
-                let r = at(num_or_none!(after));
-                Val::Frame(
-                    Some(selection::activity_stop(&ss, a, r, *width, *threshold))
-                        .filter(|&v| v < n),
-                )
-            }
-            Frame(e) => Val::Frame(self.frame_out(name, env.num(e))?),
-            Value(e) => Val::Scalar(env.num(e)),
-            Repeat { .. } => unreachable!("handled by eval_repeat"),
-        })
-    }
-}
-
-fn none_of(k: Kind) -> Val {
-    match k {
-        Kind::Frame => Val::Frame(None),
-        Kind::Scalar => Val::Scalar(None),
-        Kind::Frames => Val::Frames(vec![]),
-        Kind::Groups => Val::Groups(vec![]),
-        _ => Val::Absent,
+            Err(Stop::Fail(detail)) => Err(self.fail(name, detail)),
+            Err(Stop::TooShort { needed, what }) => Err(LabelError::TooShort {
+                episode: self.sig.episode_index,
+                len: self.n,
+                needed,
+                what,
+            }),
+        }
     }
 }
 
@@ -903,9 +420,20 @@ struct Occ {
     label: String,
 }
 
-fn flatten(vals: &BTreeMap<String, Val>, e: &EmitDef) -> Vec<Occ> {
+/// Whether an emit's `when` holds at a trigger frame.
+type Guard<'g> = &'g dyn Fn(&EmitDef, usize) -> bool;
+
+fn flatten(vals: &BTreeMap<String, Val>, e: &EmitDef, keep: Guard<'_>) -> Vec<Occ> {
+    let mut occs = flatten_all(vals, e, keep);
+    if !e.when.is_empty() {
+        occs.retain(|o| o.trigger.is_none_or(|t| keep(e, t)));
+    }
+    occs
+}
+
+fn flatten_all(vals: &BTreeMap<String, Val>, e: &EmitDef, keep: Guard<'_>) -> Vec<Occ> {
     if let Some(items) = &e.interleave {
-        let lists: Vec<Vec<Occ>> = items.iter().map(|it| flatten(vals, it)).collect();
+        let lists: Vec<Vec<Occ>> = items.iter().map(|it| flatten(vals, it, keep)).collect();
         let longest = lists.iter().map(|l| l.len()).max().unwrap_or(0);
         let mut out = Vec::new();
         let mut iters: Vec<std::vec::IntoIter<Occ>> =
@@ -1030,14 +558,45 @@ pub fn label_signals(
         &mut vals,
     )?;
     // occurrences
+    let at_end = Env {
+        task,
+        sig,
+        n,
+        outer: None,
+        local: &vals,
+        bind: &empty_bind,
+    };
+    let guard_warnings = std::cell::RefCell::new(Vec::new());
+    let keep = |e: &EmitDef, t: usize| -> bool {
+        let mut w = Vec::new();
+        let cx = Cx {
+            inputs: &at_end,
+            n,
+            step: e.event.as_deref().unwrap_or(""),
+            episode: ep,
+            task: &task.name,
+            warnings: &mut w,
+            diag: None,
+        };
+        match super::primitives::test::resolve_all(&cx, &e.when) {
+            Ok(rs) => all_at(&rs, t),
+            Err(_) => {
+                guard_warnings.borrow_mut().push(format!(
+                    "episode {ep}: the `when` of event `{}` reads a signal this episode does not have; not emitted",
+                    e.event.as_deref().unwrap_or("")
+                ));
+                false
+            }
+        }
+    };
     let mut occs = Vec::new();
     for e in &task.emit {
-        occs.extend(flatten(&vals, e));
+        occs.extend(flatten(&vals, e, &keep));
     }
     // order check
     let mut seq: Vec<Occ> = Vec::new();
-    for e in &task.file.expected_order {
-        seq.extend(flatten(&vals, e));
+    for e in &task.order {
+        seq.extend(flatten(&vals, e, &keep));
     }
     let mut last: Option<(&str, usize)> = None;
     let mut order_error = None;
@@ -1058,6 +617,11 @@ pub fn label_signals(
         }
     }
     let mut warnings = std::mem::take(&mut run.warnings);
+    for w in guard_warnings.into_inner() {
+        if !warnings.contains(&w) {
+            warnings.push(w);
+        }
+    }
     let mut order_skip = false;
     if let Some(e) = order_error {
         match task.file.out_of_order {

@@ -6,6 +6,23 @@
 
 use std::fmt;
 
+/// A number or an expression such as `grab + 10`, as written in a rule file.
+#[derive(Debug, Clone, serde::Deserialize, PartialEq)]
+#[serde(untagged)]
+pub enum ExprSrc {
+    Num(f64),
+    Text(String),
+}
+
+impl ExprSrc {
+    pub fn text(&self) -> String {
+        match self {
+            ExprSrc::Num(v) => v.to_string(),
+            ExprSrc::Text(s) => s.clone(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BinOp {
     Add,

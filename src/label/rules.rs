@@ -5,29 +5,12 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+pub use super::expr::ExprSrc;
 use super::expr::{self, Ast};
 use super::locate::{yaml_error, RuleError};
-use super::primitives::crossings::{Edge, Flip};
-use super::primitives::runs::Extremum;
-use super::primitives::windows::Stat;
+pub use super::primitives::{Kind, StepDef};
+use super::primitives::{Test, TestUse, RETIRED, RETIRED_KEYS};
 use super::signals::{Labeler, UNITS};
-
-/// A number or an expression such as `grab + 10`.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(untagged)]
-pub enum ExprSrc {
-    Num(f64),
-    Text(String),
-}
-
-impl ExprSrc {
-    pub fn text(&self) -> String {
-        match self {
-            ExprSrc::Num(v) => v.to_string(),
-            ExprSrc::Text(s) => s.clone(),
-        }
-    }
-}
 
 /// A task parameter: numbers feed expressions, strings fill `{name}` in event names.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -136,6 +119,9 @@ pub struct EmitDef {
     pub optional: bool,
     #[serde(default)]
     pub interleave: Option<Vec<EmitDef>>,
+    /// emit only where every test holds at the trigger frame
+    #[serde(default)]
+    pub when: Vec<Test>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -148,620 +134,21 @@ pub struct ProfileDef {
     #[serde(default)]
     pub windows: BTreeMap<String, WindowDef>,
     #[serde(default)]
-    pub history_delay: Option<ExprSrc>,
+    pub history: Option<ProfileHistory>,
 }
 
-/// A pointwise condition on a signal: `[abs](sig[i] - sig[relative_to]) <op> value`.
+/// What a profile may change in `history`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Cond {
-    pub signal: String,
+pub struct ProfileHistory {
     #[serde(default)]
-    pub abs: bool,
+    pub delay: Option<ExprSrc>,
     #[serde(default)]
-    pub relative_to: Option<ExprSrc>,
-    #[serde(default)]
-    pub lt: Option<ExprSrc>,
-    #[serde(default)]
-    pub le: Option<ExprSrc>,
-    #[serde(default)]
-    pub gt: Option<ExprSrc>,
-    #[serde(default)]
-    pub ge: Option<ExprSrc>,
-    #[serde(default)]
-    pub eq: Option<ExprSrc>,
-}
-
-impl Cond {
-    pub fn bounds(&self) -> Vec<(&'static str, &ExprSrc)> {
-        let mut v = Vec::new();
-        for (k, o) in [
-            ("lt", &self.lt),
-            ("le", &self.le),
-            ("gt", &self.gt),
-            ("ge", &self.ge),
-            ("eq", &self.eq),
-        ] {
-            if let Some(e) = o {
-                v.push((k, e));
-            }
-        }
-        v
-    }
-}
-
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunDef {
-    pub signal: String,
-    pub length: usize,
-    #[serde(default)]
-    pub lt: Option<ExprSrc>,
-    #[serde(default)]
-    pub le: Option<ExprSrc>,
-    #[serde(default)]
-    pub gt: Option<ExprSrc>,
-    #[serde(default)]
-    pub ge: Option<ExprSrc>,
-}
-
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct NetDef {
-    pub signal: String,
-    #[serde(default)]
-    pub drop: Option<ExprSrc>,
-    #[serde(default)]
-    pub rise: Option<ExprSrc>,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum StatName {
-    Mean,
-    Std,
-    Min,
-    Max,
-    Range,
-    CountPositive,
-    FracPositive,
-}
-
-impl StatName {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            StatName::Mean => "mean",
-            StatName::Std => "std",
-            StatName::Min => "min",
-            StatName::Max => "max",
-            StatName::Range => "range",
-            StatName::CountPositive => "count_positive",
-            StatName::FracPositive => "frac_positive",
-        }
-    }
-
-    pub fn stat(self) -> Stat {
-        match self {
-            StatName::Mean => Stat::Mean,
-            StatName::Std => Stat::Std,
-            StatName::Min => Stat::Min,
-            StatName::Max => Stat::Max,
-            StatName::Range => Stat::Range,
-            StatName::CountPositive => Stat::CountPositive,
-            StatName::FracPositive => Stat::FracPositive,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WinTest {
-    pub signal: String,
-    pub stat: StatName,
-    #[serde(default)]
-    pub lt: Option<ExprSrc>,
-    #[serde(default)]
-    pub le: Option<ExprSrc>,
-    #[serde(default)]
-    pub gt: Option<ExprSrc>,
-    #[serde(default)]
-    pub ge: Option<ExprSrc>,
-    /// closed interval `[lo, hi]`
-    #[serde(default)]
-    pub within: Option<[f64; 2]>,
-    /// also accept `[-hi, -lo]`
-    #[serde(default)]
-    pub either_sign: bool,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum EdgeName {
-    Close,
-    Open,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum FlipName {
-    NegToPos,
-    PosToNeg,
-}
-
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
-#[serde(rename_all = "snake_case")]
-pub enum ExtName {
-    Min,
-    Max,
-}
-
-impl EdgeName {
-    pub fn edge(self) -> Edge {
-        match self {
-            EdgeName::Close => Edge::Close,
-            EdgeName::Open => Edge::Open,
-        }
-    }
-}
-impl FlipName {
-    pub fn flip(self) -> Flip {
-        match self {
-            FlipName::NegToPos => Flip::NegToPos,
-            FlipName::PosToNeg => Flip::PosToNeg,
-        }
-    }
-}
-impl ExtName {
-    pub fn ext(self) -> Extremum {
-        match self {
-            ExtName::Min => Extremum::Min,
-            ExtName::Max => Extremum::Max,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CarryDef {
-    pub init: ExprSrc,
-    pub next: ExprSrc,
+    pub delays: BTreeMap<String, ExprSrc>,
 }
 
 fn d_fail() -> MissingPolicy {
     MissingPolicy::Fail
-}
-
-fn t_true() -> bool {
-    true
-}
-fn d_flag() -> f64 {
-    1.0
-}
-
-/// One step of a rule: exactly one primitive, written as a single-key mapping.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(rename_all = "snake_case", deny_unknown_fields)]
-pub enum StepDef {
-    ThresholdCrossings {
-        signal: String,
-        threshold: ExprSrc,
-        #[serde(default = "t_true")]
-        closed_is_high: bool,
-        edge: EdgeName,
-    },
-    SignFlips {
-        signal: String,
-        edge: FlipName,
-    },
-    Flag {
-        signal: String,
-        #[serde(default = "d_flag")]
-        value: f64,
-    },
-    Plateau {
-        signal: String,
-        at: ExprSrc,
-        length: usize,
-        tol: f64,
-    },
-    Smooth {
-        signal: String,
-        width: usize,
-    },
-    Velocity {
-        signal: String,
-    },
-    LiftApex {
-        signal: String,
-        after: ExprSrc,
-        #[serde(default)]
-        before: Option<ExprSrc>,
-    },
-    Settle {
-        signal: String,
-        after: ExprSrc,
-        tol: f64,
-    },
-    ReturnToStart {
-        signal: String,
-        after: ExprSrc,
-        tol: f64,
-    },
-    RisePeak {
-        signal: String,
-        start: ExprSrc,
-        #[serde(default)]
-        end: Option<ExprSrc>,
-        min_rise: f64,
-        drop_tol: f64,
-    },
-    RiseOnset {
-        signal: String,
-        start: ExprSrc,
-        #[serde(default)]
-        end: Option<ExprSrc>,
-        min_rise: f64,
-        base_band: f64,
-        drop_tol: f64,
-    },
-    RunStart {
-        from: ExprSrc,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        #[serde(default, rename = "where")]
-        conds: Vec<Cond>,
-        run: RunDef,
-        #[serde(default)]
-        net: Option<NetDef>,
-    },
-    ExtremumBand {
-        signal: String,
-        #[serde(default)]
-        from: Option<ExprSrc>,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        extremum: ExtName,
-        band: f64,
-    },
-    FirstWhere {
-        #[serde(default)]
-        from: Option<ExprSrc>,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        #[serde(rename = "where")]
-        conds: Vec<Cond>,
-        #[serde(default)]
-        default: Option<ExprSrc>,
-    },
-    Argmin {
-        signal: String,
-        #[serde(default)]
-        from: Option<ExprSrc>,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        #[serde(default, rename = "where")]
-        conds: Vec<Cond>,
-    },
-    Argmax {
-        signal: String,
-        #[serde(default)]
-        from: Option<ExprSrc>,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        #[serde(default, rename = "where")]
-        conds: Vec<Cond>,
-    },
-    MaskGroups {
-        #[serde(default)]
-        from: Option<ExprSrc>,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        #[serde(rename = "where")]
-        conds: Vec<Cond>,
-        gap: usize,
-        max_groups: usize,
-    },
-    SlidingWindow {
-        #[serde(default)]
-        from: Option<ExprSrc>,
-        #[serde(default)]
-        to: Option<ExprSrc>,
-        width: usize,
-        tests: Vec<WinTest>,
-    },
-    FirstAfter {
-        list: String,
-        after: ExprSrc,
-    },
-    Nth {
-        list: String,
-        k: ExprSrc,
-    },
-    FromEnd {
-        frames: ExprSrc,
-    },
-    Offset {
-        at: ExprSrc,
-        add: ExprSrc,
-        #[serde(default)]
-        min: Option<ExprSrc>,
-        #[serde(default)]
-        max: Option<ExprSrc>,
-    },
-    ActivityStop {
-        signals: Vec<String>,
-        anchor: ExprSrc,
-        after: ExprSrc,
-        width: usize,
-        threshold: f64,
-    },
-    /// a frame computed by an expression
-    Frame(ExprSrc),
-    /// a number computed by an expression
-    Value(ExprSrc),
-    Repeat {
-        #[serde(default)]
-        count: Option<ExprSrc>,
-        #[serde(default)]
-        over: Option<String>,
-        /// at most this many iterations
-        #[serde(default)]
-        max: Option<usize>,
-        /// iterations whose events must be found (defaults to `max`, or `count`)
-        #[serde(default)]
-        expect: Option<usize>,
-        #[serde(default)]
-        carry: BTreeMap<String, CarryDef>,
-        steps: BTreeMap<String, StepDef>,
-    },
-}
-
-/// (key, expression), (key, signal name), (key, list name) read by a step.
-pub type StepRefs<'a> = (
-    Vec<(String, &'a ExprSrc)>,
-    Vec<(String, &'a str)>,
-    Vec<(String, &'a str)>,
-);
-
-/// What a step produces.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Kind {
-    Series,
-    Frame,
-    Scalar,
-    Frames,
-    Groups,
-    Repeat,
-    /// a repeat's per-iteration frames (`cycles.scoop`)
-    OptFrames,
-}
-
-impl StepDef {
-    pub fn kind(&self) -> Kind {
-        use StepDef::*;
-        match self {
-            ThresholdCrossings { .. } | SignFlips { .. } => Kind::Frames,
-            Smooth { .. } | Velocity { .. } => Kind::Series,
-            ExtremumBand { .. } | Value(_) => Kind::Scalar,
-            MaskGroups { .. } => Kind::Groups,
-            Repeat { .. } => Kind::Repeat,
-            _ => Kind::Frame,
-        }
-    }
-
-    pub fn primitive(&self) -> &'static str {
-        use StepDef::*;
-        match self {
-            ThresholdCrossings { .. } => "threshold_crossings",
-            SignFlips { .. } => "sign_flips",
-            Flag { .. } => "flag",
-            Plateau { .. } => "plateau",
-            Smooth { .. } => "smooth",
-            Velocity { .. } => "velocity",
-            LiftApex { .. } => "lift_apex",
-            Settle { .. } => "settle",
-            ReturnToStart { .. } => "return_to_start",
-            RisePeak { .. } => "rise_peak",
-            RiseOnset { .. } => "rise_onset",
-            RunStart { .. } => "run_start",
-            ExtremumBand { .. } => "extremum_band",
-            FirstWhere { .. } => "first_where",
-            Argmin { .. } => "argmin",
-            Argmax { .. } => "argmax",
-            MaskGroups { .. } => "mask_groups",
-            SlidingWindow { .. } => "sliding_window",
-            FirstAfter { .. } => "first_after",
-            Nth { .. } => "nth",
-            FromEnd { .. } => "from_end",
-            Offset { .. } => "offset",
-            ActivityStop { .. } => "activity_stop",
-            Frame(_) => "frame",
-            Value(_) => "value",
-            Repeat { .. } => "repeat",
-        }
-    }
-
-    /// (key, expression) pairs, signal names, and list names this step reads.
-    pub fn refs(&self) -> StepRefs<'_> {
-        use StepDef::*;
-        let mut e: Vec<(String, &ExprSrc)> = Vec::new();
-        let mut s: Vec<(String, &str)> = Vec::new();
-        let mut l: Vec<(String, &str)> = Vec::new();
-        fn opt<'a>(e: &mut Vec<(String, &'a ExprSrc)>, k: &str, v: &'a Option<ExprSrc>) {
-            if let Some(x) = v {
-                e.push((k.into(), x));
-            }
-        }
-        fn conds<'a>(
-            e: &mut Vec<(String, &'a ExprSrc)>,
-            s: &mut Vec<(String, &'a str)>,
-            cs: &'a [Cond],
-        ) {
-            for (i, c) in cs.iter().enumerate() {
-                s.push((format!("where.{i}.signal"), &c.signal));
-                opt(e, &format!("where.{i}.relative_to"), &c.relative_to);
-                for (k, b) in c.bounds() {
-                    e.push((format!("where.{i}.{k}"), b));
-                }
-            }
-        }
-        match self {
-            ThresholdCrossings {
-                signal, threshold, ..
-            } => {
-                s.push(("signal".into(), signal));
-                e.push(("threshold".into(), threshold));
-            }
-            SignFlips { signal, .. }
-            | Flag { signal, .. }
-            | Smooth { signal, .. }
-            | Velocity { signal } => s.push(("signal".into(), signal)),
-            Plateau { signal, at, .. } => {
-                s.push(("signal".into(), signal));
-                e.push(("at".into(), at));
-            }
-            LiftApex {
-                signal,
-                after,
-                before,
-            } => {
-                s.push(("signal".into(), signal));
-                e.push(("after".into(), after));
-                opt(&mut e, "before", before);
-            }
-            Settle { signal, after, .. } | ReturnToStart { signal, after, .. } => {
-                s.push(("signal".into(), signal));
-                e.push(("after".into(), after));
-            }
-            RisePeak {
-                signal, start, end, ..
-            }
-            | RiseOnset {
-                signal, start, end, ..
-            } => {
-                s.push(("signal".into(), signal));
-                e.push(("start".into(), start));
-                opt(&mut e, "end", end);
-            }
-            RunStart {
-                from,
-                to,
-                conds: cs,
-                run,
-                net,
-            } => {
-                e.push(("from".into(), from));
-                opt(&mut e, "to", to);
-                conds(&mut e, &mut s, cs);
-                s.push(("run.signal".into(), &run.signal));
-                for (k, v) in [
-                    ("lt", &run.lt),
-                    ("le", &run.le),
-                    ("gt", &run.gt),
-                    ("ge", &run.ge),
-                ] {
-                    opt(&mut e, &format!("run.{k}"), v);
-                }
-                if let Some(nd) = net {
-                    s.push(("net.signal".into(), &nd.signal));
-                    opt(&mut e, "net.drop", &nd.drop);
-                    opt(&mut e, "net.rise", &nd.rise);
-                }
-            }
-            ExtremumBand {
-                signal, from, to, ..
-            } => {
-                s.push(("signal".into(), signal));
-                opt(&mut e, "from", from);
-                opt(&mut e, "to", to);
-            }
-            FirstWhere {
-                from,
-                to,
-                conds: cs,
-                default,
-            } => {
-                opt(&mut e, "from", from);
-                opt(&mut e, "to", to);
-                opt(&mut e, "default", default);
-                conds(&mut e, &mut s, cs);
-            }
-            Argmin {
-                signal,
-                from,
-                to,
-                conds: cs,
-            }
-            | Argmax {
-                signal,
-                from,
-                to,
-                conds: cs,
-            } => {
-                s.push(("signal".into(), signal));
-                opt(&mut e, "from", from);
-                opt(&mut e, "to", to);
-                conds(&mut e, &mut s, cs);
-            }
-            MaskGroups {
-                from,
-                to,
-                conds: cs,
-                ..
-            } => {
-                opt(&mut e, "from", from);
-                opt(&mut e, "to", to);
-                conds(&mut e, &mut s, cs);
-            }
-            SlidingWindow {
-                from, to, tests, ..
-            } => {
-                opt(&mut e, "from", from);
-                opt(&mut e, "to", to);
-                for (i, t) in tests.iter().enumerate() {
-                    s.push((format!("tests.{i}.signal"), &t.signal));
-                    for (k, v) in [("lt", &t.lt), ("le", &t.le), ("gt", &t.gt), ("ge", &t.ge)] {
-                        opt(&mut e, &format!("tests.{i}.{k}"), v);
-                    }
-                }
-            }
-            FirstAfter { list, after } => {
-                l.push(("list".into(), list));
-                e.push(("after".into(), after));
-            }
-            Nth { list, k } => {
-                l.push(("list".into(), list));
-                e.push(("k".into(), k));
-            }
-            FromEnd { frames } => e.push(("frames".into(), frames)),
-            Offset { at, add, min, max } => {
-                e.push(("at".into(), at));
-                e.push(("add".into(), add));
-                opt(&mut e, "min", min);
-                opt(&mut e, "max", max);
-            }
-            ActivityStop {
-                signals,
-                anchor,
-                after,
-                ..
-            } => {
-                for (i, x) in signals.iter().enumerate() {
-                    s.push((format!("signals.{i}"), x));
-                }
-                e.push(("anchor".into(), anchor));
-                e.push(("after".into(), after));
-            }
-            Frame(x) | Value(x) => e.push((String::new(), x)),
-            Repeat { count, over, .. } => {
-                opt(&mut e, "count", count);
-                if let Some(o) = over {
-                    l.push(("over".into(), o));
-                }
-            }
-        }
-        (e, s, l)
-    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -781,8 +168,9 @@ pub struct TaskFile {
     #[serde(with = "serde_norway::with::singleton_map_recursive")]
     pub steps: BTreeMap<String, StepDef>,
     pub emit: Vec<EmitDef>,
+    /// the order events must come in (default: the `emit` order; `[]` checks nothing)
     #[serde(default)]
-    pub expected_order: Vec<EmitDef>,
+    pub expected_order: Option<Vec<EmitDef>>,
     #[serde(default)]
     pub windows: BTreeMap<String, WindowDef>,
     #[serde(default)]
@@ -825,6 +213,8 @@ pub struct Task {
     pub exprs: HashMap<String, Ast>,
     /// `emit` with event names templated
     pub emit: Vec<EmitDef>,
+    /// `expected_order`, or the order `emit` gives
+    pub order: Vec<EmitDef>,
     pub profile: Option<String>,
     text: String,
 }
@@ -859,6 +249,7 @@ impl Task {
         profile: Option<&str>,
         sets: &[(String, String)],
     ) -> Result<Task, RuleError> {
+        retired(text, path)?;
         let mut file: TaskFile =
             serde_norway::from_str(text).map_err(|e| yaml_error(path, text, &e))?;
         let err = |keys: &[&str], msg: String| RuleError::at(path, text, keys, msg);
@@ -889,8 +280,11 @@ impl Task {
             for (k, v) in pd.windows {
                 file.windows.insert(k, v);
             }
-            if let Some(d) = pd.history_delay {
-                file.history.delay = Some(d);
+            if let Some(h) = pd.history {
+                if let Some(d) = h.delay {
+                    file.history.delay = Some(d);
+                }
+                file.history.delays.extend(h.delays);
             }
         }
         for (k, v) in sets {
@@ -925,6 +319,7 @@ impl Task {
             },
             exprs: HashMap::new(),
             emit: vec![],
+            order: vec![],
             profile: profile.map(String::from),
             text: text.to_string(),
             file: file.clone(),
@@ -1046,8 +441,11 @@ impl Task {
         for (i, e) in emit.iter_mut().enumerate() {
             self.check_emit(e, &["emit".to_string(), i.to_string()], true, &f.params)?;
         }
+        let mut eo = match &f.expected_order {
+            Some(eo) => eo.clone(),
+            None => order_of(&emit),
+        };
         self.emit = emit;
-        let mut eo = f.expected_order.clone();
         for (i, e) in eo.iter_mut().enumerate() {
             self.check_emit(
                 e,
@@ -1055,6 +453,51 @@ impl Task {
                 false,
                 &f.params,
             )?;
+        }
+        self.order = eo;
+        Ok(())
+    }
+
+    /// An emit's `when` tests: known signals or series, bounds from parameters and steps.
+    fn check_when(&mut self, ts: &[Test], k: &[&str]) -> Result<(), RuleError> {
+        let mut kw = k.to_vec();
+        kw.push("when");
+        for (i, t) in ts.iter().enumerate() {
+            let is = i.to_string();
+            let mut ki = kw.clone();
+            ki.push(&is);
+            t.check("", TestUse::Frame)
+                .map_err(|(_, m)| self.err(&ki, m))?;
+            let known = self.file.signals.contains_key(&t.signal)
+                || self.scope.kinds.get(&t.signal) == Some(&Kind::Series);
+            if !known {
+                let mut ks = ki.clone();
+                ks.push("signal");
+                return Err(self.err(
+                    &ks,
+                    format!(
+                        "unknown signal `{}` (a task signal or a series step)",
+                        t.signal
+                    ),
+                ));
+            }
+            let mut r = super::primitives::Refs::default();
+            t.refs("", &mut r);
+            for (_, e) in r.exprs {
+                let ast = self.parse_expr(e, &ki)?;
+                let mut d = Vec::new();
+                let kinds = self.scope.kinds.clone();
+                self.check_names(
+                    &ast,
+                    &ki,
+                    &kinds,
+                    &BTreeMap::new(),
+                    &BTreeSet::new(),
+                    false,
+                    false,
+                    &mut d,
+                )?;
+            }
         }
         Ok(())
     }
@@ -1096,13 +539,21 @@ impl Task {
     }
 
     fn check_emit(
-        &self,
+        &mut self,
         e: &mut EmitDef,
         keys: &[String],
         need_event: bool,
         params: &BTreeMap<String, Param>,
     ) -> Result<(), RuleError> {
         let k: Vec<&str> = keys.iter().map(|s| s.as_str()).collect();
+        if !e.when.is_empty() {
+            if !need_event {
+                let mut kw = k.clone();
+                kw.push("when");
+                return Err(self.err(&kw, "`when` belongs to `emit` entries only".into()));
+            }
+            self.check_when(&e.when.clone(), &k)?;
+        }
         if let Some(items) = &mut e.interleave {
             if e.event.is_some() || e.at.is_some() {
                 return Err(self.err(
@@ -1196,9 +647,9 @@ impl Task {
         let mut deps: BTreeMap<String, Vec<String>> = BTreeMap::new();
         let mut inner_scopes = BTreeMap::new();
         let (carry, has_item) = match repeat {
-            Some((StepDef::Repeat { carry, over, .. }, _)) => (
-                carry.keys().cloned().collect::<BTreeSet<_>>(),
-                over.is_some(),
+            Some((StepDef::Repeat(r), _)) => (
+                r.carry.keys().cloned().collect::<BTreeSet<_>>(),
+                r.over.is_some(),
             ),
             _ => (BTreeSet::new(), false),
         };
@@ -1206,7 +657,8 @@ impl Task {
             let mut base: Vec<&str> = at.to_vec();
             base.push(name);
             base.push(step.primitive());
-            let (exprs, sigs, lists) = step.refs();
+            let refs = step.refs();
+            let (exprs, sigs, lists) = (refs.exprs, refs.signals, refs.lists);
             let mut d = Vec::new();
             let keypath = |k: &str| -> Vec<String> {
                 let mut v: Vec<String> = base.iter().map(|s| s.to_string()).collect();
@@ -1299,31 +751,14 @@ impl Task {
                     &mut d,
                 )?;
             }
-            if let StepDef::Repeat {
-                count,
-                over,
-                steps: inner,
-                carry: cdefs,
-                max,
-                expect,
-            } = step
-            {
+            if let StepDef::Repeat(rep) = step {
+                let (over, inner, cdefs) = (&rep.over, &rep.steps, &rep.carry);
                 if repeat.is_some() {
                     return Err(
                         self.err(&base, "a repeat cannot be nested in another repeat".into())
                     );
                 }
-                if count.is_some() == over.is_some() {
-                    return Err(self.err(
-                        &base,
-                        "a repeat needs exactly one of `count` or `over`".into(),
-                    ));
-                }
-                if let (Some(m), Some(e)) = (max, expect) {
-                    if e > m {
-                        return Err(self.err(&base, format!("`expect` ({e}) exceeds `max` ({m})")));
-                    }
-                }
+                self.check_params(step, &base)?;
                 for (cn, _) in cdefs.iter() {
                     if inner.contains_key(cn) || RESERVED.contains(&cn.as_str()) {
                         return Err(self.err(
@@ -1372,7 +807,8 @@ impl Task {
                 }
                 // inner steps may read outer steps: the repeat depends on them
                 for s in inner.values() {
-                    let (es, ss, ls) = s.refs();
+                    let r = s.refs();
+                    let (es, ss, ls) = (r.exprs, r.signals, r.lists);
                     for (_, e) in es {
                         let mut ns = Vec::new();
                         expr::names(&self.exprs[&e.text()], &mut ns);
@@ -1495,8 +931,8 @@ impl Task {
                     let (a, b) = nm.split_once('.')?;
                     match kinds.get(a) {
                         Some(Kind::Repeat) => {
-                            if let StepDef::Repeat { steps, .. } = self.file.steps.get(a)? {
-                                matches!(steps.get(b)?.kind(), Kind::Frame | Kind::Scalar)
+                            if let StepDef::Repeat(r) = self.file.steps.get(a)? {
+                                matches!(r.steps.get(b)?.kind(), Kind::Frame | Kind::Scalar)
                                     .then_some(Kind::OptFrames)
                             } else {
                                 None
@@ -1542,118 +978,17 @@ impl Task {
         Ok(())
     }
 
+    /// The primitive's own checks, located at the key they name.
     fn check_params(&self, step: &StepDef, base: &[&str]) -> Result<(), RuleError> {
-        let bad = |k: &str, m: String| {
-            let mut kp = base.to_vec();
-            kp.push(k);
-            Err(self.err(&kp, m))
+        let res = match step {
+            StepDef::Repeat(r) => r.check(),
+            _ => step.as_primitive().map_or(Ok(()), |p| p.check()),
         };
-        match step {
-            StepDef::Smooth { width, .. } if *width == 0 => {
-                bad("width", "width must be at least 1".into())
-            }
-            StepDef::SlidingWindow { width, tests, .. } => {
-                if *width == 0 {
-                    return bad("width", "width must be at least 1".into());
-                }
-                if tests.is_empty() {
-                    return bad("tests", "a sliding window needs at least one test".into());
-                }
-                for (i, t) in tests.iter().enumerate() {
-                    let n = [&t.lt, &t.le, &t.gt, &t.ge]
-                        .iter()
-                        .filter(|x| x.is_some())
-                        .count()
-                        + t.within.is_some() as usize;
-                    if n == 0 {
-                        return bad(
-                            "tests",
-                            format!("test {i} has no bound (lt, le, gt, ge or within)"),
-                        );
-                    }
-                    if let Some([lo, hi]) = t.within {
-                        if lo > hi {
-                            return bad(
-                                "tests",
-                                format!("test {i}: `within` [{lo}, {hi}] is empty"),
-                            );
-                        }
-                    }
-                    if t.either_sign && t.within.is_none() {
-                        return bad("tests", format!("test {i}: `either_sign` needs `within`"));
-                    }
-                }
-                Ok(())
-            }
-            StepDef::Plateau { length, tol, .. } => {
-                if *length == 0 {
-                    return bad("length", "length must be at least 1".into());
-                }
-                if *tol < 0.0 {
-                    return bad("tol", "tol must be >= 0".into());
-                }
-                Ok(())
-            }
-            StepDef::RunStart { run, net, .. } => {
-                if run.length == 0 {
-                    return bad("run", "run length must be at least 1".into());
-                }
-                if [&run.lt, &run.le, &run.gt, &run.ge]
-                    .iter()
-                    .all(|x| x.is_none())
-                {
-                    return bad("run", "run needs a bound (lt, le, gt or ge)".into());
-                }
-                if let Some(nd) = net {
-                    if nd.drop.is_some() == nd.rise.is_some() {
-                        return bad("net", "net needs exactly one of `drop` or `rise`".into());
-                    }
-                }
-                Ok(())
-            }
-            StepDef::MaskGroups {
-                max_groups, conds, ..
-            } => {
-                if *max_groups == 0 {
-                    return bad("max_groups", "max_groups must be at least 1".into());
-                }
-                if conds.is_empty() {
-                    return bad("where", "mask_groups needs at least one condition".into());
-                }
-                self.check_conds(conds, base)
-            }
-            StepDef::FirstWhere { conds, .. } => {
-                if conds.is_empty() {
-                    return bad("where", "first_where needs at least one condition".into());
-                }
-                self.check_conds(conds, base)
-            }
-            StepDef::Argmin { conds, .. } | StepDef::Argmax { conds, .. } => {
-                self.check_conds(conds, base)
-            }
-            StepDef::ActivityStop { signals, .. } if signals.is_empty() => {
-                bad("signals", "needs at least one signal".into())
-            }
-            _ => Ok(()),
-        }
-    }
-
-    fn check_conds(&self, conds: &[Cond], base: &[&str]) -> Result<(), RuleError> {
-        for (i, c) in conds.iter().enumerate() {
-            if c.bounds().is_empty() {
-                let is = i.to_string();
-                let mut kp = base.to_vec();
-                kp.extend(["where", is.as_str()]);
-                return Err(self.err(
-                    &kp,
-                    format!(
-                        "condition on `{}` has no bound (lt, le, gt, ge or eq)",
-                        c.signal
-                    ),
-                ));
-            }
-        }
-        Ok(())
+        res.map_err(|(key, msg)| {
+            let mut kp: Vec<&str> = base.to_vec();
+            kp.extend(key.split('.').filter(|s| !s.is_empty()));
+            self.err(&kp, msg)
+        })
     }
 
     /// A short human-readable description (for `--check`).
@@ -1734,6 +1069,107 @@ impl Task {
         }
         Ok(())
     }
+}
+
+/// The default `expected_order`: the `emit` entries' steps in order, one entry for a run of
+/// emits at the same step (a `when` pair).
+fn order_of(emit: &[EmitDef]) -> Vec<EmitDef> {
+    let mut out: Vec<EmitDef> = Vec::new();
+    for e in emit {
+        let o = EmitDef {
+            event: None,
+            at: e.at.clone(),
+            optional: false,
+            interleave: e.interleave.as_ref().map(|v| order_of(v)),
+            when: Vec::new(),
+        };
+        let same = matches!(out.last(), Some(l) if l.interleave.is_none() && o.interleave.is_none() && l.at == o.at);
+        if !same {
+            out.push(o);
+        }
+    }
+    out
+}
+
+/// Called per step with its key path, primitive name and parameters.
+type StepCheck<'c> = dyn FnMut(&[String], &str, &serde_norway::Value) -> Result<(), RuleError> + 'c;
+
+/// Retired primitives and keys, found before the file is deserialised so the error names
+/// the replacement rather than "unknown variant".
+fn retired(text: &str, path: &Path) -> Result<(), RuleError> {
+    let Ok(doc) = serde_norway::from_str::<serde_norway::Value>(text) else {
+        return Ok(()); // the typed parse reports syntax errors with their position
+    };
+    let err = |keys: &[&str], m: &str| Err(RuleError::at(path, text, keys, m.to_string()));
+    fn key_names(v: &serde_norway::Value) -> Vec<String> {
+        v.as_mapping()
+            .map(|m| {
+                m.keys()
+                    .filter_map(|k| k.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+    fn scan(
+        steps: &serde_norway::Value,
+        at: &[String],
+        check: &mut StepCheck<'_>,
+    ) -> Result<(), RuleError> {
+        let Some(m) = steps.as_mapping() else {
+            return Ok(());
+        };
+        for (name, body) in m {
+            let (Some(name), Some(b)) = (name.as_str(), body.as_mapping()) else {
+                continue;
+            };
+            for (prim, params) in b {
+                let Some(prim) = prim.as_str() else { continue };
+                let mut kp = at.to_vec();
+                kp.extend([name.to_string(), prim.to_string()]);
+                check(&kp, prim, params)?;
+                if prim == "repeat" {
+                    if let Some(inner) = params.get("steps") {
+                        let mut ki = kp.clone();
+                        ki.push("steps".into());
+                        scan(inner, &ki, check)?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+    let mut check = |kp: &[String], prim: &str, params: &serde_norway::Value| {
+        let k: Vec<&str> = kp.iter().map(|s| s.as_str()).collect();
+        if let Some((_, m)) = RETIRED.iter().find(|(r, _)| *r == prim) {
+            return err(&k, m);
+        }
+        for key in key_names(params) {
+            if let Some((_, _, m)) = RETIRED_KEYS
+                .iter()
+                .find(|(p, kk, _)| *p == prim && *kk == key)
+            {
+                let mut kk = k.clone();
+                kk.push(&key);
+                return err(&kk, m);
+            }
+        }
+        Ok(())
+    };
+    if let Some(steps) = doc.get("steps") {
+        scan(steps, &["steps".to_string()], &mut check)?;
+    }
+    if let Some(p) = doc.get("profiles").and_then(|p| p.as_mapping()) {
+        for (name, body) in p {
+            let Some(name) = name.as_str() else { continue };
+            if body.get("history_delay").is_some() {
+                return err(
+                    &["profiles", name, "history_delay"],
+                    "`history_delay` in a profile was removed: use `history: {delay: ...}`",
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Names used by an expression, and whether each is used as a list.

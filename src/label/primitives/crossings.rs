@@ -1,8 +1,14 @@
 //! Threshold crossings of a continuous gripper signal, sign flips of a discrete ±1 command, and
 //! flag columns.
 
+use serde::Deserialize;
+
+use super::{Cx, Kind, Primitive, Refs, Stop, Val};
+use crate::label::expr::ExprSrc;
+
 /// Which edge of the "closed" state to report.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Edge {
     /// not closed → closed
     Close,
@@ -29,7 +35,8 @@ pub fn threshold_crossings(sig: &[f64], thr: f64, closed_is_high: bool, edge: Ed
 }
 
 /// Direction of a discrete sign flip.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Flip {
     /// `prev < 0 && cur > 0`
     NegToPos,
@@ -66,6 +73,106 @@ pub fn flag_first(sig: &[f64], value: f64) -> (Option<usize>, usize) {
         }
     }
     (first, count)
+}
+
+fn t_true() -> bool {
+    true
+}
+fn d_flag() -> f64 {
+    1.0
+}
+
+/// `threshold_crossings: {signal, threshold, edge: close|open, closed_is_high}` → frames.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ThresholdCrossings {
+    pub signal: String,
+    pub threshold: ExprSrc,
+    #[serde(default = "t_true")]
+    pub closed_is_high: bool,
+    pub edge: Edge,
+}
+
+impl Primitive for ThresholdCrossings {
+    fn kind(&self) -> Kind {
+        Kind::Frames
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .expr("threshold", &self.threshold)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let t = cx.num(&self.threshold)?;
+        Ok(Val::Frames(threshold_crossings(
+            s,
+            t,
+            self.closed_is_high,
+            self.edge,
+        )))
+    }
+}
+
+/// `sign_flips: {signal, edge: neg_to_pos|pos_to_neg}` → frames.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SignFlips {
+    pub signal: String,
+    pub edge: Flip,
+}
+
+impl Primitive for SignFlips {
+    fn kind(&self) -> Kind {
+        Kind::Frames
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default().signal("signal", &self.signal)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        Ok(Val::Frames(sign_flips(cx.signal(&self.signal)?, self.edge)))
+    }
+}
+
+/// `flag: {signal, value}` → the first frame equal to `value` (a warning when there are more).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Flag {
+    pub signal: String,
+    #[serde(default = "d_flag")]
+    pub value: f64,
+}
+
+impl Primitive for Flag {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default().signal("signal", &self.signal)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let (first, count) = flag_first(s, self.value);
+        if count > 1 {
+            let frames: Vec<String> = s
+                .iter()
+                .enumerate()
+                .filter(|(_, &v)| v == self.value)
+                .map(|(i, _)| i.to_string())
+                .take(10)
+                .collect();
+            let msg = format!(
+                "episode {}: {count} `{}` markers (frames {}); {} expects 1, using the first (frame {})",
+                cx.episode,
+                self.signal,
+                frames.join(", "),
+                cx.task,
+                first.unwrap_or(0)
+            );
+            cx.warn(msg);
+        }
+        Ok(Val::Frame(first))
+    }
 }
 
 #[cfg(test)]

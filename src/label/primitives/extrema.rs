@@ -1,7 +1,11 @@
-//! Bounded argmin / argmax with an optional mask.
+//! Bounded argmin / argmax with an optional mask, and the first frame where tests hold.
 
-use super::runs::Extremum;
-use super::span;
+use serde::Deserialize;
+
+use super::runs::{check_tests, Extremum};
+use super::test::{all_at, resolve_all};
+use super::{span, CheckError, Cx, Kind, Primitive, Refs, Stop, Test, TestUse, Val};
+use crate::label::expr::ExprSrc;
 
 /// Index of the min (or max) of `sig` over `[from, to)` among frames where `mask` holds.
 /// NaN is skipped; ties give the earliest frame; `None` when nothing qualifies.
@@ -31,6 +35,132 @@ pub fn arg_extremum(
         }
     }
     best.map(|(i, _)| i)
+}
+
+/// `first_where: {from, to, where, default}` → the first frame in `[from, to)` where every test
+/// holds, else `default` (an expression) or not found.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FirstWhere {
+    #[serde(default)]
+    pub from: Option<ExprSrc>,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    #[serde(rename = "where")]
+    pub conds: Vec<Test>,
+    #[serde(default)]
+    pub default: Option<ExprSrc>,
+}
+
+impl Primitive for FirstWhere {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .opt("from", &self.from)
+            .opt("to", &self.to)
+            .opt("default", &self.default)
+            .tests("where", &self.conds)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        if self.conds.is_empty() {
+            return Err((
+                "where".into(),
+                "first_where needs at least one condition".into(),
+            ));
+        }
+        check_tests(&self.conds, "where", TestUse::Frame)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let (a, b) = cx.range(&self.from, &self.to)?;
+        let cs = resolve_all(cx, &self.conds)?;
+        let n = cx.n;
+        let m = |i: usize| all_at(&cs, i);
+        cx.diag_series("mask", || {
+            (0..n)
+                .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
+                .collect()
+        });
+        match (a..b).find(|&i| m(i)) {
+            Some(i) => Ok(Val::Frame(Some(i))),
+            None => match &self.default {
+                None => Ok(Val::Frame(None)),
+                Some(e) => Ok(Val::Frame(cx.frame_out(cx.inputs.num(e))?)),
+            },
+        }
+    }
+}
+
+/// The body of `argmin` / `argmax`: `{signal, from, to, where}`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Search {
+    pub signal: String,
+    #[serde(default)]
+    pub from: Option<ExprSrc>,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    #[serde(default, rename = "where")]
+    pub conds: Vec<Test>,
+}
+
+impl Search {
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .opt("from", &self.from)
+            .opt("to", &self.to)
+            .tests("where", &self.conds)
+    }
+    fn eval(&self, cx: &mut Cx<'_>, ext: Extremum) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let (a, b) = cx.range(&self.from, &self.to)?;
+        let cs = resolve_all(cx, &self.conds)?;
+        let m = |i: usize| all_at(&cs, i);
+        let mask: Option<&dyn Fn(usize) -> bool> = if cs.is_empty() { None } else { Some(&m) };
+        Ok(Val::Frame(arg_extremum(s, a, b, ext, mask)))
+    }
+}
+
+/// `argmin: {signal, from, to, where}` → the frame of the minimum.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(transparent)]
+pub struct Argmin(pub Search);
+
+/// `argmax: {signal, from, to, where}` → the frame of the maximum.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(transparent)]
+pub struct Argmax(pub Search);
+
+impl Primitive for Argmin {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        self.0.refs()
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        check_tests(&self.0.conds, "where", TestUse::Frame)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        self.0.eval(cx, Extremum::Min)
+    }
+}
+
+impl Primitive for Argmax {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        self.0.refs()
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        check_tests(&self.0.conds, "where", TestUse::Frame)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        self.0.eval(cx, Extremum::Max)
+    }
 }
 
 #[cfg(test)]

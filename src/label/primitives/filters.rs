@@ -1,5 +1,9 @@
 //! Centred moving average and per-step velocity.
 
+use serde::Deserialize;
+
+use super::{CheckError, Cx, Kind, Primitive, Refs, Stop, Val};
+
 /// Centred box filter of width `w` (>= 1): the signal is edge-replicated by `w/2` on each
 /// side, filtered "valid", and truncated to the input length. Matches
 /// `np.convolve(np.pad(x, w//2, mode="edge"), np.ones(w)/w, "valid")[:n]`.
@@ -38,6 +42,51 @@ pub fn velocity(sig: &[f64]) -> Vec<f64> {
         }
     }
     out
+}
+
+/// `smooth: {signal, width}` → a series.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Smooth {
+    pub signal: String,
+    pub width: usize,
+}
+
+impl Primitive for Smooth {
+    fn kind(&self) -> Kind {
+        Kind::Series
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default().signal("signal", &self.signal)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        if self.width == 0 {
+            return Err(("width".into(), "width must be at least 1".into()));
+        }
+        Ok(())
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        Ok(Val::Series(smooth(cx.signal(&self.signal)?, self.width)))
+    }
+}
+
+/// `velocity: {signal}` → a series.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Velocity {
+    pub signal: String,
+}
+
+impl Primitive for Velocity {
+    fn kind(&self) -> Kind {
+        Kind::Series
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default().signal("signal", &self.signal)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        Ok(Val::Series(velocity(cx.signal(&self.signal)?)))
+    }
 }
 
 #[cfg(test)]

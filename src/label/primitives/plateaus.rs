@@ -1,6 +1,9 @@
-//! Plateaus, apexes and settling: where a motion stops.
+//! Plateaus and lift apexes: where a motion stops.
 
-use super::span;
+use serde::Deserialize;
+
+use super::{span, CheckError, Cx, Kind, Primitive, Refs, Stop, Val};
+use crate::label::expr::ExprSrc;
 
 /// Fully-closed plateau after a close crossing `c`: `p = max(sig[c .. c+len))`, then the first
 /// `i >= c` with `sig[i] >= p - tol`. Falls back to `c` when the window holds only NaN.
@@ -22,10 +25,10 @@ pub fn plateau(sig: &[f64], c: usize, len: usize, tol: f64) -> Option<usize> {
     (c..n).find(|&i| sig[i] >= p - tol).or(Some(c))
 }
 
-/// Lift apex strictly inside `(start, end)`: the first `i` with `v[i] < 0` after some earlier
-/// frame in the range had `v > 0`.
-pub fn lift_apex(v: &[f64], start: usize, end: usize) -> Option<usize> {
-    let (a, b) = span(v.len(), start + 1, end)?;
+/// First `i` in `[from, to)` where `v` is negative after having been positive in that range:
+/// the apex of a lift read from a dz command. `None` when the range is empty or never turns.
+pub fn lift_apex(v: &[f64], from: usize, to: usize) -> Option<usize> {
+    let (a, b) = span(v.len(), from, to)?;
     let mut rising = false;
     for i in a..b {
         if rising && v[i] < 0.0 {
@@ -38,17 +41,67 @@ pub fn lift_apex(v: &[f64], start: usize, end: usize) -> Option<usize> {
     None
 }
 
-/// First `i > start` with `|v[i]| <= tol`.
-pub fn settle(v: &[f64], start: usize, tol: f64) -> Option<usize> {
-    let (a, b) = span(v.len(), start + 1, v.len())?;
-    (a..b).find(|&i| v[i].abs() <= tol)
+/// `plateau: {signal, from, length, tol}` → the fully-closed frame after a close at `from`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Plateau {
+    pub signal: String,
+    pub from: ExprSrc,
+    pub length: usize,
+    pub tol: f64,
 }
 
-/// First `i > after` with `|sig[i] - sig[0]| <= tol`.
-pub fn return_to_start(sig: &[f64], after: usize, tol: f64) -> Option<usize> {
-    let s0 = *sig.first()?;
-    let (a, b) = span(sig.len(), after + 1, sig.len())?;
-    (a..b).find(|&i| (sig[i] - s0).abs() <= tol)
+impl Primitive for Plateau {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .expr("from", &self.from)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        if self.length == 0 {
+            return Err(("length".into(), "length must be at least 1".into()));
+        }
+        if self.tol < 0.0 {
+            return Err(("tol".into(), "tol must be >= 0".into()));
+        }
+        Ok(())
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let c = cx.at(cx.num(&self.from)?);
+        Ok(Val::Frame(plateau(s, c, self.length, self.tol)))
+    }
+}
+
+/// `lift_apex: {signal, from, to}` → see [`lift_apex`].
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LiftApex {
+    pub signal: String,
+    pub from: ExprSrc,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+}
+
+impl Primitive for LiftApex {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .expr("from", &self.from)
+            .opt("to", &self.to)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let a = cx.at(cx.num(&self.from)?);
+        let b = cx.bound(&self.to, cx.n)?;
+        Ok(Val::Frame(lift_apex(s, a, b)))
+    }
 }
 
 #[cfg(test)]
@@ -60,7 +113,6 @@ mod tests {
         let g = [0.0, 0.3, 0.5, 0.795, 0.8, 0.8];
         assert_eq!(plateau(&g, 1, 60, 0.01), Some(3));
         assert_eq!(plateau(&g, 1, 2, 0.01), Some(2)); // window [1,3): max 0.5
-                                                      // ties: first frame at the plateau wins
         assert_eq!(plateau(&[0.0, 0.8, 0.8], 1, 60, 0.0), Some(1));
     }
 
@@ -77,25 +129,13 @@ mod tests {
     #[test]
     fn apex_after_rise() {
         let v = [0.0, 1.0, 1.0, 0.0, -1.0, -1.0];
-        assert_eq!(lift_apex(&v, 0, 6), Some(4));
-        assert_eq!(lift_apex(&v, 0, 4), None); // end is exclusive
-                                               // a fall before any rise does not count
-        assert_eq!(lift_apex(&[0.0, -1.0, 1.0, -1.0], 0, 4), Some(3));
-        assert_eq!(lift_apex(&v, 5, 6), None); // empty range
+        assert_eq!(lift_apex(&v, 1, 6), Some(4));
+        assert_eq!(lift_apex(&v, 1, 4), None); // to is exclusive
+        assert_eq!(lift_apex(&v, 2, 6), Some(4)); // from is inclusive: the rise at 2 counts
+        assert_eq!(lift_apex(&v, 3, 6), None); // no rise inside [3, 6)
+        assert_eq!(lift_apex(&[0.0, -1.0, 1.0, -1.0], 1, 4), Some(3));
+        assert_eq!(lift_apex(&v, 6, 6), None); // empty range
         assert_eq!(lift_apex(&v, 9, 3), None);
-        assert_eq!(lift_apex(&[0.0, 1.0, f64::NAN, -1.0], 0, 4), Some(3));
-    }
-
-    #[test]
-    fn settle_and_return() {
-        let v = [0.0, 1.0, 1e-7, 0.0];
-        assert_eq!(settle(&v, 0, 1e-6), Some(2)); // strictly after start
-        assert_eq!(settle(&v, 2, 1e-6), Some(3)); // last frame
-        assert_eq!(settle(&v, 3, 1e-6), None);
-        assert_eq!(settle(&[0.0, f64::NAN], 0, 1e-6), None);
-        let y = [1.0, 1.5, 2.0, 1.01];
-        assert_eq!(return_to_start(&y, 0, 0.02), Some(3));
-        assert_eq!(return_to_start(&y, 3, 0.02), None);
-        assert_eq!(return_to_start(&[], 0, 0.02), None);
+        assert_eq!(lift_apex(&[0.0, 1.0, f64::NAN, -1.0], 1, 4), Some(3));
     }
 }

@@ -1,6 +1,9 @@
 //! First rise peak and large-rise onset (HammerMeasure's retract).
 
-use super::span;
+use serde::Deserialize;
+
+use super::{span, Cx, Kind, Primitive, Refs, Stop, Val};
+use crate::label::expr::ExprSrc;
 
 /// Running max from `start` over `[start, end)`. Once `max - series[start] >= min_rise` the
 /// search is armed, and the argmax so far is returned as soon as a value drops to
@@ -47,6 +50,80 @@ pub fn large_rise_onset(
         .filter(|v| !v.is_nan())
         .fold(f64::INFINITY, f64::min);
     (start..=apex).rev().find(|&i| s[i] <= valley + base_band)
+}
+
+/// `rise_peak: {signal, from, to, min_rise, drop_tol}` → see [`first_rise_peak`].
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RisePeak {
+    pub signal: String,
+    pub from: ExprSrc,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    pub min_rise: f64,
+    pub drop_tol: f64,
+}
+
+impl Primitive for RisePeak {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .expr("from", &self.from)
+            .opt("to", &self.to)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let a = cx.at(cx.num(&self.from)?);
+        let b = cx.bound(&self.to, cx.n)?;
+        Ok(Val::Frame(first_rise_peak(
+            s,
+            a,
+            b,
+            self.min_rise,
+            self.drop_tol,
+        )))
+    }
+}
+
+/// `rise_onset: {signal, from, to, min_rise, base_band, drop_tol}` → see [`large_rise_onset`].
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RiseOnset {
+    pub signal: String,
+    pub from: ExprSrc,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    pub min_rise: f64,
+    pub base_band: f64,
+    pub drop_tol: f64,
+}
+
+impl Primitive for RiseOnset {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .expr("from", &self.from)
+            .opt("to", &self.to)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let a = cx.at(cx.num(&self.from)?);
+        let b = cx.bound(&self.to, cx.n)?;
+        Ok(Val::Frame(large_rise_onset(
+            s,
+            a,
+            b,
+            self.min_rise,
+            self.base_band,
+            self.drop_tol,
+        )))
+    }
 }
 
 #[cfg(test)]

@@ -1,6 +1,10 @@
 //! Consecutive runs, bands from an extremum, and threshold-mask grouping.
 
-use super::span;
+use serde::Deserialize;
+
+use super::test::{all_at, resolve_all};
+use super::{span, CheckError, Cx, Kind, Primitive, Refs, Stop, Test, TestUse, Val};
+use crate::label::expr::ExprSrc;
 
 /// Which way a net displacement must go over a run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -35,7 +39,8 @@ pub fn run_start(
 }
 
 /// Which extremum a band hangs from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Extremum {
     Min,
     Max,
@@ -52,14 +57,13 @@ pub fn extremum_band(sig: &[f64], from: usize, to: usize, ext: Extremum, band: f
 }
 
 /// Frames in `[from, to)` with `mask(i)`, grouped while consecutive members are at most `gap`
-/// apart; the first `max_groups` groups as inclusive `(start, end)` pairs.
+/// apart, as inclusive `(start, end)` pairs.
 pub fn mask_groups(
     n: usize,
     from: usize,
     to: usize,
     mask: &dyn Fn(usize) -> bool,
     gap: usize,
-    max_groups: usize,
 ) -> Vec<(usize, usize)> {
     let mut out: Vec<(usize, usize)> = Vec::new();
     let Some((a, b)) = span(n, from, to) else {
@@ -74,20 +78,189 @@ pub fn mask_groups(
             Some((s, e)) if i - e <= gap => Some((s, i)),
             Some(g) => {
                 out.push(g);
-                if out.len() >= max_groups {
-                    return out;
-                }
                 Some((i, i))
             }
             None => Some((i, i)),
         };
     }
-    if let Some(g) = cur {
-        if out.len() < max_groups {
-            out.push(g);
-        }
-    }
+    out.extend(cur);
     out
+}
+
+/// Check a list of `where` tests (`key` is `where`).
+pub(super) fn check_tests(ts: &[Test], key: &str, usage: TestUse) -> Result<(), CheckError> {
+    for (i, t) in ts.iter().enumerate() {
+        t.check(&format!("{key}.{i}"), usage)?;
+    }
+    Ok(())
+}
+
+/// The net displacement a run must make: exactly one of `drop` or `rise`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetDef {
+    pub signal: String,
+    #[serde(default)]
+    pub drop: Option<ExprSrc>,
+    #[serde(default)]
+    pub rise: Option<ExprSrc>,
+}
+
+/// `run_start: {from, to, where, run: {signal, length, <bounds>}, net}` → see [`run_start`].
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunStart {
+    pub from: ExprSrc,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    #[serde(default, rename = "where")]
+    pub conds: Vec<Test>,
+    pub run: Test,
+    #[serde(default)]
+    pub net: Option<NetDef>,
+}
+
+impl Primitive for RunStart {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        let mut r = Refs::default()
+            .expr("from", &self.from)
+            .opt("to", &self.to)
+            .tests("where", &self.conds);
+        self.run.refs("run", &mut r);
+        if let Some(nd) = &self.net {
+            r = r
+                .signal("net.signal", &nd.signal)
+                .opt("net.drop", &nd.drop)
+                .opt("net.rise", &nd.rise);
+        }
+        r
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        check_tests(&self.conds, "where", TestUse::Frame)?;
+        self.run.check("run", TestUse::Run)?;
+        if let Some(nd) = &self.net {
+            if nd.drop.is_some() == nd.rise.is_some() {
+                return Err((
+                    "net".into(),
+                    "net needs exactly one of `drop` or `rise`".into(),
+                ));
+            }
+        }
+        Ok(())
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let a = cx.at(cx.num(&self.from)?);
+        let b = cx.bound(&self.to, cx.n)?;
+        let cs = resolve_all(cx, &self.conds)?;
+        let rc = self.run.resolve(cx)?;
+        let netv = match &self.net {
+            None => None,
+            Some(nd) => {
+                let x = cx.signal(&nd.signal)?;
+                let (dir, e) = match (&nd.drop, &nd.rise) {
+                    (Some(d), _) => (Net::Drop, d),
+                    (_, Some(r)) => (Net::Rise, r),
+                    _ => return Err(Stop::Fail("net has neither drop nor rise".into())),
+                };
+                Some((x, dir, cx.num(e)?))
+            }
+        };
+        let len = self.run.length.unwrap_or(1);
+        Ok(Val::Frame(run_start(
+            cx.n,
+            a,
+            b,
+            len,
+            &|i| all_at(&cs, i),
+            &|j| rc.at(j),
+            netv,
+        )))
+    }
+}
+
+/// `extremum_band: {signal, from, to, extremum: min|max, band}` → a number.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExtremumBand {
+    pub signal: String,
+    #[serde(default)]
+    pub from: Option<ExprSrc>,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    pub extremum: Extremum,
+    pub band: f64,
+}
+
+impl Primitive for ExtremumBand {
+    fn kind(&self) -> Kind {
+        Kind::Scalar
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .signal("signal", &self.signal)
+            .opt("from", &self.from)
+            .opt("to", &self.to)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let s = cx.signal(&self.signal)?;
+        let (a, b) = cx.range(&self.from, &self.to)?;
+        Ok(Val::Scalar(extremum_band(
+            s,
+            a,
+            b,
+            self.extremum,
+            self.band,
+        )))
+    }
+}
+
+/// `mask_groups: {from, to, where, gap}` → groups of frames where every test holds.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MaskGroups {
+    #[serde(default)]
+    pub from: Option<ExprSrc>,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    #[serde(rename = "where")]
+    pub conds: Vec<Test>,
+    pub gap: usize,
+}
+
+impl Primitive for MaskGroups {
+    fn kind(&self) -> Kind {
+        Kind::Groups
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .opt("from", &self.from)
+            .opt("to", &self.to)
+            .tests("where", &self.conds)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        if self.conds.is_empty() {
+            return Err((
+                "where".into(),
+                "mask_groups needs at least one condition".into(),
+            ));
+        }
+        check_tests(&self.conds, "where", TestUse::Frame)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let (a, b) = cx.range(&self.from, &self.to)?;
+        let cs = resolve_all(cx, &self.conds)?;
+        let n = cx.n;
+        let m = |i: usize| all_at(&cs, i);
+        cx.diag_series("mask", || {
+            (0..n)
+                .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
+                .collect()
+        });
+        Ok(Val::Groups(mask_groups(n, a, b, &m, self.gap)))
+    }
 }
 
 #[cfg(test)]
@@ -137,14 +310,13 @@ mod tests {
     fn groups_split_on_gap() {
         let m = [1, 1, 0, 0, 1, 0, 0, 0, 0, 1, 1];
         let mask = |i: usize| m[i] == 1;
-        assert_eq!(mask_groups(11, 0, 11, &mask, 3, 9), vec![(0, 4), (9, 10)]);
+        assert_eq!(mask_groups(11, 0, 11, &mask, 3), vec![(0, 4), (9, 10)]);
         assert_eq!(
-            mask_groups(11, 0, 11, &mask, 1, 9),
+            mask_groups(11, 0, 11, &mask, 1),
             vec![(0, 1), (4, 4), (9, 10)]
         );
-        assert_eq!(mask_groups(11, 0, 11, &mask, 1, 2), vec![(0, 1), (4, 4)]);
-        assert_eq!(mask_groups(11, 5, 11, &mask, 1, 9), vec![(9, 10)]);
-        assert!(mask_groups(11, 11, 11, &mask, 1, 9).is_empty());
-        assert!(mask_groups(11, 0, 11, &|_| false, 1, 9).is_empty());
+        assert_eq!(mask_groups(11, 5, 11, &mask, 1), vec![(9, 10)]);
+        assert!(mask_groups(11, 11, 11, &mask, 1).is_empty());
+        assert!(mask_groups(11, 0, 11, &|_| false, 1).is_empty());
     }
 }

@@ -1,30 +1,13 @@
-//! Picking one frame from a list or relative to other frames.
+//! Picking one frame: from a list, where activity stops, or from an expression.
 
-/// First element strictly greater than `after`.
-pub fn first_after(list: &[usize], after: usize) -> Option<usize> {
-    list.iter().copied().find(|&i| i > after)
-}
+use serde::Deserialize;
 
-/// The k-th element (0-based).
-pub fn nth(list: &[usize], k: usize) -> Option<usize> {
-    list.get(k).copied()
-}
+use super::{CheckError, Cx, Kind, Primitive, Refs, Stop, Val};
+use crate::label::expr::ExprSrc;
 
-/// `max(0, n - k)`; `None` for an empty episode.
-pub fn from_end(n: usize, k: usize) -> Option<usize> {
-    if n == 0 {
-        None
-    } else {
-        Some(n.saturating_sub(k))
-    }
-}
-
-/// `raw + add`, clamped into `[lo, hi]` (both inclusive). `None` when the clamp is empty.
-pub fn offset_clamped(raw: i64, add: i64, lo: i64, hi: i64) -> Option<i64> {
-    if lo > hi {
-        return None;
-    }
-    Some((raw + add).clamp(lo, hi))
+/// The first frame of `list` in `[from, to)`.
+pub fn first_in(list: &[usize], from: usize, to: usize) -> Option<usize> {
+    list.iter().copied().find(|&i| i >= from && i < to)
 }
 
 /// Activity stop before an anchor: the last `i` in `[max(after, anchor - width), anchor)` with
@@ -50,27 +33,115 @@ pub fn activity_stop(
         .unwrap_or(anchor)
 }
 
+/// `first_of: {list, from, to}` → the first frame of a list in `[from, to)`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FirstOf {
+    pub list: String,
+    #[serde(default)]
+    pub from: Option<ExprSrc>,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+}
+
+impl Primitive for FirstOf {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .list("list", &self.list)
+            .opt("from", &self.from)
+            .opt("to", &self.to)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let l = cx.inputs.frames(&self.list);
+        let (a, b) = cx.range(&self.from, &self.to)?;
+        Ok(Val::Frame(first_in(&l, a, b)))
+    }
+}
+
+/// `activity_stop: {signals, from, to, width, threshold}` → see [`activity_stop`] (`to` is the
+/// anchor the search runs back from).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActivityStop {
+    pub signals: Vec<String>,
+    pub from: ExprSrc,
+    pub to: ExprSrc,
+    pub width: usize,
+    pub threshold: f64,
+}
+
+impl Primitive for ActivityStop {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        let mut r = Refs::default()
+            .expr("from", &self.from)
+            .expr("to", &self.to);
+        for (i, s) in self.signals.iter().enumerate() {
+            r.signals.push((format!("signals.{i}"), s));
+        }
+        r
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        if self.signals.is_empty() {
+            return Err(("signals".into(), "needs at least one signal".into()));
+        }
+        Ok(())
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let mut ss = Vec::new();
+        let mut absent = Vec::new();
+        for s in &self.signals {
+            match cx.signal(s) {
+                Ok(x) => ss.push(x),
+                Err(_) => absent.push(s.clone()),
+            }
+        }
+        if !absent.is_empty() {
+            return Err(Stop::Absent(absent));
+        }
+        let to = cx.at(cx.num(&self.to)?);
+        let from = cx.at(cx.num(&self.from)?);
+        let n = cx.n;
+        Ok(Val::Frame(
+            Some(activity_stop(&ss, to, from, self.width, self.threshold)).filter(|&v| v < n),
+        ))
+    }
+}
+
+/// `frame: EXPR` → a frame computed by an expression (`closes[0]`, `max(n - 20, 0)`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(transparent)]
+pub struct FrameExpr(pub ExprSrc);
+
+impl Primitive for FrameExpr {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default().expr("", &self.0)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        Ok(Val::Frame(cx.frame_out(cx.inputs.num(&self.0))?))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn selection_basics() {
+    fn first_in_range() {
         let l = [3, 7, 9];
-        assert_eq!(first_after(&l, 3), Some(7)); // strictly after
-        assert_eq!(first_after(&l, 0), Some(3));
-        assert_eq!(first_after(&l, 9), None);
-        assert_eq!(first_after(&[], 0), None);
-        assert_eq!(nth(&l, 0), Some(3));
-        assert_eq!(nth(&l, 2), Some(9));
-        assert_eq!(nth(&l, 3), None);
-        assert_eq!(from_end(100, 20), Some(80));
-        assert_eq!(from_end(10, 20), Some(0));
-        assert_eq!(from_end(0, 20), None);
-        assert_eq!(offset_clamped(95, 30, 0, 99), Some(99));
-        assert_eq!(offset_clamped(10, 30, 0, 99), Some(40));
-        assert_eq!(offset_clamped(10, -30, 0, 99), Some(0));
-        assert_eq!(offset_clamped(10, 30, 5, 4), None);
+        assert_eq!(first_in(&l, 4, usize::MAX), Some(7));
+        assert_eq!(first_in(&l, 3, usize::MAX), Some(3)); // from is inclusive
+        assert_eq!(first_in(&l, 0, 3), None); // to is exclusive
+        assert_eq!(first_in(&l, 10, usize::MAX), None);
+        assert_eq!(first_in(&[], 0, usize::MAX), None);
     }
 
     #[test]

@@ -1,7 +1,15 @@
 //! Sliding-window statistics: the first window where every test passes.
 
+use serde::Deserialize;
+
+use super::runs::check_tests;
+use super::test::resolve_all;
+use super::{CheckError, Cx, Kind, Primitive, Refs, Stop, Test, TestUse, Val};
+use crate::label::expr::ExprSrc;
+
 /// A statistic over one window of a signal.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Stat {
     Mean,
     /// population standard deviation (numpy's default)
@@ -88,6 +96,100 @@ pub fn sliding_first(
 /// ("either sign", for angles near ±180°).
 pub fn in_band(v: f64, lo: f64, hi: f64, either_sign: bool) -> bool {
     (v >= lo && v <= hi) || (either_sign && v >= -hi && v <= -lo)
+}
+
+impl Stat {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stat::Mean => "mean",
+            Stat::Std => "std",
+            Stat::Min => "min",
+            Stat::Max => "max",
+            Stat::Range => "range",
+            Stat::CountPositive => "count_positive",
+            Stat::FracPositive => "frac_positive",
+        }
+    }
+}
+
+/// `sliding_window: {from, to, width, tests}` → the first window start in `[from, to)` where
+/// every test holds on its statistic.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlidingWindow {
+    #[serde(default)]
+    pub from: Option<ExprSrc>,
+    #[serde(default)]
+    pub to: Option<ExprSrc>,
+    pub width: usize,
+    pub tests: Vec<Test>,
+}
+
+impl Primitive for SlidingWindow {
+    fn kind(&self) -> Kind {
+        Kind::Frame
+    }
+    fn refs(&self) -> Refs<'_> {
+        Refs::default()
+            .opt("from", &self.from)
+            .opt("to", &self.to)
+            .tests("tests", &self.tests)
+    }
+    fn check(&self) -> Result<(), CheckError> {
+        if self.width == 0 {
+            return Err(("width".into(), "width must be at least 1".into()));
+        }
+        if self.tests.is_empty() {
+            return Err((
+                "tests".into(),
+                "a sliding window needs at least one test".into(),
+            ));
+        }
+        check_tests(&self.tests, "tests", TestUse::Window)
+    }
+    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+        let (n, width) = (cx.n, self.width);
+        if n < width {
+            return Err(Stop::TooShort {
+                needed: width,
+                what: format!("the {width}-frame window of step `{}`", cx.step),
+            });
+        }
+        let (a, b) = cx.range(&self.from, &self.to)?;
+        let rs = resolve_all(cx, &self.tests)?;
+        let preds: Vec<Box<dyn Fn(f64) -> bool + '_>> = rs
+            .iter()
+            .map(|r| Box::new(move |v: f64| r.holds(v)) as Box<dyn Fn(f64) -> bool>)
+            .collect();
+        let tests_v: Vec<WindowTest> = rs
+            .iter()
+            .zip(&preds)
+            .map(|(r, p)| WindowTest {
+                sig: r.sig,
+                stat: r.stat.unwrap_or(Stat::Mean),
+                pred: p.as_ref(),
+            })
+            .collect();
+        let found = sliding_first(n, a, b, width, &tests_v);
+        if cx.diag.is_some() {
+            for (i, (t, r)) in self.tests.iter().zip(&rs).enumerate() {
+                let st = r.stat.unwrap_or(Stat::Mean);
+                let sig = r.sig;
+                cx.diag_series(&format!("tests.{i}.{}({})", st.as_str(), t.signal), || {
+                    (0..n)
+                        .map(|f| {
+                            if f >= a && f < b {
+                                window_stat(sig, f, width, st)
+                            } else {
+                                f64::NAN
+                            }
+                        })
+                        .collect()
+                });
+            }
+        }
+        Ok(Val::Frame(found))
+    }
 }
 
 #[cfg(test)]
