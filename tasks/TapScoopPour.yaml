@@ -20,7 +20,16 @@ params:
   tf: 50                # --transition-forward
   tap_back: -5          # MEM10_TAP_BACK (--tap-back)
   tap_forward: 31       # MEM10_TAP_FORWARD (--tap-forward)
-  close_threshold: 0.25 # GRIPPER_CLOSED_THRESHOLD
+  # tunable: `unimem label --fit MARKS` may move these within their range (docs/labeling.md)
+  close_threshold: {value: 0.25, tunable: {min: 0.05, max: 0.75, step: 0.05}}   # GRIPPER_CLOSED_THRESHOLD
+  plateau_length: {value: 60, tunable: {min: 10, max: 120, step: 10}}
+  plateau_tol: {value: 0.01, tunable: {min: 0, max: 0.1, step: 0.005}}
+  pitch_width: {value: 5, tunable: {min: 1, max: 15, step: 2}}
+  scoop_width: {value: 40, tunable: {min: 20, max: 60, step: 5}}   # SCOOP_DETECT_WINDOW
+  roll_std_max: {value: 5, tunable: {min: 1, max: 15, step: 1}}
+  yaw_std_max: {value: 5, tunable: {min: 1, max: 15, step: 1}}
+  scoop_z_max: {value: 255, tunable: {min: 220, max: 300, step: 5}}
+  scoop_rising: {value: 24, tunable: {min: 10, max: 40, step: 2}}   # 60 % of the 40-frame window
   scoop_anchor: 30      # MEM10_SCOOP_ANCHOR_OFFSET
 events:
   - {id: 0, name: tap, phrase: human tap}
@@ -38,22 +47,22 @@ steps:
   grab_close:
     first_of: {list: closes, from: tap + 1}
   grab:
-    plateau: {signal: grip, from: grab_close, length: 60, tol: 0.01}
+    plateau: {signal: grip, from: grab_close, length: plateau_length, tol: plateau_tol}
   pitch_smooth:
-    smooth: {signal: pitch, width: 5}
+    smooth: {signal: pitch, width: pitch_width}
   dpitch:
     velocity: {signal: pitch_smooth}
   scoop_window:                     # SCOOP_DETECT_WINDOW = 40
     sliding_window:
       from: grab + 10
       to: max(grab + 11, n - 45)
-      width: 40
+      width: scoop_width
       tests:
-        - {signal: roll, stat: std, le: 5}
+        - {signal: roll, stat: std, le: roll_std_max}
         - {signal: roll, stat: mean, within: [160, 200], either_sign: true}
-        - {signal: yaw, stat: std, le: 5}
-        - {signal: z, stat: mean, le: 255}
-        - {signal: dpitch, stat: count_positive, ge: 24}   # 60 % of 40
+        - {signal: yaw, stat: std, le: yaw_std_max}
+        - {signal: z, stat: mean, le: scoop_z_max}
+        - {signal: dpitch, stat: count_positive, ge: scoop_rising}
   scoop:
     frame: min(scoop_window + scoop_anchor, n - 1)
   pour:

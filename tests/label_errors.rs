@@ -22,9 +22,10 @@ fn pos_of(text: &str, needle: &str) -> (usize, usize) {
 
 #[test]
 fn typo_in_a_key_gives_line_and_column() {
-    let text = task_text("TapScoopPour").replace("      width: 40", "      widht: 40");
+    let text =
+        task_text("TapScoopPour").replace("      width: scoop_width", "      widht: scoop_width");
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    let line = line_of(&text, "widht: 40");
+    let line = line_of(&text, "widht: scoop_width");
     assert_eq!(e.line, line, "{e}");
     assert_eq!(e.column, 7, "{e}");
     let s = e.to_string();
@@ -41,8 +42,8 @@ fn typo_in_a_key_gives_line_and_column() {
 #[test]
 fn typo_in_a_signal_name_points_at_the_key() {
     let text = task_text("TapScoopPour").replace(
-        "{signal: yaw, stat: std, le: 5}",
-        "{signal: yaww, stat: std, le: 5}",
+        "{signal: yaw, stat: std, le: yaw_std_max}",
+        "{signal: yaww, stat: std, le: yaw_std_max}",
     );
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
     assert_eq!(e.line, line_of(&text, "signal: yaww"), "{e}");
@@ -243,20 +244,36 @@ fn unknown_event_cycle_and_bad_parameter() {
         format!("tasks/TapScoopPour.yaml:{line}:3: {}", e.message)
     );
 
-    let text = task_text("TapScoopPour").replace("      width: 40", "      width: 0");
+    let text = task_text("TapScoopPour").replace("      width: scoop_width", "      width: 0");
     let e = parse_task(&text, "TapScoopPour").unwrap_err();
     assert_eq!((e.line, e.column), pos_of(&text, "width: 0"), "{e}");
-    assert!(e.message.contains("width must be at least 1"), "{e}");
-
-    let text = task_text("TapScoopPour").replace("      width: 40", "      width: -4");
-    let e = parse_task(&text, "TapScoopPour").unwrap_err();
-    // serde points at the value
-    let (line, col) = pos_of(&text, "width: -4");
-    assert_eq!((e.line, e.column), (line, col + "width: ".len()), "{e}");
-    assert_eq!(
-        e.message,
-        "steps.scoop_window.sliding_window.width: invalid type: integer `-4`, expected usize"
+    assert!(
+        e.message
+            .contains("width must be a whole number of frames, at least 1 (got 0)"),
+        "{e}"
     );
+
+    let text = task_text("TapScoopPour").replace("      width: scoop_width", "      width: -4");
+    let e = parse_task(&text, "TapScoopPour").unwrap_err();
+    assert_eq!((e.line, e.column), pos_of(&text, "width: -4"), "{e}");
+    assert!(e.message.contains("(got -4)"), "{e}");
+
+    // a tunable parameter set outside its range, and a range that is empty
+    let e = task("TapScoopPour")
+        .configure(None, &[("close_threshold".into(), "0.9".into())])
+        .unwrap_err();
+    assert!(
+        e.message
+            .contains("value 0.9 is outside its tunable range [0.05, 0.75]"),
+        "{e}"
+    );
+    let text = task_text("TapScoopPour").replace(
+        "tunable: {min: 220, max: 300, step: 5}",
+        "tunable: {min: 300, max: 220, step: 5}",
+    );
+    let e = parse_task(&text, "TapScoopPour").unwrap_err();
+    assert_eq!(e.line, line_of(&text, "min: 300, max: 220"), "{e}");
+    assert!(e.message.contains("range [300, 220] is empty"), "{e}");
 
     let e = task("TapScoopPour")
         .configure(Some("papr"), &[])

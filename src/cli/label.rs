@@ -13,7 +13,8 @@ unimem label --task TapScoopPour                       # bundled xArm sample -> 
 unimem label --task UpDown --dataset data-samples/panda_sim_v30 --truth data-samples/panda_sim_v30/true_events.json\n  \
 unimem label --task TapScoopPour --profile paper       # the paper's -5/+20 windows\n  \
 unimem label --task TapScoopPour --check               # validate the rule file (and labeler) only\n  \
-unimem label --list                                    # tasks and labelers available\n\n\
+unimem label --list                                    # tasks and labelers available\n  \
+unimem label --task TapScoopPour --fit marks.json --out tasks/TapScoopPour.fitted.yaml   # fit tunable params to marks\n\n\
 The output is a LeRobot dataset of the input's version with two new per-frame columns (event id, -1 = null, \
 and the History string) plus meta/events.jsonl (event, phrase, trigger frame, window per episode). \
 Rules live in tasks/<Task>.yaml and robot signal maps in labelers/<robot>.yaml: see docs/labeling.md.")]
@@ -32,9 +33,19 @@ pub struct LabelArgs {
     /// Override a task parameter, e.g. --set tb=5 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    /// Output folder. Default: out/labeled/<dataset folder name>.
+    /// Output folder. Default: out/labeled/<dataset folder name>. With --fit: the fitted task
+    /// file (default tasks/<TASK>.fitted.yaml).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Fit the task's tunable parameters (`name: {value: X, tunable: {min, max, step}}`) to the
+    /// event frames in this marks file (the --truth layout, e.g. made with `unimem mark`):
+    /// prints per-event agreement before and after, leave-one-episode-out checks and events no
+    /// setting can reach, and writes the fitted task file with each changed value commented.
+    #[arg(long, value_name = "MARKS", conflicts_with_all = ["truth", "check"])]
+    pub fit: Option<PathBuf>,
+    /// Seed of --fit's random restarts (the search is deterministic for a seed).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
     /// Replace an existing output folder.
     #[arg(long)]
     pub overwrite: bool,
@@ -136,6 +147,10 @@ pub fn run(a: LabelArgs) -> Result<()> {
         return Ok(());
     }
 
+    if let Some(marks) = &a.fit {
+        return fit(&a, &task, &ds, &labeler, marks, &tasks_dir);
+    }
+
     let n = ds.num_episodes();
     let episodes = match (&a.episodes, &a.shard) {
         (Some(_), Some(_)) => anyhow::bail!("give --episodes or --shard, not both"),
@@ -197,6 +212,58 @@ pub fn run(a: LabelArgs) -> Result<()> {
             w.frames,
             w.new_features.join(", ")
         )?;
+    }
+    Ok(())
+}
+
+fn fit(
+    a: &LabelArgs,
+    task: &label::Task,
+    ds: &Dataset,
+    labeler: &label::Labeler,
+    marks: &std::path::Path,
+    tasks_dir: &std::path::Path,
+) -> Result<()> {
+    let mut o = super::stdout();
+    let truth = label::fit::load_marks(marks, task)?;
+    let eps: Vec<i64> = truth.episodes.iter().map(|e| e.episode_index).collect();
+    let signals = run::episode_signals(ds, task, labeler, &eps)?;
+    let opts = label::fit::FitOptions {
+        tolerance: a.tolerance,
+        seed: a.seed,
+        ..Default::default()
+    };
+    let report = label::fit::fit(
+        task,
+        label::fit::Marked {
+            truth: &truth,
+            signals: &signals,
+        },
+        &opts,
+    )?;
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| tasks_dir.join(format!("{}.fitted.yaml", task.name)));
+    let text = std::fs::read_to_string(&task.path)
+        .with_context(|| format!("reading {}", task.path.display()))?;
+    let fitted = report.fitted_text(task, &text)?;
+    // the written file must load and give the fitted values back
+    let check = label::Task::parse(&fitted, &out)?;
+    for c in &report.changes {
+        anyhow::ensure!(
+            check.numbers.get(&c.name) == Some(&c.now),
+            "internal: the fitted file does not hold {} = {}",
+            c.name,
+            c.now
+        );
+    }
+    crate::util::atomic::write_file(&out, fitted.as_bytes())?;
+    if a.json {
+        writeln!(o, "{}", serde_json::to_string_pretty(&report)?)?;
+    } else {
+        write!(o, "{}", report.text())?;
+        writeln!(o, "wrote {}", out.display())?;
     }
     Ok(())
 }

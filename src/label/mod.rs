@@ -7,6 +7,7 @@
 pub mod engine;
 pub mod eval;
 pub mod expr;
+pub mod fit;
 pub mod history;
 pub mod locate;
 pub mod primitives;

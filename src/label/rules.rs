@@ -12,12 +12,43 @@ pub use super::primitives::{Kind, StepDef};
 use super::primitives::{Test, TestUse, RETIRED, RETIRED_KEYS};
 use super::signals::{Labeler, UNITS};
 
-/// A task parameter: numbers feed expressions, strings fill `{name}` in event names.
+/// A task parameter: numbers feed expressions, strings fill `{name}` in event names. A number
+/// written `{value: 255, tunable: {min: 240, max: 280}}` may be fitted to marks
+/// (`unimem label --fit`).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(untagged)]
 pub enum Param {
     Num(f64),
     Text(String),
+    Tunable(TunableParam),
+}
+
+impl Param {
+    pub fn number(&self) -> Option<f64> {
+        match self {
+            Param::Num(v) => Some(*v),
+            Param::Tunable(t) => Some(t.value),
+            Param::Text(_) => None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TunableParam {
+    pub value: f64,
+    pub tunable: Range,
+}
+
+/// The values `--fit` may try: `[min, max]`, every `step` (default: 1 for whole numbers,
+/// else a twentieth of the range).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Range {
+    pub min: f64,
+    pub max: f64,
+    #[serde(default)]
+    pub step: Option<f64>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -226,7 +257,8 @@ impl Task {
         let text = std::fs::read_to_string(path).map_err(|e| RuleError::io(path, &e))?;
         let t = Task::parse(&text, path)?;
         let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-        if t.name != stem {
+        // `T.fitted.yaml` (what `--fit` writes) holds task T too
+        if t.name != stem && !stem.starts_with(&format!("{}.", t.name)) {
             return Err(t.err(
                 &["task"],
                 format!(
@@ -296,12 +328,21 @@ impl Task {
                 ));
             };
             let new = match old {
-                Param::Num(_) => Param::Num(v.parse().map_err(|_| {
-                    err(
-                        &["params", k],
-                        format!("parameter `{k}` is a number, got `{v}`"),
-                    )
-                })?),
+                Param::Num(_) | Param::Tunable(_) => {
+                    let x: f64 = v.parse().map_err(|_| {
+                        err(
+                            &["params", k],
+                            format!("parameter `{k}` is a number, got `{v}`"),
+                        )
+                    })?;
+                    match old {
+                        Param::Tunable(t) => Param::Tunable(TunableParam {
+                            value: x,
+                            tunable: t.tunable.clone(),
+                        }),
+                        _ => Param::Num(x),
+                    }
+                }
                 Param::Text(_) => Param::Text(v.clone()),
             };
             file.params.insert(k.clone(), new);
@@ -383,8 +424,26 @@ impl Task {
                     format!("parameter name `{k}` clashes with a reserved word, signal or step"),
                 ));
             }
-            if let Param::Num(x) = v {
-                self.numbers.insert(k.clone(), *x);
+            if let Param::Tunable(t) = v {
+                let r = &t.tunable;
+                let bad = if r.min > r.max {
+                    Some(format!("tunable range [{}, {}] is empty", r.min, r.max))
+                } else if t.value < r.min || t.value > r.max {
+                    Some(format!(
+                        "value {} is outside its tunable range [{}, {}]",
+                        t.value, r.min, r.max
+                    ))
+                } else if r.step.is_some_and(|st| st <= 0.0 || st.is_nan()) {
+                    Some("tunable step must be > 0".to_string())
+                } else {
+                    None
+                };
+                if let Some(m) = bad {
+                    return Err(self.err(&["params", k], format!("parameter `{k}`: {m}")));
+                }
+            }
+            if let Some(x) = v.number() {
+                self.numbers.insert(k.clone(), x);
             }
         }
         for k in f.steps.keys() {
@@ -1208,7 +1267,9 @@ pub fn template(s: &str, params: &BTreeMap<String, Param>) -> Result<String, Str
         let key = &rest[i + 1..j];
         match params.get(key) {
             Some(Param::Text(v)) => out.push_str(v),
-            Some(Param::Num(v)) => out.push_str(&v.to_string()),
+            Some(p @ (Param::Num(_) | Param::Tunable(_))) => {
+                out.push_str(&p.number().unwrap_or_default().to_string())
+            }
             None => return Err(format!("`{{{key}}}` in `{s}` is not a parameter")),
         }
         rest = &rest[j + 1..];

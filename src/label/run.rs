@@ -4,12 +4,12 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 
 use super::{
     label_episode, summary, EpisodeLabels, LabelError, LabelOptions, Labeler, Outcome, RawColumn,
-    RawEpisode, Task,
+    RawEpisode, Signals, Task,
 };
 use crate::dataset::{
     write_dataset, ColumnData, Dataset, Episode, NewColumn, WriteOptions, WriteSummary,
@@ -74,6 +74,43 @@ pub fn raw_episode(ep: &Episode, fps: f64, columns: &[String]) -> Result<RawEpis
         len: ep.len(),
         columns: out,
     })
+}
+
+/// The task's signals for some episodes (by episode index), as the engine sees them.
+pub fn episode_signals(
+    ds: &Dataset,
+    task: &Task,
+    labeler: &Labeler,
+    episodes: &[i64],
+) -> Result<Vec<Signals>> {
+    task.check_labeler(labeler)?;
+    let present = feature_names(ds);
+    let wanted: Vec<String> = labeler
+        .columns(Some(&task.signal_names()))
+        .into_iter()
+        .filter(|c| present.contains(c))
+        .collect();
+    let cols: Vec<&str> = wanted.iter().map(String::as_str).collect();
+    let fps = ds.meta.info.fps;
+    let n = ds.num_episodes();
+    let need = task.signal_names();
+    episodes
+        .par_iter()
+        .map(|&e| {
+            let i = usize::try_from(e)
+                .ok()
+                .filter(|&i| i < n)
+                .with_context(|| {
+                    format!(
+                        "episode {e}: the dataset {} has episodes 0..{n}",
+                        ds.root().display()
+                    )
+                })?;
+            let ep = ds.read_episode_columns(i, Some(&cols))?;
+            let raw = raw_episode(&ep, fps, &wanted)?;
+            Ok(labeler.extract(&raw, Some(&need))?)
+        })
+        .collect()
 }
 
 /// Labels `ds` with `task` through `labeler`; writes the labeled copy when `opts.out` is set.

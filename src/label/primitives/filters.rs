@@ -2,7 +2,8 @@
 
 use serde::Deserialize;
 
-use super::{CheckError, Cx, Kind, Primitive, Refs, Stop, Val};
+use super::{check_count, CheckError, Cx, Kind, Primitive, Refs, Stop, Val};
+use crate::label::expr::ExprSrc;
 
 /// Centred box filter of width `w` (>= 1): the signal is edge-replicated by `w/2` on each
 /// side, filtered "valid", and truncated to the input length. Matches
@@ -49,7 +50,7 @@ pub fn velocity(sig: &[f64]) -> Vec<f64> {
 #[serde(deny_unknown_fields)]
 pub struct Smooth {
     pub signal: String,
-    pub width: usize,
+    pub width: ExprSrc,
 }
 
 impl Primitive for Smooth {
@@ -57,16 +58,16 @@ impl Primitive for Smooth {
         Kind::Series
     }
     fn refs(&self) -> Refs<'_> {
-        Refs::default().signal("signal", &self.signal)
+        Refs::default()
+            .signal("signal", &self.signal)
+            .expr("width", &self.width)
     }
     fn check(&self) -> Result<(), CheckError> {
-        if self.width == 0 {
-            return Err(("width".into(), "width must be at least 1".into()));
-        }
-        Ok(())
+        check_count(&self.width, "width")
     }
     fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
-        Ok(Val::Series(smooth(cx.signal(&self.signal)?, self.width)))
+        let w = cx.count(&self.width, "width")?;
+        Ok(Val::Series(smooth(cx.signal(&self.signal)?, w)))
     }
 }
 

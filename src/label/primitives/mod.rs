@@ -159,6 +159,26 @@ impl<'a> Cx<'a> {
         }
     }
 
+    /// A whole number of frames, at least 1 (a width, a length, a gap of 1 or more).
+    pub fn count(&self, e: &ExprSrc, key: &str) -> Result<usize, Stop> {
+        let v = self.num(e)?;
+        if v.fract() != 0.0 || v < 1.0 {
+            return Err(Stop::Fail(format!(
+                "`{key}` is {v}: it must be a whole number of frames, at least 1"
+            )));
+        }
+        Ok(v as usize)
+    }
+
+    /// A number that must not be negative (a tolerance, a gap).
+    pub fn non_negative(&self, e: &ExprSrc, key: &str) -> Result<f64, Stop> {
+        let v = self.num(e)?;
+        if v < 0.0 {
+            return Err(Stop::Fail(format!("`{key}` is {v}: it must be >= 0")));
+        }
+        Ok(v)
+    }
+
     pub fn warn(&mut self, msg: String) {
         self.warnings.push(msg);
     }
@@ -205,6 +225,34 @@ impl<'a> Refs<'a> {
             t.refs(&format!("{key}.{i}"), &mut self);
         }
         self
+    }
+}
+
+/// A literal number (not an expression), for load-time range checks; expressions are checked
+/// when they are evaluated.
+pub fn literal(e: &ExprSrc) -> Option<f64> {
+    match e {
+        ExprSrc::Num(v) => Some(*v),
+        ExprSrc::Text(t) => t.trim().parse().ok(),
+    }
+}
+
+/// Load-time check of a literal count (width, length): a whole number, at least 1.
+pub fn check_count(e: &ExprSrc, key: &str) -> Result<(), CheckError> {
+    match literal(e) {
+        Some(v) if v.fract() != 0.0 || v < 1.0 => Err((
+            key.to_string(),
+            format!("{key} must be a whole number of frames, at least 1 (got {v})"),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// Load-time check of a literal number that must not be negative.
+pub fn check_non_negative(e: &ExprSrc, key: &str) -> Result<(), CheckError> {
+    match literal(e) {
+        Some(v) if v < 0.0 => Err((key.to_string(), format!("{key} must be >= 0"))),
+        _ => Ok(()),
     }
 }
 

@@ -2,7 +2,9 @@
 
 use serde::Deserialize;
 
-use super::{span, CheckError, Cx, Kind, Primitive, Refs, Stop, Val};
+use super::{
+    check_count, check_non_negative, span, CheckError, Cx, Kind, Primitive, Refs, Stop, Val,
+};
 use crate::label::expr::ExprSrc;
 
 /// Fully-closed plateau after a close crossing `c`: `p = max(sig[c .. c+len))`, then the first
@@ -47,8 +49,8 @@ pub fn lift_apex(v: &[f64], from: usize, to: usize) -> Option<usize> {
 pub struct Plateau {
     pub signal: String,
     pub from: ExprSrc,
-    pub length: usize,
-    pub tol: f64,
+    pub length: ExprSrc,
+    pub tol: ExprSrc,
 }
 
 impl Primitive for Plateau {
@@ -59,20 +61,19 @@ impl Primitive for Plateau {
         Refs::default()
             .signal("signal", &self.signal)
             .expr("from", &self.from)
+            .expr("length", &self.length)
+            .expr("tol", &self.tol)
     }
     fn check(&self) -> Result<(), CheckError> {
-        if self.length == 0 {
-            return Err(("length".into(), "length must be at least 1".into()));
-        }
-        if self.tol < 0.0 {
-            return Err(("tol".into(), "tol must be >= 0".into()));
-        }
-        Ok(())
+        check_count(&self.length, "length")?;
+        check_non_negative(&self.tol, "tol")
     }
     fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
         let s = cx.signal(&self.signal)?;
         let c = cx.at(cx.num(&self.from)?);
-        Ok(Val::Frame(plateau(s, c, self.length, self.tol)))
+        let len = cx.count(&self.length, "length")?;
+        let tol = cx.non_negative(&self.tol, "tol")?;
+        Ok(Val::Frame(plateau(s, c, len, tol)))
     }
 }
 

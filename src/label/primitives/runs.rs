@@ -168,7 +168,10 @@ impl Primitive for RunStart {
                 Some((x, dir, cx.num(e)?))
             }
         };
-        let len = self.run.length.unwrap_or(1);
+        let len = match &self.run.length {
+            Some(l) => cx.count(l, "run.length")?,
+            None => return Err(Stop::Fail("run has no length".into())),
+        };
         Ok(Val::Frame(run_start(
             cx.n,
             a,
@@ -191,7 +194,7 @@ pub struct ExtremumBand {
     #[serde(default)]
     pub to: Option<ExprSrc>,
     pub extremum: Extremum,
-    pub band: f64,
+    pub band: ExprSrc,
 }
 
 impl Primitive for ExtremumBand {
@@ -203,17 +206,13 @@ impl Primitive for ExtremumBand {
             .signal("signal", &self.signal)
             .opt("from", &self.from)
             .opt("to", &self.to)
+            .expr("band", &self.band)
     }
     fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
         let s = cx.signal(&self.signal)?;
         let (a, b) = cx.range(&self.from, &self.to)?;
-        Ok(Val::Scalar(extremum_band(
-            s,
-            a,
-            b,
-            self.extremum,
-            self.band,
-        )))
+        let band = cx.num(&self.band)?;
+        Ok(Val::Scalar(extremum_band(s, a, b, self.extremum, band)))
     }
 }
 
@@ -227,7 +226,8 @@ pub struct MaskGroups {
     pub to: Option<ExprSrc>,
     #[serde(rename = "where")]
     pub conds: Vec<Test>,
-    pub gap: usize,
+    /// frames between members of one group, at most
+    pub gap: ExprSrc,
 }
 
 impl Primitive for MaskGroups {
@@ -238,6 +238,7 @@ impl Primitive for MaskGroups {
         Refs::default()
             .opt("from", &self.from)
             .opt("to", &self.to)
+            .expr("gap", &self.gap)
             .tests("where", &self.conds)
     }
     fn check(&self) -> Result<(), CheckError> {
@@ -247,10 +248,12 @@ impl Primitive for MaskGroups {
                 "mask_groups needs at least one condition".into(),
             ));
         }
+        super::check_non_negative(&self.gap, "gap")?;
         check_tests(&self.conds, "where", TestUse::Frame)
     }
     fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
         let (a, b) = cx.range(&self.from, &self.to)?;
+        let gap = cx.non_negative(&self.gap, "gap")?.floor() as usize;
         let cs = resolve_all(cx, &self.conds)?;
         let n = cx.n;
         let m = |i: usize| all_at(&cs, i);
@@ -259,7 +262,7 @@ impl Primitive for MaskGroups {
                 .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
                 .collect()
         });
-        Ok(Val::Groups(mask_groups(n, a, b, &m, self.gap)))
+        Ok(Val::Groups(mask_groups(n, a, b, &m, gap)))
     }
 }
 

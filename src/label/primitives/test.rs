@@ -17,7 +17,7 @@ pub struct Test {
     pub stat: Option<Stat>,
     /// frames the run lasts (`run` only)
     #[serde(default)]
-    pub length: Option<usize>,
+    pub length: Option<ExprSrc>,
     /// test `|value|`
     #[serde(default)]
     pub abs: bool,
@@ -81,6 +81,9 @@ impl Test {
         if let Some(e) = &self.relative_to {
             r.exprs.push((format!("{key}.relative_to"), e));
         }
+        if let Some(e) = &self.length {
+            r.exprs.push((format!("{key}.length"), e));
+        }
         for (k, e) in [
             ("lt", &self.lt),
             ("le", &self.le),
@@ -128,9 +131,17 @@ impl Test {
             }
             _ => {}
         }
-        match (usage, self.length) {
+        match (usage, &self.length) {
             (TestUse::Run, None) => return bad(format!("{what} needs `length` (frames)")),
-            (TestUse::Run, Some(0)) => return bad("run length must be at least 1".into()),
+            (TestUse::Run, Some(l)) => {
+                if let Some(v) = super::literal(l) {
+                    if v.fract() != 0.0 || v < 1.0 {
+                        return bad(format!(
+                            "run length must be a whole number of frames, at least 1 (got {v})"
+                        ));
+                    }
+                }
+            }
             (TestUse::Frame | TestUse::Window, Some(_)) => {
                 return bad(format!("{what}: `length` belongs to a run only"))
             }

@@ -4,7 +4,7 @@ use serde::Deserialize;
 
 use super::runs::check_tests;
 use super::test::resolve_all;
-use super::{CheckError, Cx, Kind, Primitive, Refs, Stop, Test, TestUse, Val};
+use super::{check_count, CheckError, Cx, Kind, Primitive, Refs, Stop, Test, TestUse, Val};
 use crate::label::expr::ExprSrc;
 
 /// A statistic over one window of a signal.
@@ -121,7 +121,7 @@ pub struct SlidingWindow {
     pub from: Option<ExprSrc>,
     #[serde(default)]
     pub to: Option<ExprSrc>,
-    pub width: usize,
+    pub width: ExprSrc,
     pub tests: Vec<Test>,
 }
 
@@ -133,12 +133,11 @@ impl Primitive for SlidingWindow {
         Refs::default()
             .opt("from", &self.from)
             .opt("to", &self.to)
+            .expr("width", &self.width)
             .tests("tests", &self.tests)
     }
     fn check(&self) -> Result<(), CheckError> {
-        if self.width == 0 {
-            return Err(("width".into(), "width must be at least 1".into()));
-        }
+        check_count(&self.width, "width")?;
         if self.tests.is_empty() {
             return Err((
                 "tests".into(),
@@ -148,7 +147,7 @@ impl Primitive for SlidingWindow {
         check_tests(&self.tests, "tests", TestUse::Window)
     }
     fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
-        let (n, width) = (cx.n, self.width);
+        let (n, width) = (cx.n, cx.count(&self.width, "width")?);
         if n < width {
             return Err(Stop::TooShort {
                 needed: width,
