@@ -8,5 +8,7 @@ export UNIMEM_XARM_PYTHON="${UNIMEM_XARM_PYTHON:-$UNIMEM_PYTHON}"
 cargo test --locked -q -- --test-threads 2 "$@"
 # The Python tools (the writer client of `unimem import`, data-samples generator, lerobot-style checker) have their own suite.
 "$UNIMEM_PYTHON" tests/py/test_py_tools.py
+# The `unimem mark` page in headless chromium, driven by playwright (skipped, saying so, where chromium is absent).
+"$UNIMEM_PYTHON" tests/py/test_mark_page.py
 # The robosuite tasks, demonstrators, scoring and harness (headless MuJoCo on EGL).
 (cd sim && MUJOCO_GL="${MUJOCO_GL:-egl}" .venv/bin/python -m pytest -q -p no:cacheprovider tests)

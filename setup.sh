@@ -8,8 +8,9 @@ cd "$(dirname "$0")"
 install_only=0
 [[ "${1:-}" == "--install-only" ]] && install_only=1
 
-# Debian packages: FFmpeg dev libraries (video decoding), clang for bindgen, ffmpeg CLI for test videos.
-pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libswscale-dev libavutil-dev ffmpeg libegl1 libegl-mesa0)
+# Debian packages: FFmpeg dev libraries (video decoding), clang for bindgen, ffmpeg CLI for test videos,
+# chromium for the browser test of the `unimem mark` page (playwright drives it; its own browser download is not used).
+pkgs=(pkg-config clang libclang-dev libavcodec-dev libavformat-dev libswscale-dev libavutil-dev ffmpeg libegl1 libegl-mesa0 chromium)
 missing=()
 for p in "${pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
 if ((${#missing[@]})); then
@@ -19,12 +20,12 @@ if ((${#missing[@]})); then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
 fi
 
-# Python peers used by the tests (pyarrow + PyAV read what unimem writes, as lerobot does).
+# Python peers used by the tests (pyarrow + PyAV read what unimem writes, as lerobot does; playwright drives chromium).
 if [[ ! -x .venv/bin/python ]]; then
   echo "==> python venv .venv"
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import numpy, pyarrow, av" 2>/dev/null || [[ tests/py/requirements.txt -nt .venv/.installed ]]; then
+if ! .venv/bin/python -c "import numpy, pyarrow, av, playwright" 2>/dev/null || [[ tests/py/requirements.txt -nt .venv/.installed ]]; then
   .venv/bin/pip install -q --disable-pip-version-check -r tests/py/requirements.txt
   touch .venv/.installed
 fi

@@ -13,6 +13,7 @@ mod import;
 mod infer;
 mod info;
 mod label;
+mod mark;
 pub mod samples;
 mod sim;
 mod stats;
@@ -28,7 +29,7 @@ pub mod xarm;
     about = "Memory for vision-language-action policies: label LeRobot data, check it, train, deploy",
     long_about = "unimem runs the UniMem pipeline on LeRobot datasets (v2.1 and v3.0).\n\n\
 Every command takes the dataset as --dataset DIR and defaults to the bundled data-samples.\n\n\
-Start with:\n  unimem info             what is in a dataset\n  unimem import           a new dataset from raw episodes (what the sim recorder writes)\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem verify           a Rerun recording of the labels to check them\n  unimem train --config configs/tiny-cpu.yaml   fine-tune (LoRA) with the event head and keyframe memory\n  unimem export / serve / deploy                bundle the model, serve openpi clients, run a robot"
+Start with:\n  unimem info             what is in a dataset\n  unimem import           a new dataset from raw episodes (what the sim recorder writes)\n  unimem stats            normalization stats from parquet, no video decoding\n  unimem label --task T   detect task events and write a labeled dataset\n  unimem mark --task T    mark true event frames in a local web page (to score and fit the rules)\n  unimem verify           a Rerun recording of the labels to check them\n  unimem train --config configs/tiny-cpu.yaml   fine-tune (LoRA) with the event head and keyframe memory\n  unimem export / serve / deploy                bundle the model, serve openpi clients, run a robot"
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -45,6 +46,8 @@ pub enum Command {
     Stats(stats::StatsArgs),
     /// Label task events with declarative rules and write a labeled LeRobot dataset.
     Label(label::LabelArgs),
+    /// Serve a local page to mark where events really happen (video, signals, rule detections), for fitting the rules.
+    Mark(mark::MarkArgs),
     /// Write a Rerun recording of a labeled dataset (cameras, signals, events, History) to check the labels.
     Verify(verify::VerifyArgs),
     /// Training samples of a labeled dataset: counts per event and mode, decisive share, History strings, contact sheet, loader benchmark.
@@ -140,6 +143,7 @@ pub fn main() -> ExitCode {
         Command::Stats(a) => stats::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Label(a) => label::run(a),
+        Command::Mark(a) => mark::run(a),
         Command::Infer(a) => infer::run(a),
         Command::Tokenizer(a) => tokenizer::run(a),
         Command::Train(a) => train::run(a),

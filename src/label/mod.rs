@@ -10,6 +10,7 @@ pub mod expr;
 pub mod fit;
 pub mod history;
 pub mod locate;
+pub mod mark;
 pub mod primitives;
 pub mod rules;
 pub mod run;
