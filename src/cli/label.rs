@@ -247,15 +247,14 @@ fn fit(
         .unwrap_or_else(|| tasks_dir.join(format!("{}.fitted.yaml", task.name)));
     let text = std::fs::read_to_string(&task.path)
         .with_context(|| format!("reading {}", task.path.display()))?;
-    let fitted = report.fitted_text(task, &text)?;
+    let result = report.apply(task);
+    let fitted = report.fitted_text(&result, &text)?;
     // the written file must load and give the fitted values back
     let check = label::Task::parse(&fitted, &out)?;
-    for c in &report.changes {
+    for (k, v) in &result.numbers {
         anyhow::ensure!(
-            check.numbers.get(&c.name) == Some(&c.now),
-            "internal: the fitted file does not hold {} = {}",
-            c.name,
-            c.now
+            check.numbers.get(k) == Some(v),
+            "internal: the fitted file does not hold {k} = {v}"
         );
     }
     crate::util::atomic::write_file(&out, fitted.as_bytes())?;

@@ -426,7 +426,7 @@ pub fn fit(task: &Task, marked: Marked<'_>, opts: &FitOptions) -> anyhow::Result
         match by_ep.get(&e.episode_index) {
             Some(s) => signals.push(*s),
             None => anyhow::bail!(
-                "marks name episode {}, which the dataset does not have",
+                "marks name episode {}, which is not among the episodes given",
                 e.episode_index
             ),
         }
@@ -637,10 +637,35 @@ impl FitReport {
         s
     }
 
-    /// The task file's text with the fitted values written in, each changed line commented.
+    /// The task file's text with `task`'s values written in (the fitted ones, and any `--set`
+    /// the fit started from), each changed line commented.
     pub fn fitted_text(&self, task: &Task, text: &str) -> anyhow::Result<String> {
+        let file = Task::parse(text, &task.path)?;
+        let mut edits = Vec::new();
+        for (name, v) in &task.numbers {
+            let Some(old) = file.numbers.get(name) else {
+                continue;
+            };
+            if (old - v).abs() <= 1e-12 {
+                continue;
+            }
+            let note = match self.changes.iter().find(|c| &c.name == name) {
+                Some(c) => format!(
+                    "fitted from {} marked episode(s): was {}",
+                    self.episodes.len(),
+                    fmt_num(c.was)
+                ),
+                None => format!("set with --set: was {}", fmt_num(*old)),
+            };
+            edits.push((name.clone(), *v, note));
+        }
         let mut lines: Vec<String> = text.lines().map(String::from).collect();
-        for c in &self.changes {
+        for (name, now, note) in &edits {
+            let c = Change {
+                name: name.clone(),
+                was: 0.0,
+                now: *now,
+            };
             let (line, _) = super::locate::locate(text, &["params", &c.name]).ok_or_else(|| {
                 anyhow::anyhow!(
                     "{}: cannot find parameter `{}` to write its fitted value",
@@ -663,15 +688,10 @@ impl FitReport {
                 None => (rest, ""),
             };
             let new_body = if body.contains("value:") {
-                replace_value(body, c.now)
+                replace_value(body.trim_end(), c.now)
             } else {
                 format!(" {}", fmt_num(c.now))
             };
-            let note = format!(
-                "fitted from {} marked episode(s): was {}",
-                self.episodes.len(),
-                fmt_num(c.was)
-            );
             *l = if comment.is_empty() {
                 format!("{head}{new_body}  # {note}")
             } else {
