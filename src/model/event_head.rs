@@ -2,6 +2,9 @@
 //! `models/event_head.py`): an MLP on z_t, the final-normed prefix stream at the last real
 //! prompt token, with |E| event classes plus null (last). No stop-gradient: the event loss
 //! trains the shared backbone.
+//!
+//! The checkpoint key segments are spelled once, in `EventHeadConfig::fields`, which specs,
+//! loading and export walk.
 
 use anyhow::{bail, ensure, Result};
 use burn::module::Module;
@@ -11,7 +14,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use super::layers::{f32, gelu_tanh, LayerNorm, Linear};
-use super::weights::{normal, ParamKind, ParamSpec, Specs, Weights};
+use super::weights::{normal, Field, ParamKind, ParamSpec, Specs, Weights};
 
 /// Parameter-tree prefix (the reference's `phase_head`).
 pub const HEAD_PREFIX: &str = "phase_head";
@@ -47,12 +50,20 @@ impl EventHeadConfig {
         self.num_events
     }
 
-    pub fn specs(&self, s: &mut Specs) {
+    /// The head's rows under [`HEAD_PREFIX`], in checkpoint order (the field order
+    /// [`EventHead::from_weights`] destructures).
+    fn fields(&self) -> [Field<EventHead>; 4] {
         let h = self.hidden;
-        s.linear(&format!("{HEAD_PREFIX}.fc1"), self.d_in, h, true);
-        s.layer_norm(&format!("{HEAD_PREFIX}.norm"), h);
-        s.linear(&format!("{HEAD_PREFIX}.fc2"), h, h, true);
-        s.linear(&format!("{HEAD_PREFIX}.out"), h, self.num_classes(), true);
+        [
+            Field::linear("fc1", self.d_in, h, true, |m| &m.fc1),
+            Field::layer_norm("norm", h, |m| &m.norm),
+            Field::linear("fc2", h, h, true, |m| &m.fc2),
+            Field::linear("out", h, self.num_classes(), true, |m| &m.out),
+        ]
+    }
+
+    pub fn specs(&self, s: &mut Specs) {
+        s.fields(HEAD_PREFIX, &self.fields());
     }
 
     pub fn spec_list(&self) -> Vec<ParamSpec> {
@@ -118,18 +129,12 @@ pub struct EventHead {
 impl EventHead {
     pub fn from_weights(cfg: &EventHeadConfig, w: &mut Weights, device: &Device) -> Result<Self> {
         cfg.validate()?;
-        let h = cfg.hidden;
+        let [fc1, norm, fc2, out] = cfg.fields();
         Ok(Self {
-            fc1: w.linear(&format!("{HEAD_PREFIX}.fc1"), cfg.d_in, h, true, device)?,
-            norm: w.layer_norm(&format!("{HEAD_PREFIX}.norm"), h, cfg.ln_eps, device)?,
-            fc2: w.linear(&format!("{HEAD_PREFIX}.fc2"), h, h, true, device)?,
-            out: w.linear(
-                &format!("{HEAD_PREFIX}.out"),
-                h,
-                cfg.num_classes(),
-                true,
-                device,
-            )?,
+            fc1: w.linear_field(HEAD_PREFIX, &fc1, device)?,
+            norm: w.layer_norm_field(HEAD_PREFIX, &norm, cfg.ln_eps, device)?,
+            fc2: w.linear_field(HEAD_PREFIX, &fc2, device)?,
+            out: w.linear_field(HEAD_PREFIX, &out, device)?,
             cfg: cfg.clone(),
         })
     }
@@ -162,11 +167,7 @@ impl EventHead {
     }
 
     pub fn export(&self, w: &mut Weights) -> Result<()> {
-        w.put_linear(&format!("{HEAD_PREFIX}.fc1"), &self.fc1)?;
-        w.put_layer_norm(&format!("{HEAD_PREFIX}.norm"), &self.norm)?;
-        w.put_linear(&format!("{HEAD_PREFIX}.fc2"), &self.fc2)?;
-        w.put_linear(&format!("{HEAD_PREFIX}.out"), &self.out)?;
-        Ok(())
+        w.put_fields(HEAD_PREFIX, &self.cfg.fields(), self)
     }
 
     /// `z: [B, d_in]` -> logits `[B, |E|+1]` (f32). Dropout runs only when `dropout_rng` is given

@@ -1,5 +1,8 @@
 //! The Gemma 300M action expert with adaptive RMSNorm time conditioning, plus the pi0.5
 //! action/time projections (top-level keys in the checkpoint).
+//!
+//! As in `gemma.rs`, key segments are spelled once, in the parameter tables ([`Field`] rows);
+//! the layer table reuses the Gemma block rows.
 
 use anyhow::{ensure, Result};
 use burn::module::Module;
@@ -7,9 +10,9 @@ use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
-use super::gemma::{GemmaBlock, GemmaConfig};
+use super::gemma::{layer_prefix, GemmaBlock, GemmaConfig, HasBlock};
 use super::layers::{cast_to, f32, rms_normalize, Linear};
-use super::weights::{Specs, Weights};
+use super::weights::{Field, Specs, Weights};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ExpertConfig {
@@ -85,26 +88,45 @@ impl ExpertConfig {
         Ok(())
     }
 
-    /// `prefix` = `…gemma_expert.model`; `top` = prefix of the top-level projections ("" for openpi).
-    pub fn specs(&self, prefix: &str, top: &str, s: &mut Specs) {
+    /// A layer's rows: the adaptive norms' dense layers around the Gemma block rows.
+    fn layer_fields(&self) -> [Field<ExpertLayer>; 9] {
         let w = self.width;
-        let g = self.as_gemma(0.0);
+        self.as_gemma(0.0).layer_fields_around(
+            Field::linear("input_layernorm.dense", w, 3 * w, true, |l| {
+                &l.pre_attn.dense
+            }),
+            Field::linear("post_attention_layernorm.dense", w, 3 * w, true, |l| {
+                &l.pre_ffw.dense
+            }),
+        )
+    }
+
+    /// The final adaptive norm, under the expert's prefix.
+    fn norm_field(&self) -> Field<ActionExpert> {
+        let w = self.width;
+        Field::linear("norm.dense", w, 3 * w, true, |e| &e.norm.dense)
+    }
+
+    /// The action and time projections, under the top-level prefix.
+    fn top_fields(&self) -> [Field<ActionExpert>; 4] {
+        let (w, a) = (self.width, self.action_dim);
+        [
+            Field::linear("action_in_proj", a, w, true, |e| &e.action_in),
+            Field::linear("action_out_proj", w, a, true, |e| &e.action_out),
+            Field::linear("time_mlp_in", w, w, true, |e| &e.time_in),
+            Field::linear("time_mlp_out", w, w, true, |e| &e.time_out),
+        ]
+    }
+
+    /// `prefix` = `…gemma_expert.model`; `top` = prefix of the top-level projections (empty
+    /// for openpi: they are top-level keys).
+    pub fn specs(&self, prefix: &str, top: &str, s: &mut Specs) {
+        let layer = self.layer_fields();
         for i in 0..self.depth {
-            let l = format!("{prefix}.layers.{i}");
-            s.linear(&format!("{l}.input_layernorm.dense"), w, 3 * w, true);
-            g.layer_specs(&l, s);
-            s.linear(
-                &format!("{l}.post_attention_layernorm.dense"),
-                w,
-                3 * w,
-                true,
-            );
+            s.fields(&layer_prefix(prefix, i), &layer);
         }
-        s.linear(&format!("{prefix}.norm.dense"), w, 3 * w, true);
-        s.linear(&format!("{top}action_in_proj"), self.action_dim, w, true);
-        s.linear(&format!("{top}action_out_proj"), w, self.action_dim, true);
-        s.linear(&format!("{top}time_mlp_in"), w, w, true);
-        s.linear(&format!("{top}time_mlp_out"), w, w, true);
+        s.field(prefix, &self.norm_field());
+        s.fields(top, &self.top_fields());
     }
 }
 
@@ -141,6 +163,12 @@ pub struct ExpertLayer {
     pub pre_ffw: AdaRms,
 }
 
+impl HasBlock for ExpertLayer {
+    fn block(&self) -> &GemmaBlock {
+        &self.block
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct ActionExpert {
     pub layers: Vec<ExpertLayer>,
@@ -162,62 +190,43 @@ impl ActionExpert {
         device: &Device,
     ) -> Result<Self> {
         cfg.validate()?;
-        let d = cfg.width;
         let g = cfg.as_gemma(0.0);
-        let ada = |w: &mut Weights, k: &str| -> Result<AdaRms> {
+        fn ada<M>(w: &mut Weights, l: &str, f: &Field<M>, eps: f64, d: &Device) -> Result<AdaRms> {
             Ok(AdaRms {
-                dense: w.linear(k, d, 3 * d, true, device)?,
-                eps: cfg.eps,
+                dense: w.linear_field(l, f, d)?,
+                eps,
             })
-        };
+        }
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
-            let l = format!("{prefix}.layers.{i}");
+            let l = layer_prefix(prefix, i);
+            let [pre_attn, block @ .., pre_ffw] = cfg.layer_fields();
             layers.push(ExpertLayer {
-                pre_attn: ada(w, &format!("{l}.input_layernorm.dense"))?,
-                block: GemmaBlock::from_weights(&g, &l, w, device)?,
-                pre_ffw: ada(w, &format!("{l}.post_attention_layernorm.dense"))?,
+                pre_attn: ada(w, &l, &pre_attn, cfg.eps, device)?,
+                block: GemmaBlock::from_fields(&g, &l, block, w, device)?,
+                pre_ffw: ada(w, &l, &pre_ffw, cfg.eps, device)?,
             });
         }
+        let norm = ada(w, prefix, &cfg.norm_field(), cfg.eps, device)?;
+        let [action_in, action_out, time_in, time_out] = cfg.top_fields();
         Ok(Self {
             layers,
-            norm: ada(w, &format!("{prefix}.norm.dense"))?,
-            action_in: w.linear(
-                &format!("{top}action_in_proj"),
-                cfg.action_dim,
-                d,
-                true,
-                device,
-            )?,
-            action_out: w.linear(
-                &format!("{top}action_out_proj"),
-                d,
-                cfg.action_dim,
-                true,
-                device,
-            )?,
-            time_in: w.linear(&format!("{top}time_mlp_in"), d, d, true, device)?,
-            time_out: w.linear(&format!("{top}time_mlp_out"), d, d, true, device)?,
+            norm,
+            action_in: w.linear_field(top, &action_in, device)?,
+            action_out: w.linear_field(top, &action_out, device)?,
+            time_in: w.linear_field(top, &time_in, device)?,
+            time_out: w.linear_field(top, &time_out, device)?,
             cfg: cfg.clone(),
         })
     }
 
     pub fn export(&self, prefix: &str, top: &str, w: &mut Weights) -> Result<()> {
+        let layer = self.cfg.layer_fields();
         for (i, l) in self.layers.iter().enumerate() {
-            let k = format!("{prefix}.layers.{i}");
-            w.put_linear(&format!("{k}.input_layernorm.dense"), &l.pre_attn.dense)?;
-            l.block.export(&k, w)?;
-            w.put_linear(
-                &format!("{k}.post_attention_layernorm.dense"),
-                &l.pre_ffw.dense,
-            )?;
+            w.put_fields(&layer_prefix(prefix, i), &layer, l)?;
         }
-        w.put_linear(&format!("{prefix}.norm.dense"), &self.norm.dense)?;
-        w.put_linear(&format!("{top}action_in_proj"), &self.action_in)?;
-        w.put_linear(&format!("{top}action_out_proj"), &self.action_out)?;
-        w.put_linear(&format!("{top}time_mlp_in"), &self.time_in)?;
-        w.put_linear(&format!("{top}time_mlp_out"), &self.time_out)?;
-        Ok(())
+        w.put_field(prefix, &self.cfg.norm_field(), self)?;
+        w.put_fields(top, &self.cfg.top_fields(), self)
     }
 
     /// Time condition `swish(time_mlp_out(swish(time_mlp_in(sincos(t)))))`, `[B, W]`.

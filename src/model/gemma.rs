@@ -1,6 +1,12 @@
 //! Gemma decoder weights (PaliGemma's Gemma 2B, used as a bidirectional prefix encoder inside
 //! pi0.5): token embedding ×√width, pre-norm blocks with `(1+w)` RMSNorm, multi-query attention
 //! with rotate-half RoPE, GeGLU (tanh) MLP. The joint layer loop lives in `pi05.rs`.
+//!
+//! Checkpoint key segments are spelled once, in the parameter tables below ([`Field`] rows:
+//! key segment, shape, field); specs, loading, export and the LoRA map all walk them. The block
+//! rows are generic over the layer holding the block ([`HasBlock`]) so that the Gemma and the
+//! expert layer tables both include them, and the LoRA map reaches a layer's projections
+//! through the same rows that name their keys.
 
 use anyhow::{ensure, Result};
 use burn::module::{Module, Param};
@@ -8,7 +14,7 @@ use burn::tensor::{DType, Device, Int, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{cast_to, gelu_tanh, split_heads, GemmaRmsNorm, Linear, Rope};
-use super::weights::{ParamKind, Specs, Weights};
+use super::weights::{Field, Specs, Weights};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GemmaConfig {
@@ -64,43 +70,68 @@ impl GemmaConfig {
         Ok(())
     }
 
-    /// Layer parameters shared by Gemma 2B and the expert, without the norms.
-    pub fn layer_specs(&self, l: &str, s: &mut Specs) {
-        let (w, hd) = (self.width, self.head_dim);
-        s.linear(&format!("{l}.self_attn.q_proj"), w, self.heads * hd, false);
-        s.linear(
-            &format!("{l}.self_attn.k_proj"),
-            w,
-            self.kv_heads * hd,
-            false,
-        );
-        s.linear(
-            &format!("{l}.self_attn.v_proj"),
-            w,
-            self.kv_heads * hd,
-            false,
-        );
-        s.linear(&format!("{l}.self_attn.o_proj"), self.heads * hd, w, false);
-        s.linear(&format!("{l}.mlp.gate_proj"), w, self.mlp_dim, false);
-        s.linear(&format!("{l}.mlp.up_proj"), w, self.mlp_dim, false);
-        s.linear(&format!("{l}.mlp.down_proj"), self.mlp_dim, w, false);
+    /// A block's projections (checkpoint keys under the layer), in checkpoint order; the row
+    /// order is the field order [`GemmaBlock::from_fields`] destructures.
+    pub fn block_fields<M: HasBlock>(&self) -> [Field<M>; 7] {
+        let (w, m) = (self.width, self.mlp_dim);
+        let (q, kv) = (self.heads * self.head_dim, self.kv_heads * self.head_dim);
+        [
+            Field::linear("self_attn.q_proj", w, q, false, |l| &l.block().q),
+            Field::linear("self_attn.k_proj", w, kv, false, |l| &l.block().k),
+            Field::linear("self_attn.v_proj", w, kv, false, |l| &l.block().v),
+            Field::linear("self_attn.o_proj", q, w, false, |l| &l.block().o),
+            Field::linear("mlp.gate_proj", w, m, false, |l| &l.block().gate),
+            Field::linear("mlp.up_proj", w, m, false, |l| &l.block().up),
+            Field::linear("mlp.down_proj", m, w, false, |l| &l.block().down),
+        ]
+    }
+
+    /// A layer's rows: its pre-attention norm, the block, its pre-FFW norm (either expert).
+    pub fn layer_fields_around<M: HasBlock>(
+        &self,
+        pre_attn: Field<M>,
+        pre_ffw: Field<M>,
+    ) -> [Field<M>; 9] {
+        let [q, k, v, o, gate, up, down] = self.block_fields();
+        [pre_attn, q, k, v, o, gate, up, down, pre_ffw]
+    }
+
+    fn layer_fields(&self) -> [Field<GemmaLayer>; 9] {
+        let w = self.width;
+        self.layer_fields_around(
+            Field::rms("input_layernorm", w, |l| &l.pre_attn),
+            Field::rms("post_attention_layernorm", w, |l| &l.pre_ffw),
+        )
+    }
+
+    /// The rows around the layers: the token embedding (before) and the final norm (after).
+    fn outer_fields(&self) -> [Field<Gemma>; 2] {
+        [
+            Field::embedding("embed_tokens", [self.vocab, self.width], |g| &g.embed),
+            Field::rms("norm", self.width, |g| &g.norm),
+        ]
     }
 
     /// `prefix` = `…language_model`.
     pub fn specs(&self, prefix: &str, s: &mut Specs) {
-        s.push(
-            format!("{prefix}.embed_tokens.weight"),
-            vec![self.vocab, self.width],
-            ParamKind::Embedding,
-        );
+        let [embed, norm] = self.outer_fields();
+        s.field(prefix, &embed);
+        let layer = self.layer_fields();
         for i in 0..self.depth {
-            let l = format!("{prefix}.layers.{i}");
-            s.rms(&format!("{l}.input_layernorm"), self.width);
-            self.layer_specs(&l, s);
-            s.rms(&format!("{l}.post_attention_layernorm"), self.width);
+            s.fields(&layer_prefix(prefix, i), &layer);
         }
-        s.rms(&format!("{prefix}.norm"), self.width);
+        s.field(prefix, &norm);
     }
+}
+
+/// Key prefix of layer `i` under `prefix` (the Gemma and the expert stack).
+pub fn layer_prefix(prefix: &str, i: usize) -> String {
+    format!("{prefix}.layers.{i}")
+}
+
+/// A layer holding a [`GemmaBlock`]: what the block rows reach the projections through.
+pub trait HasBlock {
+    fn block(&self) -> &GemmaBlock;
 }
 
 /// Attention projections and GeGLU MLP of one Gemma layer (either expert).
@@ -118,59 +149,26 @@ pub struct GemmaBlock {
 }
 
 impl GemmaBlock {
-    pub fn from_weights(
+    /// The block from its rows ([`GemmaConfig::block_fields`]) under layer key `l`.
+    pub fn from_fields<M>(
         cfg: &GemmaConfig,
         l: &str,
+        fields: [Field<M>; 7],
         w: &mut Weights,
         device: &Device,
     ) -> Result<Self> {
-        let (d, hd) = (cfg.width, cfg.head_dim);
+        let [q, k, v, o, gate, up, down] = fields;
         Ok(Self {
-            q: w.linear(
-                &format!("{l}.self_attn.q_proj"),
-                d,
-                cfg.heads * hd,
-                false,
-                device,
-            )?,
-            k: w.linear(
-                &format!("{l}.self_attn.k_proj"),
-                d,
-                cfg.kv_heads * hd,
-                false,
-                device,
-            )?,
-            v: w.linear(
-                &format!("{l}.self_attn.v_proj"),
-                d,
-                cfg.kv_heads * hd,
-                false,
-                device,
-            )?,
-            o: w.linear(
-                &format!("{l}.self_attn.o_proj"),
-                cfg.heads * hd,
-                d,
-                false,
-                device,
-            )?,
-            gate: w.linear(&format!("{l}.mlp.gate_proj"), d, cfg.mlp_dim, false, device)?,
-            up: w.linear(&format!("{l}.mlp.up_proj"), d, cfg.mlp_dim, false, device)?,
-            down: w.linear(&format!("{l}.mlp.down_proj"), cfg.mlp_dim, d, false, device)?,
+            q: w.linear_field(l, &q, device)?,
+            k: w.linear_field(l, &k, device)?,
+            v: w.linear_field(l, &v, device)?,
+            o: w.linear_field(l, &o, device)?,
+            gate: w.linear_field(l, &gate, device)?,
+            up: w.linear_field(l, &up, device)?,
+            down: w.linear_field(l, &down, device)?,
             heads: cfg.heads,
             kv_heads: cfg.kv_heads,
         })
-    }
-
-    pub fn export(&self, l: &str, w: &mut Weights) -> Result<()> {
-        w.put_linear(&format!("{l}.self_attn.q_proj"), &self.q)?;
-        w.put_linear(&format!("{l}.self_attn.k_proj"), &self.k)?;
-        w.put_linear(&format!("{l}.self_attn.v_proj"), &self.v)?;
-        w.put_linear(&format!("{l}.self_attn.o_proj"), &self.o)?;
-        w.put_linear(&format!("{l}.mlp.gate_proj"), &self.gate)?;
-        w.put_linear(&format!("{l}.mlp.up_proj"), &self.up)?;
-        w.put_linear(&format!("{l}.mlp.down_proj"), &self.down)?;
-        Ok(())
     }
 
     /// Normed input `[B, S, W]` -> q (RoPE'd and scaled by `head_dim^-0.5`) `[B, Hq, S, Dh]`,
@@ -196,6 +194,12 @@ pub struct GemmaLayer {
     pub pre_ffw: GemmaRmsNorm,
 }
 
+impl HasBlock for GemmaLayer {
+    fn block(&self) -> &GemmaBlock {
+        &self.block
+    }
+}
+
 #[derive(Module, Debug)]
 pub struct Gemma {
     /// `[vocab, width]`, in the compute dtype or narrower (then `embed_compute` is set).
@@ -218,27 +222,21 @@ impl Gemma {
         device: &Device,
     ) -> Result<Self> {
         cfg.validate()?;
-        let (embed, embed_compute) = w.tensor_stored::<2>(
-            &format!("{prefix}.embed_tokens.weight"),
-            [cfg.vocab, cfg.width],
-            device,
-        )?;
+        let [embed, norm] = cfg.outer_fields();
+        let (key, shape) = embed.embedding_key(prefix)?;
+        let (embed, embed_compute) = w.tensor_stored::<2>(&key, shape, device)?;
         let embed = Param::from_tensor(embed);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
-            let l = format!("{prefix}.layers.{i}");
+            let l = layer_prefix(prefix, i);
+            let [pre_attn, block @ .., pre_ffw] = cfg.layer_fields();
             layers.push(GemmaLayer {
-                pre_attn: w.rms(&format!("{l}.input_layernorm"), cfg.width, cfg.eps, device)?,
-                block: GemmaBlock::from_weights(cfg, &l, w, device)?,
-                pre_ffw: w.rms(
-                    &format!("{l}.post_attention_layernorm"),
-                    cfg.width,
-                    cfg.eps,
-                    device,
-                )?,
+                pre_attn: w.rms_field(&l, &pre_attn, cfg.eps, device)?,
+                block: GemmaBlock::from_fields(cfg, &l, block, w, device)?,
+                pre_ffw: w.rms_field(&l, &pre_ffw, cfg.eps, device)?,
             });
         }
-        let norm = w.rms(&format!("{prefix}.norm"), cfg.width, cfg.eps, device)?;
+        let norm = w.rms_field(prefix, &norm, cfg.eps, device)?;
         Ok(Self {
             embed,
             embed_compute,
@@ -249,15 +247,13 @@ impl Gemma {
     }
 
     pub fn export(&self, prefix: &str, w: &mut Weights) -> Result<()> {
-        w.put(format!("{prefix}.embed_tokens.weight"), self.embed.val())?;
+        let [embed, norm] = self.cfg.outer_fields();
+        w.put_field(prefix, &embed, self)?;
+        let layer = self.cfg.layer_fields();
         for (i, l) in self.layers.iter().enumerate() {
-            let k = format!("{prefix}.layers.{i}");
-            w.put_rms(&format!("{k}.input_layernorm"), &l.pre_attn)?;
-            l.block.export(&k, w)?;
-            w.put_rms(&format!("{k}.post_attention_layernorm"), &l.pre_ffw)?;
+            w.put_fields(&layer_prefix(prefix, i), &layer, l)?;
         }
-        w.put_rms(&format!("{prefix}.norm"), &self.norm)?;
-        Ok(())
+        w.put_field(prefix, &norm, self)
     }
 
     /// Token ids `[B, L]` -> embeddings `[B, L, W]`, multiplied by √W (once, here).

@@ -9,22 +9,26 @@
 //! reproducible from a seed, and SigLIP / the projectors stay trainable as in the reference.
 //!
 //! Gemma's fused kv projection is two matrices here (k and v); `kv` in the targets adapts both.
+//!
+//! Adapter keys come from the Gemma block rows (`GemmaConfig::block_fields`), the table that
+//! also names the checkpoint keys, so the adapters of a projection are always saved next to its
+//! weight's key; saved factors are matched back to their weights by parameter id.
 
 use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{bail, ensure, Context, Result};
-use burn::module::{LoraAdapter, Module, Param, Reparameterizer};
+use burn::module::{LoraAdapter, Module, Param, ParamId, Reparameterizer};
 use burn::tensor::{DType, Tensor, TensorData};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::gemma::GemmaBlock;
+use super::gemma::{layer_prefix, GemmaConfig, HasBlock};
 use super::layers::Linear;
 use super::pi05::{Pi05, EXPERT_PREFIX, LLM_PREFIX};
-use super::weights::normal;
+use super::weights::{join_key, normal};
 use crate::util::tensor_io::{host_tensor, read_tensors, write_tensors, HostTensor, TensorMap};
 
 /// Targets in a Gemma block: `q`, `kv` (= k and v), `k`, `v`, `o`, `gate`, `up`, `down`.
@@ -153,8 +157,8 @@ fn is_action_projection(path: &str) -> bool {
     .any(|p| path.starts_with(p))
 }
 
-/// Adapter factors given from outside (loading saved adapters), by module path.
-pub type AdapterMap = BTreeMap<String, (Tensor<2>, Tensor<2>)>;
+/// Adapter factors given from outside (loading saved adapters), by the base weight's id.
+pub type AdapterMap = BTreeMap<ParamId, (Tensor<2>, Tensor<2>)>;
 
 struct Attach<'a> {
     cfg: &'a LoraConfig,
@@ -166,6 +170,7 @@ impl Attach<'_> {
     fn factors(
         &mut self,
         path: &str,
+        id: ParamId,
         d_in: usize,
         d_out: usize,
         rank: usize,
@@ -177,7 +182,7 @@ impl Attach<'_> {
         // dtype per call, so a bf16 base stays bf16 in memory.
         let dt = DType::F32;
         if let Some(given) = self.given {
-            return match given.get(path) {
+            return match given.get(&id) {
                 Some((a, b)) if a.dims() == [d_in, rank] && b.dims() == [rank, d_out] => {
                     Some((a.clone().cast(dt), b.clone().cast(dt)))
                 }
@@ -235,6 +240,7 @@ impl Reparameterizer for Attach<'_> {
             };
             return (param.set_require_grad(train), None);
         }
+        let id = param.id;
         let base = param.set_require_grad(false);
         let Some((part, _, proj)) = block_weight(path) else {
             return (base, None);
@@ -253,7 +259,7 @@ impl Reparameterizer for Attach<'_> {
         let t = base.base();
         let dims = t.dims();
         let t2: Tensor<2> = t.reshape([dims[0], dims[D - 1]]);
-        let Some((a, b)) = self.factors(path, dims[0], dims[D - 1], p.rank, &t2) else {
+        let Some((a, b)) = self.factors(path, id, dims[0], dims[D - 1], p.rank, &t2) else {
             return (base, None);
         };
         (
@@ -315,47 +321,35 @@ fn set_frozen_matmul(model: &mut Pi05, how: FrozenMatmul) {
     }
 }
 
-/// Visits `(module path, openpi key prefix, linear)` for every Gemma/expert block projection.
-fn for_each_block_linear(model: &Pi05, mut f: impl FnMut(String, String, &Linear)) {
-    let names = [
-        ("q", "self_attn.q_proj"),
-        ("k", "self_attn.k_proj"),
-        ("v", "self_attn.v_proj"),
-        ("o", "self_attn.o_proj"),
-        ("gate", "mlp.gate_proj"),
-        ("up", "mlp.up_proj"),
-        ("down", "mlp.down_proj"),
-    ];
-    for (i, l) in model.gemma.layers.iter().enumerate() {
-        for (p, key) in names {
-            f(
-                format!("gemma.layers.{i}.block.{p}.weight"),
-                format!("{LLM_PREFIX}.layers.{i}.{key}"),
-                pick(&l.block, p),
-            );
+/// Visits `(config part, openpi key prefix, linear)` for every Gemma/expert block projection.
+fn for_each_block_linear(model: &Pi05, mut f: impl FnMut(&str, String, &Linear)) {
+    fn walk<M: HasBlock>(
+        part: &str,
+        prefix: &str,
+        cfg: &GemmaConfig,
+        layers: &[M],
+        f: &mut impl FnMut(&str, String, &Linear),
+    ) {
+        let rows = cfg.block_fields::<M>();
+        for (i, l) in layers.iter().enumerate() {
+            let lp = layer_prefix(prefix, i);
+            for r in &rows {
+                if let Some(lin) = r.linear_of(l) {
+                    f(part, join_key(&lp, r.key()), lin);
+                }
+            }
         }
     }
-    for (i, l) in model.expert.layers.iter().enumerate() {
-        for (p, key) in names {
-            f(
-                format!("expert.layers.{i}.block.{p}.weight"),
-                format!("{EXPERT_PREFIX}.layers.{i}.{key}"),
-                pick(&l.block, p),
-            );
-        }
-    }
-}
-
-fn pick<'b>(b: &'b GemmaBlock, p: &str) -> &'b Linear {
-    match p {
-        "q" => &b.q,
-        "k" => &b.k,
-        "v" => &b.v,
-        "o" => &b.o,
-        "gate" => &b.gate,
-        "up" => &b.up,
-        _ => &b.down,
-    }
+    let g = &model.gemma;
+    walk("gemma", LLM_PREFIX, &g.cfg, &g.layers, &mut f);
+    let e = &model.expert;
+    walk(
+        "expert",
+        EXPERT_PREFIX,
+        &e.cfg.as_gemma(0.0),
+        &e.layers,
+        &mut f,
+    );
 }
 
 /// Number of adapted weight matrices.
@@ -411,8 +405,10 @@ pub fn load_adapters(model: Pi05, cfg: &LoraConfig, path: &Path) -> Result<Pi05>
     let device = model.expert.action_in.weight.val().device();
     let mut given = AdapterMap::new();
     let mut keys = Vec::new();
-    for_each_block_linear(&model, |mp, key, _| keys.push((mp, key)));
-    for (mp, key) in keys {
+    for_each_block_linear(&model, |part, key, l| {
+        keys.push((part == "gemma", key, l.weight.id))
+    });
+    for (in_gemma, key, id) in keys {
         let (Some(a), Some(b)) = (
             file.get(&format!("{key}.lora_a")),
             file.get(&format!("{key}.lora_b")),
@@ -434,11 +430,7 @@ pub fn load_adapters(model: Pi05, cfg: &LoraConfig, path: &Path) -> Result<Pi05>
         );
         if let Some(s) = file.get(&format!("{key}.lora_scale")) {
             let want = s.to_f32().first().copied().unwrap_or(f32::NAN);
-            let part = if mp.starts_with("gemma.") {
-                &cfg.gemma
-            } else {
-                &cfg.expert
-            };
+            let part = if in_gemma { &cfg.gemma } else { &cfg.expert };
             if let Some(p) = part {
                 let have = (p.alpha / p.rank as f64) as f32;
                 ensure!(
@@ -448,7 +440,7 @@ pub fn load_adapters(model: Pi05, cfg: &LoraConfig, path: &Path) -> Result<Pi05>
                 );
             }
         }
-        given.insert(mp, (at, bt));
+        given.insert(id, (at, bt));
     }
     let missing = RefCell::new(Vec::new());
     let mut m = model.apply_reparameterization(Attach {

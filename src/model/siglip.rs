@@ -1,4 +1,8 @@
 //! SigLIP So400m/14 vision tower (no pooling) and PaliGemma's linear projector.
+//!
+//! Checkpoint key segments are spelled once, in the parameter tables ([`Field`] rows) that
+//! specs, loading and export walk; the patch embedding, stored as a conv kernel but held as a
+//! linear layer, has its segment in `PATCH` instead.
 
 use anyhow::{ensure, Result};
 use burn::module::{Module, Param};
@@ -7,7 +11,15 @@ use burn::tensor::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::layers::{cast_to, f32, gelu_tanh, merge_heads, split_heads, LayerNorm, Linear};
-use super::weights::{ParamKind, Specs, Weights};
+use super::weights::{Field, ParamKind, Specs, Weights};
+
+/// Key segment of the patch embedding (`.weight` `[width, 3, p, p]`, `.bias`).
+const PATCH: &str = "embeddings.patch_embedding";
+
+/// Key prefix of encoder layer `i` under the tower's prefix.
+fn layer_prefix(prefix: &str, i: usize) -> String {
+    format!("{prefix}.encoder.layers.{i}")
+}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SiglipConfig {
@@ -70,35 +82,50 @@ impl SiglipConfig {
         Ok(())
     }
 
+    /// An encoder layer's rows, in checkpoint order (the field order
+    /// [`Siglip::from_weights`] destructures).
+    fn layer_fields(&self) -> [Field<SiglipLayer>; 8] {
+        let (w, m) = (self.width, self.mlp_dim);
+        [
+            Field::layer_norm("layer_norm1", w, |l| &l.ln1),
+            Field::linear("self_attn.q_proj", w, w, true, |l| &l.q),
+            Field::linear("self_attn.k_proj", w, w, true, |l| &l.k),
+            Field::linear("self_attn.v_proj", w, w, true, |l| &l.v),
+            Field::linear("self_attn.out_proj", w, w, true, |l| &l.o),
+            Field::layer_norm("layer_norm2", w, |l| &l.ln2),
+            Field::linear("mlp.fc1", w, m, true, |l| &l.fc1),
+            Field::linear("mlp.fc2", m, w, true, |l| &l.fc2),
+        ]
+    }
+
+    /// The rows around the layers: position embedding (before) and final LayerNorm (after).
+    fn outer_fields(&self) -> [Field<Siglip>; 2] {
+        [
+            Field::embedding(
+                "embeddings.position_embedding",
+                [self.tokens(), self.width],
+                |t| &t.pos,
+            ),
+            Field::layer_norm("post_layernorm", self.width, |t| &t.post_ln),
+        ]
+    }
+
     /// Parameters under `prefix` (the vision tower) and `proj_prefix` (the projector).
     pub fn specs(&self, prefix: &str, proj_prefix: &str, s: &mut Specs) {
         let (w, p) = (self.width, self.patch_size);
         s.push(
-            format!("{prefix}.embeddings.patch_embedding.weight"),
+            format!("{prefix}.{PATCH}.weight"),
             vec![w, 3, p, p],
             ParamKind::Raw,
         );
-        s.push(
-            format!("{prefix}.embeddings.patch_embedding.bias"),
-            vec![w],
-            ParamKind::Bias,
-        );
-        s.push(
-            format!("{prefix}.embeddings.position_embedding.weight"),
-            vec![self.tokens(), w],
-            ParamKind::Embedding,
-        );
+        s.push(format!("{prefix}.{PATCH}.bias"), vec![w], ParamKind::Bias);
+        let [pos, post_ln] = self.outer_fields();
+        s.field(prefix, &pos);
+        let layer = self.layer_fields();
         for i in 0..self.depth {
-            let l = format!("{prefix}.encoder.layers.{i}");
-            s.layer_norm(&format!("{l}.layer_norm1"), w);
-            for n in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-                s.linear(&format!("{l}.self_attn.{n}"), w, w, true);
-            }
-            s.layer_norm(&format!("{l}.layer_norm2"), w);
-            s.linear(&format!("{l}.mlp.fc1"), w, self.mlp_dim, true);
-            s.linear(&format!("{l}.mlp.fc2"), self.mlp_dim, w, true);
+            s.fields(&layer_prefix(prefix, i), &layer);
         }
-        s.layer_norm(&format!("{prefix}.post_layernorm"), w);
+        s.field(prefix, &post_ln);
         s.linear(proj_prefix, w, self.proj_dim, true);
     }
 }
@@ -156,39 +183,30 @@ impl Siglip {
     ) -> Result<Self> {
         cfg.validate()?;
         let (d, p) = (cfg.width, cfg.patch_size);
-        let kernel = w.tensor::<4>(
-            &format!("{prefix}.embeddings.patch_embedding.weight"),
-            [d, 3, p, p],
-            device,
-        )?;
-        let bias = w.param1(
-            &format!("{prefix}.embeddings.patch_embedding.bias"),
-            d,
-            device,
-        )?;
+        let kernel = w.tensor::<4>(&format!("{prefix}.{PATCH}.weight"), [d, 3, p, p], device)?;
+        let bias = w.param1(&format!("{prefix}.{PATCH}.bias"), d, device)?;
         let patch = Linear {
             weight: Param::from_tensor(kernel.reshape([d, 3 * p * p]).transpose()),
             bias: Some(bias),
             compute: None,
             frozen_narrow: false,
         };
-        let pos = Param::from_tensor(w.tensor::<2>(
-            &format!("{prefix}.embeddings.position_embedding.weight"),
-            [cfg.tokens(), d],
-            device,
-        )?);
+        let [pos, post_ln] = cfg.outer_fields();
+        let (key, shape) = pos.embedding_key(prefix)?;
+        let pos = Param::from_tensor(w.tensor::<2>(&key, shape, device)?);
         let mut layers = Vec::with_capacity(cfg.depth);
         for i in 0..cfg.depth {
-            let l = format!("{prefix}.encoder.layers.{i}");
+            let l = layer_prefix(prefix, i);
+            let [ln1, q, k, v, o, ln2, fc1, fc2] = cfg.layer_fields();
             layers.push(SiglipLayer {
-                ln1: w.layer_norm(&format!("{l}.layer_norm1"), d, cfg.eps, device)?,
-                q: w.linear(&format!("{l}.self_attn.q_proj"), d, d, true, device)?,
-                k: w.linear(&format!("{l}.self_attn.k_proj"), d, d, true, device)?,
-                v: w.linear(&format!("{l}.self_attn.v_proj"), d, d, true, device)?,
-                o: w.linear(&format!("{l}.self_attn.out_proj"), d, d, true, device)?,
-                ln2: w.layer_norm(&format!("{l}.layer_norm2"), d, cfg.eps, device)?,
-                fc1: w.linear(&format!("{l}.mlp.fc1"), d, cfg.mlp_dim, true, device)?,
-                fc2: w.linear(&format!("{l}.mlp.fc2"), cfg.mlp_dim, d, true, device)?,
+                ln1: w.layer_norm_field(&l, &ln1, cfg.eps, device)?,
+                q: w.linear_field(&l, &q, device)?,
+                k: w.linear_field(&l, &k, device)?,
+                v: w.linear_field(&l, &v, device)?,
+                o: w.linear_field(&l, &o, device)?,
+                ln2: w.layer_norm_field(&l, &ln2, cfg.eps, device)?,
+                fc1: w.linear_field(&l, &fc1, device)?,
+                fc2: w.linear_field(&l, &fc2, device)?,
                 heads: cfg.heads,
             });
         }
@@ -196,7 +214,7 @@ impl Siglip {
             patch,
             pos,
             layers,
-            post_ln: w.layer_norm(&format!("{prefix}.post_layernorm"), d, cfg.eps, device)?,
+            post_ln: w.layer_norm_field(prefix, &post_ln, cfg.eps, device)?,
             proj: w.linear(proj_prefix, d, cfg.proj_dim, true, device)?,
             cfg: cfg.clone(),
         })
@@ -205,28 +223,19 @@ impl Siglip {
     pub fn export(&self, prefix: &str, proj_prefix: &str, w: &mut Weights) -> Result<()> {
         let (d, p) = (self.cfg.width, self.cfg.patch_size);
         w.put(
-            format!("{prefix}.embeddings.patch_embedding.weight"),
+            format!("{prefix}.{PATCH}.weight"),
             self.patch.weight.val().transpose().reshape([d, 3, p, p]),
         )?;
         if let Some(b) = &self.patch.bias {
-            w.put(format!("{prefix}.embeddings.patch_embedding.bias"), b.val())?;
+            w.put(format!("{prefix}.{PATCH}.bias"), b.val())?;
         }
-        w.put(
-            format!("{prefix}.embeddings.position_embedding.weight"),
-            self.pos.val(),
-        )?;
+        let [pos, post_ln] = self.cfg.outer_fields();
+        w.put_field(prefix, &pos, self)?;
+        let layer = self.cfg.layer_fields();
         for (i, l) in self.layers.iter().enumerate() {
-            let k = format!("{prefix}.encoder.layers.{i}");
-            w.put_layer_norm(&format!("{k}.layer_norm1"), &l.ln1)?;
-            w.put_linear(&format!("{k}.self_attn.q_proj"), &l.q)?;
-            w.put_linear(&format!("{k}.self_attn.k_proj"), &l.k)?;
-            w.put_linear(&format!("{k}.self_attn.v_proj"), &l.v)?;
-            w.put_linear(&format!("{k}.self_attn.out_proj"), &l.o)?;
-            w.put_layer_norm(&format!("{k}.layer_norm2"), &l.ln2)?;
-            w.put_linear(&format!("{k}.mlp.fc1"), &l.fc1)?;
-            w.put_linear(&format!("{k}.mlp.fc2"), &l.fc2)?;
+            w.put_fields(&layer_prefix(prefix, i), &layer, l)?;
         }
-        w.put_layer_norm(&format!("{prefix}.post_layernorm"), &self.post_ln)?;
+        w.put_field(prefix, &post_ln, self)?;
         w.put_linear(proj_prefix, &self.proj)?;
         Ok(())
     }

@@ -73,6 +73,137 @@ impl Specs {
     }
 }
 
+/// `prefix.key`, or `key` alone under an empty prefix (top-level keys).
+pub fn join_key(prefix: &str, key: &str) -> String {
+    if prefix.is_empty() {
+        key.to_string()
+    } else {
+        format!("{prefix}.{key}")
+    }
+}
+
+/// One row of a module's parameter table: the field holding the parameters, its checkpoint key
+/// segment (under the module's prefix) and its shape.
+///
+/// Why a table: a module lists its rows once, in checkpoint order, and the spec table
+/// ([`Specs::fields`]), export ([`Weights::put_fields`]) and the LoRA map walk the rows, so a
+/// key segment is spelled in one place and those cannot disagree. Loading takes keys and
+/// shapes from the same rows; a struct literal needs every field by name, so it destructures
+/// the rows in table order (`tests/model_keys.rs` fails if that order and the accessors drift).
+pub enum Field<M> {
+    Linear {
+        key: &'static str,
+        d_in: usize,
+        d_out: usize,
+        bias: bool,
+        get: fn(&M) -> &Linear,
+    },
+    LayerNorm {
+        key: &'static str,
+        d: usize,
+        get: fn(&M) -> &LayerNorm,
+    },
+    Rms {
+        key: &'static str,
+        d: usize,
+        get: fn(&M) -> &GemmaRmsNorm,
+    },
+    /// A `[rows, width]` table stored as `key.weight` (token or position embedding).
+    Embedding {
+        key: &'static str,
+        shape: [usize; 2],
+        get: fn(&M) -> &Param<Tensor<2>>,
+    },
+}
+
+impl<M> Field<M> {
+    pub fn linear(
+        key: &'static str,
+        d_in: usize,
+        d_out: usize,
+        bias: bool,
+        get: fn(&M) -> &Linear,
+    ) -> Self {
+        Field::Linear {
+            key,
+            d_in,
+            d_out,
+            bias,
+            get,
+        }
+    }
+
+    pub fn layer_norm(key: &'static str, d: usize, get: fn(&M) -> &LayerNorm) -> Self {
+        Field::LayerNorm { key, d, get }
+    }
+
+    pub fn rms(key: &'static str, d: usize, get: fn(&M) -> &GemmaRmsNorm) -> Self {
+        Field::Rms { key, d, get }
+    }
+
+    pub fn embedding(
+        key: &'static str,
+        shape: [usize; 2],
+        get: fn(&M) -> &Param<Tensor<2>>,
+    ) -> Self {
+        Field::Embedding { key, shape, get }
+    }
+
+    /// The key segment.
+    pub fn key(&self) -> &'static str {
+        match self {
+            Field::Linear { key, .. }
+            | Field::LayerNorm { key, .. }
+            | Field::Rms { key, .. }
+            | Field::Embedding { key, .. } => key,
+        }
+    }
+
+    /// The row's layer in `m`, when the row is a linear one.
+    pub fn linear_of<'m>(&self, m: &'m M) -> Option<&'m Linear> {
+        match self {
+            Field::Linear { get, .. } => Some(get(m)),
+            _ => None,
+        }
+    }
+
+    /// The key and shape of an embedding row under `prefix` (its loader picks the dtype rule).
+    pub fn embedding_key(&self, prefix: &str) -> Result<(String, [usize; 2])> {
+        match *self {
+            Field::Embedding { key, shape, .. } => {
+                Ok((format!("{}.weight", join_key(prefix, key)), shape))
+            }
+            _ => Err(self.not_a("embedding")),
+        }
+    }
+
+    fn not_a(&self, what: &str) -> anyhow::Error {
+        anyhow::anyhow!("parameter table: `{}` is not a {what} row", self.key())
+    }
+}
+
+impl Specs {
+    pub fn field<M>(&mut self, prefix: &str, f: &Field<M>) {
+        let k = join_key(prefix, f.key());
+        match *f {
+            Field::Linear {
+                d_in, d_out, bias, ..
+            } => self.linear(&k, d_in, d_out, bias),
+            Field::LayerNorm { d, .. } => self.layer_norm(&k, d),
+            Field::Rms { d, .. } => self.rms(&k, d),
+            Field::Embedding { shape, .. } => {
+                self.push(format!("{k}.weight"), shape.to_vec(), ParamKind::Embedding)
+            }
+        }
+    }
+
+    pub fn fields<M>(&mut self, prefix: &str, fields: &[Field<M>]) {
+        for f in fields {
+            self.field(prefix, f);
+        }
+    }
+}
+
 /// Host tensors by checkpoint key, PyTorch layout: f32 in `map` (random init, exports,
 /// tests), or in their stored dtype in `stored` (checkpoints).
 #[derive(Clone, Debug, Default)]
@@ -282,7 +413,71 @@ impl Weights {
         })
     }
 
+    /// The linear layer of row `f` under `prefix`.
+    pub fn linear_field<M>(
+        &mut self,
+        prefix: &str,
+        f: &Field<M>,
+        device: &Device,
+    ) -> Result<Linear> {
+        match *f {
+            Field::Linear {
+                key,
+                d_in,
+                d_out,
+                bias,
+                ..
+            } => self.linear(&join_key(prefix, key), d_in, d_out, bias, device),
+            _ => Err(f.not_a("linear")),
+        }
+    }
+
+    pub fn layer_norm_field<M>(
+        &mut self,
+        prefix: &str,
+        f: &Field<M>,
+        eps: f64,
+        device: &Device,
+    ) -> Result<LayerNorm> {
+        match *f {
+            Field::LayerNorm { key, d, .. } => {
+                self.layer_norm(&join_key(prefix, key), d, eps, device)
+            }
+            _ => Err(f.not_a("LayerNorm")),
+        }
+    }
+
+    pub fn rms_field<M>(
+        &mut self,
+        prefix: &str,
+        f: &Field<M>,
+        eps: f64,
+        device: &Device,
+    ) -> Result<GemmaRmsNorm> {
+        match *f {
+            Field::Rms { key, d, .. } => self.rms(&join_key(prefix, key), d, eps, device),
+            _ => Err(f.not_a("RMSNorm")),
+        }
+    }
+
     // --- export side ---
+
+    pub fn put_field<M>(&mut self, prefix: &str, f: &Field<M>, m: &M) -> Result<()> {
+        let k = join_key(prefix, f.key());
+        match *f {
+            Field::Linear { get, .. } => self.put_linear(&k, get(m)),
+            Field::LayerNorm { get, .. } => self.put_layer_norm(&k, get(m)),
+            Field::Rms { get, .. } => self.put_rms(&k, get(m)),
+            Field::Embedding { get, .. } => self.put(format!("{k}.weight"), get(m).val()),
+        }
+    }
+
+    pub fn put_fields<M>(&mut self, prefix: &str, fields: &[Field<M>], m: &M) -> Result<()> {
+        for f in fields {
+            self.put_field(prefix, f, m)?;
+        }
+        Ok(())
+    }
 
     /// Stores `t` under `key`; a tensor that cannot be read back as f32 is an error naming `key`.
     pub fn put<const D: usize>(&mut self, key: impl Into<String>, t: Tensor<D>) -> Result<()> {
