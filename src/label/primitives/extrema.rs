@@ -75,13 +75,8 @@ impl Primitive for FirstWhere {
     fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
         let (a, b) = cx.range(&self.from, &self.to)?;
         let cs = resolve_all(cx, &self.conds)?;
-        let n = cx.n;
         let m = |i: usize| all_at(&cs, i);
-        cx.diag_series("mask", || {
-            (0..n)
-                .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
-                .collect()
-        });
+        cx.diag_mask(a, b, &m);
         match (a..b).find(|&i| m(i)) {
             Some(i) => Ok(Val::Frame(Some(i))),
             None => match &self.default {

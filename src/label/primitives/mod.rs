@@ -179,6 +179,16 @@ impl<'a> Cx<'a> {
         Ok(v)
     }
 
+    /// Record `<step>.mask`: 1 where `m` holds inside `[a, b)`, else 0 (the viewer's mask lane).
+    pub fn diag_mask(&mut self, a: usize, b: usize, m: &dyn Fn(usize) -> bool) {
+        let n = self.n;
+        self.diag_series("mask", || {
+            (0..n)
+                .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
+                .collect()
+        });
+    }
+
     pub fn warn(&mut self, msg: String) {
         self.warnings.push(msg);
     }

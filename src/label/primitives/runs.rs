@@ -257,11 +257,7 @@ impl Primitive for MaskGroups {
         let cs = resolve_all(cx, &self.conds)?;
         let n = cx.n;
         let m = |i: usize| all_at(&cs, i);
-        cx.diag_series("mask", || {
-            (0..n)
-                .map(|i| if i >= a && i < b && m(i) { 1.0 } else { 0.0 })
-                .collect()
-        });
+        cx.diag_mask(a, b, &m);
         Ok(Val::Groups(mask_groups(n, a, b, &m, gap)))
     }
 }
