@@ -58,6 +58,27 @@ fn held_out_scores(task: &Task, other: &Truth) -> Vec<(String, f64, usize)> {
         .collect()
 }
 
+/// One coordinate search from the file's values on the marked episodes, without restarts or
+/// leave-one-out refits (those are what the CLI test runs).
+fn quick_fit(t: &Task, marked: &Truth) -> unimem::label::fit::FitReport {
+    let eps: Vec<i64> = marked.episodes.iter().map(|e| e.episode_index).collect();
+    let sig = signals(t, &eps);
+    let opts = FitOptions {
+        held_out: false,
+        restarts: 0,
+        ..Default::default()
+    };
+    fit(
+        t,
+        Marked {
+            truth: marked,
+            signals: &sig,
+        },
+        &opts,
+    )
+    .unwrap()
+}
+
 fn mis_set_and_fit(param: &str, value: &str, broken_event: &str) {
     let good = task("TapScoopPour");
     let bad = good
@@ -70,22 +91,7 @@ fn mis_set_and_fit(param: &str, value: &str, broken_event: &str) {
         broken.1 < 0.95,
         "{param}={value} should break `{broken_event}` on the held-out episodes: {before:?}"
     );
-    let eps: Vec<i64> = marked.episodes.iter().map(|e| e.episode_index).collect();
-    let sig = signals(&bad, &eps);
-    let opts = FitOptions {
-        held_out: false,
-        restarts: 0,
-        ..Default::default()
-    };
-    let report = fit(
-        &bad,
-        Marked {
-            truth: &marked,
-            signals: &sig,
-        },
-        &opts,
-    )
-    .unwrap();
+    let report = quick_fit(&bad, &marked);
     assert!(
         report.changes.iter().any(|c| c.name == param),
         "{param} did not move: {}",
@@ -138,22 +144,7 @@ fn marks_no_setting_reaches_are_reported_per_event() {
         }
     }
     let t = task("TapScoopPour");
-    let eps: Vec<i64> = marked.episodes.iter().map(|e| e.episode_index).collect();
-    let sig = signals(&t, &eps);
-    let opts = FitOptions {
-        held_out: false,
-        restarts: 0,
-        ..Default::default()
-    };
-    let r = fit(
-        &t,
-        Marked {
-            truth: &marked,
-            signals: &sig,
-        },
-        &opts,
-    )
-    .unwrap();
+    let r = quick_fit(&t, &marked);
     let unfit: Vec<&str> = r.unfit.iter().map(|u| u.event.as_str()).collect();
     assert!(unfit.contains(&"scoop"), "{}", r.text());
     assert!(!unfit.contains(&"tap"), "{}", r.text());

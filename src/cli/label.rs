@@ -112,28 +112,16 @@ pub fn run(a: LabelArgs) -> Result<()> {
         return Ok(());
     }
     let name = a.task.as_deref().expect("clap requires --task");
-    let sets: Vec<(String, String)> = a
-        .sets
-        .iter()
-        .map(|s| {
-            s.split_once('=')
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .with_context(|| format!("--set {s:?}: expected KEY=VALUE"))
-        })
-        .collect::<Result<_>>()?;
-    let task = label::load_task(&tasks_dir, name)?;
-    let task = if a.profile.is_some() || !sets.is_empty() {
-        task.configure(a.profile.as_deref(), &sets)?
-    } else {
-        task
-    };
+    let sets = super::parse_sets(&a.sets)?;
+    let task = label::load_task_with(&tasks_dir, name, a.profile.as_deref(), &sets)?;
 
     let ds = Dataset::open(&a.dataset.path())?;
-    let labelers = label::load_labelers(&labelers_dir)?;
-    let labeler = match &a.labeler {
-        Some(n) => label::load_labeler(&labelers_dir, n)?,
-        None => label::detect_labeler(&labelers, &run::feature_names(&ds), Some(&task))?.clone(),
-    };
+    let labeler = label::pick_labeler(
+        &labelers_dir,
+        a.labeler.as_deref(),
+        &run::feature_names(&ds),
+        &task,
+    )?;
     if a.check {
         task.check_labeler(&labeler)?;
         writeln!(o, "{}", task.describe())?;

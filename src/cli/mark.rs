@@ -1,6 +1,6 @@
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use clap::Args;
 
 use super::DatasetArg;
@@ -68,15 +68,7 @@ pub fn run(a: MarkArgs) -> Result<()> {
     opts.labeler = a.labeler.clone();
     opts.profile = a.profile.clone();
     opts.marks = a.marks.clone();
-    opts.sets = a
-        .sets
-        .iter()
-        .map(|s| {
-            s.split_once('=')
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .with_context(|| format!("--set {s:?}: expected KEY=VALUE"))
-        })
-        .collect::<Result<_>>()?;
+    opts.sets = super::parse_sets(&a.sets)?;
     if let Some(d) = &a.tasks_dir {
         opts.tasks_dir = d.clone();
     }

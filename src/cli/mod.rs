@@ -90,6 +90,17 @@ impl DatasetArg {
     }
 }
 
+/// `--set KEY=VALUE` flags as (key, value) pairs.
+pub fn parse_sets(sets: &[String]) -> anyhow::Result<Vec<(String, String)>> {
+    sets.iter()
+        .map(|s| {
+            s.split_once('=')
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .ok_or_else(|| anyhow::anyhow!("--set {s:?}: expected KEY=VALUE"))
+        })
+        .collect()
+}
+
 /// Command output: `writeln!(stdout(), ...)?` instead of `println!`, which panics when the reader
 /// has gone away (`unimem samples | head`). The error ends the command and [`main`] exits 0
 /// without a message.

@@ -196,9 +196,10 @@ impl Problem<'_> {
             .collect()
     }
 
-    fn agreement(&self, results: &[EpisodeLabels], truth: &Truth) -> Vec<Agreement> {
-        let rep = evaluate(&self.task.name, results, truth, self.k);
-        let unlabeled: Vec<&TruthEpisode> = truth
+    fn agreement(&self, results: &[EpisodeLabels]) -> Vec<Agreement> {
+        let rep = evaluate(&self.task.name, results, &self.truth, self.k);
+        let unlabeled: Vec<&TruthEpisode> = self
+            .truth
             .episodes
             .iter()
             .filter(|e| rep.unlabeled_episodes.contains(&e.episode_index))
@@ -228,9 +229,9 @@ impl Problem<'_> {
             .collect()
     }
 
-    fn score(&self, values: &[f64], truth: &Truth) -> Score {
+    fn score(&self, values: &[f64]) -> Score {
         let res = self.label(values);
-        score_of(&self.agreement(&res, truth))
+        score_of(&self.agreement(&res))
     }
 }
 
@@ -262,18 +263,14 @@ fn score_of(a: &[Agreement]) -> Score {
 }
 
 /// The search over the grids: (best values, best score, settings evaluated, kind).
-fn search(
-    p: &Problem<'_>,
-    truth: &Truth,
-    opts: &FitOptions,
-) -> (Vec<f64>, Score, usize, &'static str) {
+fn search(p: &Problem<'_>, opts: &FitOptions) -> (Vec<f64>, Score, usize, &'static str) {
     let start: Vec<f64> = p.tunables.iter().map(|t| t.value).collect();
     let sizes: Vec<usize> = p.tunables.iter().map(|t| t.grid.len()).collect();
     let total = sizes.iter().try_fold(1usize, |a, &s| a.checked_mul(s));
     let mut evals = 0;
     let mut eval = |v: &[f64]| {
         evals += 1;
-        p.score(v, truth)
+        p.score(v)
     };
     if total.is_some_and(|t| t <= opts.max_exhaustive) {
         let start_score = eval(&start);
@@ -442,10 +439,10 @@ pub fn fit(task: &Task, marked: Marked<'_>, opts: &FitOptions) -> anyhow::Result
         k: opts.tolerance,
     };
     let start: Vec<f64> = tunables.iter().map(|t| t.value).collect();
-    let before = p.agreement(&p.label(&start), &p.truth);
-    let (best, score_after, mut evaluations, kind) = search(&p, &p.truth, opts);
+    let before = p.agreement(&p.label(&start));
+    let (best, score_after, mut evaluations, kind) = search(&p, opts);
     let after_res = p.label(&best);
-    let after = p.agreement(&after_res, &p.truth);
+    let after = p.agreement(&after_res);
     let rep = evaluate(&task.name, &after_res, &p.truth, opts.tolerance);
     let unfit = after
         .iter()
@@ -491,22 +488,22 @@ pub fn fit(task: &Task, marked: Marked<'_>, opts: &FitOptions) -> anyhow::Result
                     .filter(|(j, _)| *j != i)
                     .map(|(_, s)| *s)
                     .collect(),
-                truth: rest.clone(),
+                truth: rest,
                 k: opts.tolerance,
             };
-            let (v, _, n, _) = search(&sub, &rest, opts);
+            let (v, _, n, _) = search(&sub, opts);
             evaluations += n;
             let only = Problem {
                 task,
                 tunables: &tunables,
                 signals: vec![p.signals[i]],
-                truth: one.clone(),
+                truth: one,
                 k: opts.tolerance,
             };
             held_out.push(HeldOut {
                 episode_index: e.episode_index,
-                before: only.agreement(&only.label(&start), &one),
-                after: only.agreement(&only.label(&v), &one),
+                before: only.agreement(&only.label(&start)),
+                after: only.agreement(&only.label(&v)),
                 changes: changes(&tunables, &v),
             });
         }
@@ -661,25 +658,20 @@ impl FitReport {
         }
         let mut lines: Vec<String> = text.lines().map(String::from).collect();
         for (name, now, note) in &edits {
-            let c = Change {
-                name: name.clone(),
-                was: 0.0,
-                now: *now,
-            };
-            let (line, _) = super::locate::locate(text, &["params", &c.name]).ok_or_else(|| {
+            let (line, _) = super::locate::locate(text, &["params", name]).ok_or_else(|| {
                 anyhow::anyhow!(
                     "{}: cannot find parameter `{}` to write its fitted value",
                     task.path.display(),
-                    c.name
+                    name
                 )
             })?;
             let l = &mut lines[line - 1];
-            let key = format!("{}:", c.name);
+            let key = format!("{}:", name);
             let Some(at) = l.find(&key) else {
                 anyhow::bail!(
                     "{}:{line}: parameter `{}` is not on one line; cannot write its fitted value",
                     task.path.display(),
-                    c.name
+                    name
                 );
             };
             let (head, rest) = l.split_at(at + key.len());
@@ -688,9 +680,9 @@ impl FitReport {
                 None => (rest, ""),
             };
             let new_body = if body.contains("value:") {
-                replace_value(body.trim_end(), c.now)
+                replace_value(body.trim_end(), *now)
             } else {
-                format!(" {}", fmt_num(c.now))
+                format!(" {}", fmt_num(*now))
             };
             *l = if comment.is_empty() {
                 format!("{head}{new_body}  # {note}")

@@ -184,6 +184,34 @@ pub fn load_labelers(dir: &Path) -> anyhow::Result<Vec<Labeler>> {
         .collect()
 }
 
+/// A task file with a profile and `name=value` overrides applied (`--profile`, `--set`).
+pub fn load_task_with(
+    dir: &Path,
+    name: &str,
+    profile: Option<&str>,
+    sets: &[(String, String)],
+) -> anyhow::Result<Task> {
+    let task = load_task(dir, name)?;
+    if profile.is_some() || !sets.is_empty() {
+        Ok(task.configure(profile, sets)?)
+    } else {
+        Ok(task)
+    }
+}
+
+/// The labeler named (`--labeler`), or the one the dataset's columns and the task select.
+pub fn pick_labeler(
+    dir: &Path,
+    name: Option<&str>,
+    columns: &BTreeSet<String>,
+    task: &Task,
+) -> anyhow::Result<Labeler> {
+    match name {
+        Some(n) => load_labeler(dir, n),
+        None => Ok(detect_labeler(&load_labelers(dir)?, columns, Some(task))?.clone()),
+    }
+}
+
 /// Pick the one labeler whose `match` rule fits the dataset's columns (and, if given, that
 /// provides the task's signals). None or several is an error naming the candidates.
 pub fn detect_labeler<'a>(

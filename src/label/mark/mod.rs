@@ -170,31 +170,32 @@ impl Session {
     /// the existing marks. Checks that the first episode yields the task's signals and that the
     /// marks file can be written, so those problems show before the page does.
     pub fn open(opts: &MarkOptions) -> Result<Session> {
-        let task = super::load_task(&opts.tasks_dir, &opts.task)?;
-        let task = if opts.profile.is_some() || !opts.sets.is_empty() {
-            task.configure(opts.profile.as_deref(), &opts.sets)?
-        } else {
-            task
-        };
+        let task = super::load_task_with(
+            &opts.tasks_dir,
+            &opts.task,
+            opts.profile.as_deref(),
+            &opts.sets,
+        )?;
         // Metadata only: a missing or broken video becomes a warning on the page, not an error.
         let ds = Dataset {
             meta: Meta::load(&opts.dataset)?,
         };
         let root = opts.dataset.display().to_string();
+        let picked = super::pick_labeler(
+            &opts.labelers_dir,
+            opts.labeler.as_deref(),
+            &run::feature_names(&ds),
+            &task,
+        );
         let labeler = match &opts.labeler {
-            Some(n) => super::load_labeler(&opts.labelers_dir, n)?,
-            None => {
-                let all = super::load_labelers(&opts.labelers_dir)?;
-                super::detect_labeler(&all, &run::feature_names(&ds), Some(&task))
-                    .with_context(|| {
-                        format!(
-                            "{root}: no robot signal map (labelers/*.yaml) provides task {}'s signals {:?}",
-                            task.name,
-                            task.signal_names()
-                        )
-                    })?
-                    .clone()
-            }
+            Some(_) => picked?,
+            None => picked.with_context(|| {
+                format!(
+                    "{root}: no robot signal map (labelers/*.yaml) provides task {}'s signals {:?}",
+                    task.name,
+                    task.signal_names()
+                )
+            })?,
         };
         task.check_labeler(&labeler)?;
         if ds.num_episodes() == 0 {

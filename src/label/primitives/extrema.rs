@@ -128,35 +128,28 @@ pub struct Argmin(pub Search);
 #[serde(transparent)]
 pub struct Argmax(pub Search);
 
-impl Primitive for Argmin {
-    fn kind(&self) -> Kind {
-        Kind::Frame
-    }
-    fn refs(&self) -> Refs<'_> {
-        self.0.refs()
-    }
-    fn check(&self) -> Result<(), CheckError> {
-        check_tests(&self.0.conds, "where", TestUse::Frame)
-    }
-    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
-        self.0.eval(cx, Extremum::Min)
-    }
+/// Argmin and argmax differ only in the extremum they search for.
+macro_rules! arg_extremum_primitive {
+    ($ty:ident, $ext:expr) => {
+        impl Primitive for $ty {
+            fn kind(&self) -> Kind {
+                Kind::Frame
+            }
+            fn refs(&self) -> Refs<'_> {
+                self.0.refs()
+            }
+            fn check(&self) -> Result<(), CheckError> {
+                check_tests(&self.0.conds, "where", TestUse::Frame)
+            }
+            fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
+                self.0.eval(cx, $ext)
+            }
+        }
+    };
 }
 
-impl Primitive for Argmax {
-    fn kind(&self) -> Kind {
-        Kind::Frame
-    }
-    fn refs(&self) -> Refs<'_> {
-        self.0.refs()
-    }
-    fn check(&self) -> Result<(), CheckError> {
-        check_tests(&self.0.conds, "where", TestUse::Frame)
-    }
-    fn eval(&self, cx: &mut Cx<'_>) -> Result<Val, Stop> {
-        self.0.eval(cx, Extremum::Max)
-    }
-}
+arg_extremum_primitive!(Argmin, Extremum::Min);
+arg_extremum_primitive!(Argmax, Extremum::Max);
 
 #[cfg(test)]
 mod tests {
