@@ -2,7 +2,7 @@
 """`unimem stats` against lerobot 0.6.1's own stats path (issue #21), with an exactness check.
 
     BIN=.../release/unimem RUNS=5 .venv-parity312/bin/python benchmarks/stats_vs_lerobot.py \
-        [--dataset out/bench/xarm_1000_v30] [--out out/bench/stats_vs_lerobot.json]
+        [--dataset out/bench/xarm_1000_v30] [--out out/bench/stats_vs_lerobot.json] [--cli]
 
 Peer: lerobot 0.6.1 itself, not a re-implementation. The entry point lerobot uses to (re)compute a
 dataset's stats is `lerobot.datasets.dataset_tools.recompute_stats(dataset)`; the CLI
@@ -23,6 +23,10 @@ the index columns, which recompute_stats skips, and writing stats.json + norm_st
 Second row: `unimem bench dataset --repeat 1 --json`, which times, in one process, a bare parquet scan of
 the numeric columns (decode every column once, no conversion) and unimem's stats on the same columns;
 the goal is stats <= 1.5x that scan (goal_speedup 0.667).
+
+--cli adds a third row: the whole `lerobot-edit-dataset --operation.type recompute_stats
+--operation.overwrite true` process (in place on the working copy: start-up, import, open, compute, write)
+against the whole `unimem stats` process, i.e. what a user waits for at the command line.
 
 Both sides are interleaved RUNS times (env RUNS, default 5). lerobot's recompute_stats writes the
 dataset's meta/stats.json, so it runs on a working copy: meta/ copied, data/ a symlink to the dataset's
@@ -152,6 +156,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", default="out/bench/xarm_1000_v30")
     ap.add_argument("--out", default=None, help="result JSON (the #21 benchmark schema)")
+    ap.add_argument("--cli", action="store_true",
+                    help="add a row timing the whole lerobot-edit-dataset --operation.type recompute_stats process "
+                         "(in place on the working copy) against the whole unimem stats process")
     a = ap.parse_args(argv)
     runs = int(os.environ.get("RUNS", "5"))
     bin_ = default_bin()
@@ -201,7 +208,11 @@ def main(argv=None) -> int:
         keys = [k for k, v in ds.meta.features.items()
                 if v["dtype"] not in ("image", "video", "string") and k not in meta_keys]
 
-        ours_s, peer_s, bench_stats_s, bench_scan_s = [], [], [], []
+        cli = [str(Path(sys.executable).parent / "lerobot-edit-dataset"),
+               "--repo_id", f"local/{root.name}", "--root", str(lr_root),
+               "--new_repo_id", f"local/{root.name}", "--new_root", str(lr_root),
+               "--operation.type", "recompute_stats", "--operation.overwrite", "true"]
+        ours_s, peer_s, bench_stats_s, bench_scan_s, cli_s = [], [], [], [], []
         bench = None
         for i in range(runs):
             if ours_out.exists():
@@ -215,13 +226,19 @@ def main(argv=None) -> int:
             recompute_stats(ds)
             peer_s.append(time.perf_counter() - s)
 
+            if a.cli:
+                s = time.perf_counter()
+                subprocess.run(cli, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                cli_s.append(time.perf_counter() - s)
+
             r = subprocess.run([bin_, "bench", "dataset", "--dataset", str(root), "--repeat", "1", "--json"],
                                check=True, capture_output=True, text=True)
             bench = json.loads(r.stdout)
             bench_stats_s.append(bench["stats_s"])
             bench_scan_s.append(bench["bare_scan_s"])
             print(f"run {i + 1}/{runs}: unimem stats {ours_s[-1]:.3f} s, lerobot recompute_stats {peer_s[-1]:.3f} s, "
-                  f"bench: stats {bench_stats_s[-1]:.3f} s, bare scan {bench_scan_s[-1]:.3f} s", flush=True)
+                  f"bench: stats {bench_stats_s[-1]:.3f} s, bare scan {bench_scan_s[-1]:.3f} s"
+                  + (f", lerobot-edit-dataset process {cli_s[-1]:.3f} s" if a.cli else ""), flush=True)
 
         # exactness: both written stats.json files against float64 numpy
         ours_stats = json.loads((ours_out / "stats.json").read_text())
@@ -277,6 +294,13 @@ def main(argv=None) -> int:
                 "quantiles; unimem's are exact over the dataset (numpy linear)",
             ],
         }
+        if a.cli:
+            result["rows"].append(
+                {"metric": f"stats end to end, {eps:,} episodes {version}",
+                 "ours": "unimem stats (release, whole process)",
+                 "peer": f"lerobot {lerobot.__version__} lerobot-edit-dataset --operation.type recompute_stats "
+                         "--operation.overwrite true (whole process: Python, import, open, compute, write)",
+                 "ours_s": ours_s, "peer_s": cli_s, "goal_speedup": 10.0})
         s1 = med(peer_s) / med(ours_s)
         s2 = med(bench_scan_s) / med(bench_stats_s)
         print(f"== stats, {eps} episodes {version}, {rows_n} rows, median of {runs}")
@@ -289,6 +313,8 @@ def main(argv=None) -> int:
               f"mean {lr['mean']['max_scaled']:.2e}, std {lr['std']['max_scaled']:.2e}, quantiles up to "
               f"{max(v['max_share_of_range'] for v in checks['lerobot_quantile_error_share_of_range'].values()):.2e}"
               " of the range")
+        if a.cli:
+            print(f"lerobot-edit-dataset    {med(cli_s):8.3f} s  (whole process) -> unimem {med(cli_s) / med(ours_s):.1f}x")
         if a.out:
             Path(a.out).parent.mkdir(parents=True, exist_ok=True)
             Path(a.out).write_text(json.dumps(result, indent=2) + "\n")
