@@ -47,6 +47,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -250,6 +251,7 @@ def main(argv=None) -> int:
     except Exception as e:  # a dataset lerobot cannot read is the finding: say exactly why
         print(f"ERROR: lerobot {lerobot.__version__} LeRobotDataset cannot open {root} "
               f"({info.get('codebase_version')}): {type(e).__name__}: {e}", file=sys.stderr)
+        shutil.rmtree(work, ignore_errors=True)
         return 2
     backend = lr_ds._video_backend
 
@@ -311,8 +313,6 @@ def main(argv=None) -> int:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {a.out}")
-    import shutil
-
     shutil.rmtree(work, ignore_errors=True)
     return 0
 
