@@ -173,8 +173,17 @@ pub fn unsqueeze_to<const D: usize>(v: Tensor<1>) -> Tensor<D> {
 }
 
 /// Tanh-approximated GELU, as used by SigLIP and Gemma.
+///
+/// Written as `x·σ(2z)`, which equals `0.5·x·(1 + tanh(z))` with `z = √(2/π)(x + 0.044715x³)`:
+/// burn's `gelu_approximate` takes `x³` through `powf` and `tanh` through libm, both scalar on the
+/// flex backend, and the autodiff `tanh` recomputes it in the backward; this form is ~3.5× faster
+/// forward and ~2.5× backward there (GELU was ~30 % of a mid LoRA training step) and
+/// agrees to float rounding (≤ 5e-7 absolute for |x| ≲ 8).
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    burn::tensor::activation::gelu_approximate(x)
+    let c = 2.0 * (2.0 / std::f64::consts::PI).sqrt();
+    let cube = x.clone() * x.clone() * x.clone();
+    let z = (x.clone() + cube.mul_scalar(0.044715)).mul_scalar(c);
+    x * burn::tensor::activation::sigmoid(z)
 }
 
 /// cos/sin tables for rotate-half RoPE, shaped `[B, 1, S, head_dim]`.
