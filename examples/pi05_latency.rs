@@ -47,27 +47,38 @@ fn main() -> anyhow::Result<()> {
             ms.push(t0.elapsed().as_secs_f64() * 1e3);
         }
         ms.sort_by(|a, b| a.total_cmp(b));
-        // one split run: vision+embedding, prefix into the cache, the Euler steps
-        let t0 = Instant::now();
-        let prefix = m.embed_prefix(&inp)?;
-        let _ = prefix.emb.to_data();
-        let t1 = Instant::now();
-        let cache = m.fill_cache(&prefix);
-        let _ = cache.kv[cache.kv.len() - 1].1.to_data();
-        let t2 = Instant::now();
-        let mut x = noise.clone();
-        for t in unimem::model::flow::euler_times(steps) {
-            x = x.clone()
-                + m.denoise_step(&cache, x, &[t])?
-                    .mul_scalar(-1.0 / steps as f64);
+        // the same call split into its phases, timed over as many runs (medians):
+        // vision + embedding, prefix into the cache, the Euler steps
+        let (mut emb, mut fill, mut den) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..iters {
+            let t0 = Instant::now();
+            let prefix = m.embed_prefix(&inp)?;
+            let _ = prefix.emb.to_data();
+            let t1 = Instant::now();
+            let cache = m.fill_cache(&prefix);
+            let _ = cache.kv[cache.kv.len() - 1].1.to_data();
+            let t2 = Instant::now();
+            let mut x = noise.clone();
+            for t in unimem::model::flow::euler_times(steps) {
+                x = x.clone()
+                    + m.denoise_step(&cache, x, &[t])?
+                        .mul_scalar(-1.0 / steps as f64);
+            }
+            let _ = x.into_data();
+            let t3 = Instant::now();
+            emb.push((t1 - t0).as_secs_f64() * 1e3);
+            fill.push((t2 - t1).as_secs_f64() * 1e3);
+            den.push((t3 - t2).as_secs_f64() * 1e3);
         }
-        let _ = x.into_data();
-        let t3 = Instant::now();
+        let med = |v: &mut Vec<f64>| {
+            v.sort_by(|a, b| a.total_cmp(b));
+            v[v.len() / 2]
+        };
         println!(
-            "{p}: split: embed_prefix {:.1} ms, fill_cache {:.1} ms, {steps} steps {:.1} ms",
-            (t1 - t0).as_secs_f64() * 1e3,
-            (t2 - t1).as_secs_f64() * 1e3,
-            (t3 - t2).as_secs_f64() * 1e3
+            "{p}: split: embed_prefix median {:.1} ms, fill_cache median {:.1} ms, {steps} steps median {:.1} ms",
+            med(&mut emb),
+            med(&mut fill),
+            med(&mut den)
         );
         println!(
             "{p}: params {:.2} M, prefix {} tokens, H {}, {steps} steps: median {:.1} ms (min {:.1}, max {:.1}, {iters} runs)",

@@ -167,6 +167,30 @@ def bench(cfg, model, inputs, iters):
     return ms
 
 
+def bench_prefix(cfg, model, iters):
+    """The prefix fill alone, as sample_actions runs it: embed_prefix (vision + tokens) and the
+    Gemma pass that fills the KV cache, each timed (ms lists, sorted)."""
+    import lerobot.policies.pi05.modeling_pi05 as mp
+
+    imgs, img_masks, tokens, tmask, _ = random_inputs(cfg)
+    lm = model.paligemma_with_expert.paligemma.model.language_model
+    embed_ms, fill_ms = [], []
+    with torch.no_grad():
+        for i in range(iters + 1):  # the first pass is a warm-up
+            t0 = time.perf_counter()
+            embs, pad, att = model.embed_prefix(imgs, img_masks, tokens, tmask)
+            t1 = time.perf_counter()
+            att4 = mp.prepare_attention_masks_4d(mp.make_att_2d_masks(pad, att))
+            lm.config._attn_implementation = "eager"  # noqa: SLF001 (what sample_actions sets)
+            model.paligemma_with_expert.forward(attention_mask=att4, position_ids=torch.cumsum(pad, dim=1) - 1,
+                                                past_key_values=None, inputs_embeds=[embs, None], use_cache=True)
+            t2 = time.perf_counter()
+            if i:
+                embed_ms.append((t1 - t0) * 1e3)
+                fill_ms.append((t2 - t1) * 1e3)
+    return sorted(embed_ms), sorted(fill_ms)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", required=True)
@@ -187,6 +211,9 @@ def main():
         ms = bench(cfg, model, args.inputs, args.bench)
         print(f"torch: {torch.get_num_threads()} threads, sample_actions median {ms[len(ms) // 2]:.1f} ms "
               f"(min {ms[0]:.1f}, max {ms[-1]:.1f}, {len(ms)} runs)")
+        emb, fill = bench_prefix(cfg, model, args.bench)
+        print(f"torch: split: embed_prefix median {emb[len(emb) // 2]:.1f} ms, "
+              f"fill_cache median {fill[len(fill) // 2]:.1f} ms ({len(fill)} runs)")
         return
     out = reference(cfg, model, args.inputs)
     save_file({k: np.ascontiguousarray(v.float().numpy()) for k, v in out.items()}, args.out)

@@ -112,17 +112,112 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
     }
 }
 
-fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
-    let quantiles_of = |d: usize| -> Vec<f64> {
-        let mut col: Vec<f64> = values.iter().skip(d).step_by(dim).copied().collect();
-        col.sort_unstable_by(f64::total_cmp);
-        QUANTILES
-            .iter()
-            .map(|(_, q)| quantile_sorted(&col, *q))
-            .collect()
+/// numpy.quantile (linear) at every `QUANTILES` entry of dimension `d` of row-major `parts`
+/// (`dim` values a row), exact: the same values [`quantile_sorted`] gives on the sorted column,
+/// bit for bit, without sorting or even copying the column. One pass counts the values in 65,536
+/// equal-width buckets over `[lo, hi]` (the column's min and max); a second gathers only the
+/// buckets that hold the needed ranks, and a selection inside each finds them. Two linear passes
+/// instead of an n·log n sort: stats was ~3× a bare parquet scan with the sort (issue #21).
+/// Rounded subtraction and multiplication are monotone, so bucket order never contradicts value
+/// order; NaN, which `f64::total_cmp` puts after everything (before, with the sign bit), and a
+/// non-finite range get buckets of their own or the whole column in one bucket.
+pub fn column_quantiles(parts: &[&[f64]], d: usize, dim: usize, lo: f64, hi: f64) -> Vec<f64> {
+    let dim = dim.max(1);
+    let n: usize = parts.iter().map(|p| p.len() / dim).sum();
+    let each = |f: &mut dyn FnMut(f64)| {
+        for p in parts {
+            let mut i = d;
+            while i < p.len() {
+                f(p[i]);
+                i += dim;
+            }
+        }
     };
-    // Dimensions sort independently: in parallel when there is enough to sort.
-    let per_dim: Vec<Vec<f64>> = if values.len() > 1 << 16 {
+    if n < 2 {
+        let mut first = f64::NAN;
+        each(&mut |v| first = v);
+        return vec![first; QUANTILES.len()];
+    }
+    let pos: Vec<(usize, f64)> = QUANTILES
+        .iter()
+        .map(|(_, q)| {
+            let p = q * (n - 1) as f64;
+            let lo = p.floor() as usize;
+            (lo, p - lo as f64)
+        })
+        .collect();
+    let mut ranks: Vec<usize> = pos.iter().flat_map(|&(lo, _)| [lo, (lo + 1).min(n - 1)]).collect();
+    ranks.sort_unstable();
+    ranks.dedup();
+    const BUCKETS: usize = 1 << 16;
+    // bucket 0: negative NaN, 1..=BUCKETS: [lo, hi], BUCKETS + 1: positive NaN
+    let scale = if (hi - lo).is_finite() && hi > lo {
+        (BUCKETS - 1) as f64 / (hi - lo)
+    } else {
+        0.0
+    };
+    let bucket = |v: f64| -> usize {
+        if v.is_nan() {
+            if v.is_sign_negative() {
+                0
+            } else {
+                BUCKETS + 1
+            }
+        } else {
+            // clamped: the range may be NaN-free min/max, and v ≥ lo, v ≤ hi otherwise
+            1 + (((v - lo) * scale).max(0.0) as usize).min(BUCKETS - 1)
+        }
+    };
+    let mut counts = vec![0usize; BUCKETS + 2];
+    each(&mut |v| counts[bucket(v)] += 1);
+    // For each rank (ascending): its bucket and its rank inside the bucket.
+    let mut want: Vec<(usize, usize)> = Vec::with_capacity(ranks.len());
+    let (mut b, mut below) = (0usize, 0usize);
+    for &r in &ranks {
+        while below + counts[b] <= r {
+            below += counts[b];
+            b += 1;
+        }
+        want.push((b, r - below));
+    }
+    let mut slot = vec![u8::MAX; counts.len()];
+    let mut gathered: Vec<Vec<f64>> = Vec::new();
+    for &(b, _) in &want {
+        if slot[b] == u8::MAX {
+            slot[b] = gathered.len() as u8;
+            gathered.push(Vec::with_capacity(counts[b]));
+        }
+    }
+    each(&mut |v| {
+        let s = slot[bucket(v)];
+        if s != u8::MAX {
+            gathered[s as usize].push(v);
+        }
+    });
+    let at: Vec<f64> = want
+        .iter()
+        .map(|&(b, k)| *gathered[slot[b] as usize].select_nth_unstable_by(k, f64::total_cmp).1)
+        .collect();
+    let value = |r: usize| at[ranks.binary_search(&r).expect("every needed rank was selected")];
+    pos.iter()
+        .map(|&(lo, frac)| {
+            let (a, b) = (value(lo), value((lo + 1).min(n - 1)));
+            a + (b - a) * frac
+        })
+        .collect()
+}
+
+fn finish(dim: usize, m: &Moments, values: &[f64]) -> FeatureStats {
+    finish_parts(dim, m, &[values])
+}
+
+/// `parts`: row-major chunks of the same feature (e.g. one per episode), read in order as one
+/// column per dimension, so the chunks are never concatenated first.
+fn finish_parts(dim: usize, m: &Moments, parts: &[&[f64]]) -> FeatureStats {
+    let total: usize = parts.iter().map(|p| p.len()).sum();
+    let quantiles_of = |d: usize| column_quantiles(parts, d, dim, m.min[d], m.max[d]);
+    // Dimensions select independently: in parallel when there is enough to do.
+    let per_dim: Vec<Vec<f64>> = if total > 1 << 16 {
         (0..dim).into_par_iter().map(quantiles_of).collect()
     } else {
         (0..dim).map(quantiles_of).collect()
@@ -253,7 +348,7 @@ pub fn dataset_stats(
         .map(|(fi, f)| {
             let dim = per_episode.first().map(|e| e[fi].0).unwrap_or(1);
             let mut total = Moments::of(dim, &[]);
-            let mut all = Vec::with_capacity(per_episode.iter().map(|e| e[fi].2.len()).sum());
+            let mut parts = Vec::with_capacity(per_episode.len());
             for e in &per_episode {
                 if e[fi].0 != dim {
                     anyhow::bail!(
@@ -262,9 +357,9 @@ pub fn dataset_stats(
                     );
                 }
                 total.merge(&e[fi].1);
-                all.extend_from_slice(&e[fi].2);
+                parts.push(e[fi].2.as_slice());
             }
-            Ok((f.clone(), finish(dim, &total, &all)))
+            Ok((f.clone(), finish_parts(dim, &total, &parts)))
         })
         .collect();
     finished.into_iter().collect()
@@ -358,6 +453,49 @@ pub fn write_json_pretty(path: &Path, v: &Value) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn column_quantiles_equal_the_sorted_ones_bit_for_bit() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for n in [0usize, 1, 2, 3, 7, 100, 101, 1000, 4099] {
+            for ties in [false, true] {
+                let mut col: Vec<f64> = (0..n)
+                    .map(|_| {
+                        let x: f64 = rng.random_range(-5.0..5.0);
+                        if ties {
+                            x.round()
+                        } else {
+                            x
+                        }
+                    })
+                    .collect();
+                if n > 10 {
+                    col[3] = f64::NAN; // total_cmp puts it last, as the sort does
+                    col[5] = -0.0;
+                    col[7] = -f64::NAN; // and this one first
+                }
+                if n > 1000 && ties {
+                    col[9] = f64::INFINITY; // a range that is not finite: one bucket
+                }
+                let mut sorted = col.clone();
+                sorted.sort_unstable_by(f64::total_cmp);
+                let want: Vec<u64> = QUANTILES
+                    .iter()
+                    .map(|(_, q)| quantile_sorted(&sorted, *q).to_bits())
+                    .collect();
+                let (lo, hi) = col.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+                let got: Vec<u64> = column_quantiles(&[&col], 0, 1, lo, hi).iter().map(|v| v.to_bits()).collect();
+                assert_eq!(got, want, "n {n}, ties {ties}");
+                // the same column as dimension 1 of 2, split over three parts
+                let rows: Vec<f64> = col.iter().flat_map(|&v| [0.0, v]).collect();
+                let k = rows.len() / 3 / 2 * 2;
+                let parts = [&rows[..k], &rows[k..2 * k], &rows[2 * k..]];
+                let got: Vec<u64> = column_quantiles(&parts, 1, 2, lo, hi).iter().map(|v| v.to_bits()).collect();
+                assert_eq!(got, want, "n {n}, ties {ties}");
+            }
+        }
+    }
 
     #[test]
     fn u8_counts_stats_equal_the_value_path() {
