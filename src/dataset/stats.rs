@@ -146,7 +146,10 @@ pub fn column_quantiles(parts: &[&[f64]], d: usize, dim: usize, lo: f64, hi: f64
             (lo, p - lo as f64)
         })
         .collect();
-    let mut ranks: Vec<usize> = pos.iter().flat_map(|&(lo, _)| [lo, (lo + 1).min(n - 1)]).collect();
+    let mut ranks: Vec<usize> = pos
+        .iter()
+        .flat_map(|&(lo, _)| [lo, (lo + 1).min(n - 1)])
+        .collect();
     ranks.sort_unstable();
     ranks.dedup();
     const BUCKETS: usize = 1 << 16;
@@ -196,9 +199,17 @@ pub fn column_quantiles(parts: &[&[f64]], d: usize, dim: usize, lo: f64, hi: f64
     });
     let at: Vec<f64> = want
         .iter()
-        .map(|&(b, k)| *gathered[slot[b] as usize].select_nth_unstable_by(k, f64::total_cmp).1)
+        .map(|&(b, k)| {
+            *gathered[slot[b] as usize]
+                .select_nth_unstable_by(k, f64::total_cmp)
+                .1
+        })
         .collect();
-    let value = |r: usize| at[ranks.binary_search(&r).expect("every needed rank was selected")];
+    let value = |r: usize| {
+        at[ranks
+            .binary_search(&r)
+            .expect("every needed rank was selected")]
+    };
     pos.iter()
         .map(|&(lo, frac)| {
             let (a, b) = (value(lo), value((lo + 1).min(n - 1)));
@@ -484,14 +495,24 @@ mod tests {
                     .iter()
                     .map(|(_, q)| quantile_sorted(&sorted, *q).to_bits())
                     .collect();
-                let (lo, hi) = col.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
-                let got: Vec<u64> = column_quantiles(&[&col], 0, 1, lo, hi).iter().map(|v| v.to_bits()).collect();
+                let (lo, hi) = col
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                        (a.min(v), b.max(v))
+                    });
+                let got: Vec<u64> = column_quantiles(&[&col], 0, 1, lo, hi)
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect();
                 assert_eq!(got, want, "n {n}, ties {ties}");
                 // the same column as dimension 1 of 2, split over three parts
                 let rows: Vec<f64> = col.iter().flat_map(|&v| [0.0, v]).collect();
                 let k = rows.len() / 3 / 2 * 2;
                 let parts = [&rows[..k], &rows[k..2 * k], &rows[2 * k..]];
-                let got: Vec<u64> = column_quantiles(&parts, 1, 2, lo, hi).iter().map(|v| v.to_bits()).collect();
+                let got: Vec<u64> = column_quantiles(&parts, 1, 2, lo, hi)
+                    .iter()
+                    .map(|v| v.to_bits())
+                    .collect();
                 assert_eq!(got, want, "n {n}, ties {ties}");
             }
         }
