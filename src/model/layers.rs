@@ -179,11 +179,50 @@ pub fn unsqueeze_to<const D: usize>(v: Tensor<1>) -> Tensor<D> {
 /// flex backend, and the autodiff `tanh` recomputes it in the backward; this form is ~3.5× faster
 /// forward and ~2.5× backward there (GELU was ~30 % of a mid LoRA training step) and
 /// agrees to float rounding (≤ 5e-7 absolute for |x| ≲ 8).
+///
+/// Inference on the flex backend (no autodiff, f32) takes a host loop instead: even `σ` there is
+/// a scalar libm `exp` per element plus five allocating tensor passes, ~15 % of a mid pi0.5 call;
+/// the loop is one pass with an inline `exp` ([`gelu_tanh_f32`]).
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let device = x.device();
+    if x.dtype() == DType::F32 && !device.is_autodiff() && device == Device::flex() {
+        let shape = x.shape();
+        if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
+            v.iter_mut().for_each(|e| *e = gelu_tanh_f32(*e));
+            return Tensor::from_data(TensorData::new(v, shape), &device);
+        }
+    }
     let c = 2.0 * (2.0 / std::f64::consts::PI).sqrt();
     let cube = x.clone() * x.clone() * x.clone();
     let z = (x.clone() + cube.mul_scalar(0.044715)).mul_scalar(c);
     x * burn::tensor::activation::sigmoid(z)
+}
+
+/// `x·σ(2z)` for one f32, the same function as the tensor path of [`gelu_tanh`], with `exp` written
+/// out (range reduction to `2^n·e^r`, `|r| ≤ ln2/2`, degree-6 Taylor: ≤ 2 ulp) so the loop has no
+/// libm call and the compiler can vectorize it.
+#[inline]
+pub fn gelu_tanh_f32(x: f32) -> f32 {
+    const C: f32 = 1.595_769_1; // 2·√(2/π)
+    let t = -(C * (x + 0.044715 * x * x * x));
+    x / (1.0 + exp_f32(t))
+}
+
+#[inline]
+fn exp_f32(x: f32) -> f32 {
+    // Past ±88 e^x is 0 or inf in f32; clamping keeps 2^n a normal number and σ exact there.
+    let x = x.clamp(-87.0, 88.0);
+    // round to nearest by adding and removing 1.5·2^23 (`f32::round` is a libm call here, which
+    // keeps the loop scalar)
+    const SHIFTER: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + SHIFTER) - SHIFTER;
+    // ln 2 split in two so that n·ln2 subtracts exactly for |n| ≤ 128
+    let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
 }
 
 /// cos/sin tables for rotate-half RoPE, shaped `[B, 1, S, head_dim]`.
@@ -303,6 +342,37 @@ mod tests {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .unwrap()
+    }
+
+    #[test]
+    fn gelu_host_loop_matches_the_formula_and_the_tensor_path() {
+        let xs: Vec<f32> = (-4000..=4000)
+            .map(|i| i as f32 * 0.003)
+            .chain([-90.0, -20.0, 20.0, 90.0])
+            .collect();
+        for &x in &xs {
+            let xd = x as f64;
+            let want = 0.5
+                * xd
+                * (1.0
+                    + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
+            let got = gelu_tanh_f32(x) as f64;
+            assert!(
+                (got - want).abs() <= 1e-6 * want.abs().max(1.0),
+                "x {x}: {got} vs {want}"
+            );
+        }
+        // flex without autodiff takes the loop, the autodiff device the tensor ops: the same values
+        let d = Device::flex();
+        let fast = v(gelu_tanh(Tensor::<1>::from_floats(xs.as_slice(), &d)));
+        let ad = d.clone().autodiff();
+        let slow = v(gelu_tanh(Tensor::<1>::from_floats(xs.as_slice(), &ad)));
+        for ((x, a), b) in xs.iter().zip(&fast).zip(&slow) {
+            assert!(
+                (a - b).abs() <= 1e-6 * b.abs().max(1.0),
+                "x {x}: {a} vs {b}"
+            );
+        }
     }
 
     #[test]
