@@ -52,7 +52,7 @@ pub struct SamplesArgs {
     pub threads: Option<usize>,
     #[arg(long)]
     pub batch_size: Option<usize>,
-    /// Write the plans of the benchmarked batches (JSON lines) for benchmarks/samples_pyav_baseline.py.
+    /// Write the plans of the benchmarked batches (JSON lines) for benchmarks/loader_vs_lerobot.py.
     #[arg(long, value_name = "FILE")]
     pub plans_out: Option<PathBuf>,
     /// Folder of task files (for the event vocabulary).

@@ -204,6 +204,44 @@ def compare_with_fixture(fx: Path, mine: Path, stats_rel=1e-6):
                 assert ta[c].to_pylist() == tb[c].to_pylist(), f"{rel}: column {c} differs"
 
 
+def test_bench_report_speedups_goals_and_regressions():
+    """benchmarks/report.py: speedup = median peer / median ours, goals, skipped/failed entries,
+    and a regression only when the speedup fell > 10 % and its whole range moved below the old one."""
+    res = TMP / "bench_results"
+    res.mkdir()
+    rows = [{"metric": "fast", "ours": "u", "peer": "p", "ours_s": [1.0, 2.0, 1.0], "peer_s": [10.0, 12.0, 11.0],
+             "goal_speedup": 5.0},
+            {"metric": "slow", "ours": "u", "peer": "p", "ours_s": [2.0, 2.0, 2.0], "peer_s": [1.0, 1.0, 1.0],
+             "goal_speedup": 0.667},
+            {"metric": "info", "ours": "u", "peer": "p", "ours_s": [1.0], "peer_s": [1.0], "goal_speedup": None}]
+    (res / "a.json").write_text(json.dumps({"name": "a", "title": "A", "runs": 3, "rows": rows}))
+    (res / "b.json").write_text(json.dumps({"name": "b", "skipped": "no checkout"}))
+    prev = TMP / "bench_prev.json"
+    prev.write_text(json.dumps({"benchmarks": [{"name": "a", "rows": [
+        {"metric": "fast", "speedup": 11.5}, {"metric": "slow", "speedup": 2.0}, {"metric": "info", "speedup": 1.05}]}]}))
+    out_json, out_md = TMP / "bench.json", TMP / "bench.md"
+    p = subprocess.run([PY, str(REPO / "benchmarks" / "report.py"), str(res), "--json", str(out_json), "--md", str(out_md),
+                        "--previous", str(prev)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(out_json.read_text())
+    a = {r["metric"]: r for r in doc["benchmarks"][0]["rows"]}
+    assert a["fast"]["speedup"] == 11.0 and a["fast"]["goal_met"] is True
+    assert not a["fast"]["regressed"], "11.0 vs 11.5 is within 10 %"
+    assert a["slow"]["speedup"] == 0.5 and a["slow"]["goal_met"] is False
+    assert a["slow"]["regressed"], "0.5 vs 2.0, whole range below"
+    assert a["info"]["goal_met"] is None and not a["info"]["regressed"]
+    assert doc["regressed"] == ["a: slow: 2.00× → 0.50×"]
+    md = out_md.read_text()
+    assert "Goals met: 1 of 2" in md and "skipped: no checkout" in md and "⚠ regressed" in md
+    # a malformed row is an error naming the file and row, and writes nothing
+    (res / "c.json").write_text(json.dumps({"name": "c", "rows": [{"metric": "m", "ours_s": [], "peer_s": [1.0]}]}))
+    out_json.unlink()
+    p = subprocess.run([PY, str(REPO / "benchmarks" / "report.py"), str(res), "--json", str(out_json), "--md", str(out_md)],
+                       capture_output=True, text=True)
+    assert p.returncode != 0 and "c.json: rows[0] (m)" in p.stderr, p.stderr
+    assert not out_json.exists()
+
+
 def test_writer_v21_matches_lerobot_fixture():
     mine = remake_v21(TMP / "v21")
     compare_with_fixture(FX / "v21_xarm", mine)
