@@ -37,8 +37,13 @@ export BIN_DIR=$CARGO_TARGET_DIR/release
 VENV=.venv-parity312
 if ! "$VENV/bin/python" -c "import lerobot, torch, datasets, cv2, imageio, pandas" 2>/dev/null \
    || [[ benchmarks/peers-requirements.txt -nt $VENV/.bench-installed ]]; then
-  PY312=${PY312:-$(command -v python3.12 || ls -d "$HOME"/.pyenv/versions/3.12*/bin/python3.12 2>/dev/null | head -1)}
-  [[ -n $PY312 && -x $PY312 ]] || die "the peers need Python 3.12 (lerobot 0.6 uses PEP 695): set PY312"
+  if [[ -z ${PY312:-} ]]; then
+    # The first that runs: a pyenv shim is on PATH even where no global version selects 3.12.
+    for c in $(command -v python3.12) "$HOME"/.pyenv/versions/3.12*/bin/python3.12; do
+      "$c" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { PY312=$c; break; }
+    done
+  fi
+  [[ -n ${PY312:-} && -x $PY312 ]] || die "the peers need Python 3.12 (lerobot 0.6 uses PEP 695): set PY312"
   [[ -x $VENV/bin/python ]] || { echo "==> $PY312 -m venv $VENV"; "$PY312" -m venv "$VENV" || die "venv failed"; }
   echo "==> pip install -r benchmarks/peers-requirements.txt (lerobot 0.6.1, torch 2.11: several GB once)"
   "$VENV/bin/pip" install -q --disable-pip-version-check -r benchmarks/peers-requirements.txt || die "pip install failed"

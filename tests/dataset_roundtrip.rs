@@ -281,3 +281,88 @@ fn failing_column_builder_leaves_nothing() {
         .collect();
     assert_eq!(left, vec![std::ffi::OsString::from("src")]);
 }
+
+/// The columns a write keeps are copied as encoded chunks, byte for byte and row group by row
+/// group; a second labeling replaces the label columns instead of adding a second pair; and with
+/// `columns: Some([])` the column builder sees only the index columns.
+#[test]
+fn kept_columns_are_copied_encoded_and_relabeling_replaces() {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    let src = Dataset::open(&lerobot_fixture("v30_panda")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let (once, twice) = (tmp.path().join("once"), tmp.path().join("twice"));
+    write_dataset(
+        &src,
+        &once,
+        &WriteOptions::default(),
+        |ep| Ok(labels(ep)),
+        &|| {},
+    )
+    .unwrap();
+    let first = Dataset::open(&once).unwrap();
+    let opts = WriteOptions {
+        columns: Some(vec![]),
+        ..Default::default()
+    };
+    let seen = std::sync::Mutex::new(Vec::new());
+    write_dataset(
+        &first,
+        &twice,
+        &opts,
+        |ep| {
+            seen.lock().unwrap().push(ep.batch.num_columns());
+            let n = ep.len();
+            Ok(vec![NewColumn::new("labels", ColumnData::I64(vec![7; n]))])
+        },
+        &|| {},
+    )
+    .unwrap();
+    assert!(seen.lock().unwrap().iter().all(|&c| c == 2), "{seen:?}");
+    let back = Dataset::open(&twice).unwrap();
+    for i in 0..back.num_episodes() {
+        let ep = back.read_episode(i).unwrap();
+        let names: Vec<&str> = ep
+            .batch
+            .schema_ref()
+            .fields()
+            .iter()
+            .map(|f| f.name().as_str())
+            .collect();
+        assert_eq!(names.iter().filter(|n| **n == "labels").count(), 1);
+        assert_eq!(
+            names[names.len() - 2..],
+            ["phase_history", "labels"],
+            "episode {i}"
+        );
+        assert!(ep.numeric("labels").unwrap().1.iter().all(|&v| v == 7.0));
+    }
+    let rel = &src.meta.episodes[0].data_path;
+    let read = |root: &std::path::Path| {
+        let bytes = std::fs::read(root.join(rel)).unwrap();
+        let r = SerializedFileReader::new(bytes::Bytes::from(bytes.clone())).unwrap();
+        (bytes, r.metadata().clone())
+    };
+    let ((a, ma), (b, mb)) = (read(src.root()), read(&twice));
+    assert_eq!(ma.num_row_groups(), mb.num_row_groups());
+    let mut compared = 0;
+    for (ga, gb) in ma.row_groups().iter().zip(mb.row_groups()) {
+        assert_eq!(ga.num_rows(), gb.num_rows());
+        for ca in ga.columns() {
+            let cb = gb
+                .columns()
+                .iter()
+                .find(|c| c.column_path() == ca.column_path())
+                .unwrap_or_else(|| panic!("{} missing", ca.column_path()));
+            let (sa, la) = ca.byte_range();
+            let (sb, lb) = cb.byte_range();
+            assert_eq!(
+                a[sa as usize..(sa + la) as usize],
+                b[sb as usize..(sb + lb) as usize],
+                "{}",
+                ca.column_path()
+            );
+            compared += 1;
+        }
+    }
+    assert!(compared > 5, "{compared}");
+}

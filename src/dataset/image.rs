@@ -89,16 +89,23 @@ impl Pass {
         }
     }
 
-    /// The weighted sum of `n` samples `px(i)` for output `o`, rounded to 8 bits.
-    fn apply(&self, o: usize, px: impl Fn(usize) -> u8) -> u8 {
-        let k = &self.weights[o * self.taps..];
-        let mut acc: i32 = 1 << (FRAC_BITS - 1);
-        for (i, &wi) in k.iter().enumerate().take(self.count[o]) {
-            acc += px(self.first[o] + i) as i32 * wi;
-        }
-        (acc >> FRAC_BITS).clamp(0, 255) as u8
+    /// The taps of output `o`: the first source index and the weights.
+    fn taps(&self, o: usize) -> (usize, &[i32]) {
+        let n = self.count[o];
+        (
+            self.first[o],
+            &self.weights[o * self.taps..o * self.taps + n],
+        )
     }
 }
+
+/// The fixed-point accumulator rounded to 8 bits.
+fn to_u8(acc: i32) -> u8 {
+    (acc >> FRAC_BITS).clamp(0, 255) as u8
+}
+
+/// The rounding offset every accumulator starts from.
+const HALF: i32 = 1 << (FRAC_BITS - 1);
 
 /// Pillow's `Image.resize((nw, nh), BILINEAR)` of an RGB24 frame (row-major `h × w × 3`).
 pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<Vec<u8>> {
@@ -119,10 +126,16 @@ pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<V
         for y in row0..row1 {
             let line = &src[y * w * 3..(y + 1) * w * 3];
             let out = &mut mid[(y - row0) * nw * 3..(y - row0 + 1) * nw * 3];
-            for x in 0..nw {
-                for c in 0..3 {
-                    out[x * 3 + c] = horizontal.apply(x, |i| line[i * 3 + c]);
+            // The three channels of a pixel share its taps: one pass over them, three sums.
+            for (x, px) in out.chunks_exact_mut(3).enumerate() {
+                let (first, k) = horizontal.taps(x);
+                let mut acc = [HALF; 3];
+                for (&wi, p) in k.iter().zip(line[first * 3..].chunks_exact(3)) {
+                    acc[0] += p[0] as i32 * wi;
+                    acc[1] += p[1] as i32 * wi;
+                    acc[2] += p[2] as i32 * wi;
                 }
+                px.copy_from_slice(&acc.map(to_u8));
             }
         }
         mid
@@ -130,11 +143,22 @@ pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<V
     if nh == h {
         return Ok(mid);
     }
-    let mut out = vec![0u8; nh * nw * 3];
-    for y in 0..nh {
-        let row = &mut out[y * nw * 3..(y + 1) * nw * 3];
-        for (j, v) in row.iter_mut().enumerate() {
-            *v = vertical.apply(y, |i| mid[(i - row0) * nw * 3 + j]);
+    // Row at a time: each tap adds a whole source row to the output row's sums, a loop the
+    // compiler vectorises (integer sums, so the order does not change the bytes).
+    let stride = nw * 3;
+    let mut out = vec![0u8; nh * stride];
+    let mut acc = vec![0i32; stride];
+    for (y, row) in out.chunks_exact_mut(stride).enumerate() {
+        acc.fill(HALF);
+        let (first, k) = vertical.taps(y);
+        for (i, &wi) in k.iter().enumerate() {
+            let r = first + i - row0;
+            for (a, &p) in acc.iter_mut().zip(&mid[r * stride..(r + 1) * stride]) {
+                *a += p as i32 * wi;
+            }
+        }
+        for (o, &a) in row.iter_mut().zip(&acc) {
+            *o = to_u8(a);
         }
     }
     Ok(out)

@@ -8,14 +8,19 @@ use std::time::SystemTime;
 
 use anyhow::{bail, Context, Result};
 use arrow::array::RecordBatch;
-use arrow::datatypes::SchemaRef;
+use arrow::array::{Array, ArrayRef};
+use arrow::datatypes::{Field, Schema, SchemaRef};
+use bytes::Bytes;
 use parquet::arrow::arrow_reader::{
     ArrowReaderMetadata, ArrowReaderOptions, ParquetRecordBatchReaderBuilder, RowSelection,
     RowSelector,
 };
-use parquet::arrow::{ArrowWriter, ProjectionMask};
-use parquet::basic::Compression;
-use parquet::file::properties::WriterProperties;
+use parquet::arrow::arrow_writer::{compute_leaves, ArrowWriterOptions};
+use parquet::arrow::{ArrowSchemaConverter, ArrowWriter, ProjectionMask};
+use parquet::basic::{Compression, Type as PhysicalType};
+use parquet::column::writer::ColumnCloseResult;
+use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterPropertiesBuilder};
+use parquet::schema::types::{SchemaDescriptor, Type as ParquetType};
 
 const BATCH: usize = 8192;
 
@@ -190,6 +195,36 @@ pub fn glob_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+/// How unimem writes parquet: snappy, dictionaries on except for floats, unbounded row groups.
+fn writer_properties(schema: &Schema) -> WriterPropertiesBuilder {
+    let mut props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_dictionary_enabled(true);
+    // Sensor and action floats are nearly all distinct: a dictionary there is hashed value by
+    // value, outgrows its page limit and falls back to plain anyway (pyarrow's path too). Plain
+    // from the start writes the same values; that hashing was ~13 % of `unimem label`.
+    if let Ok(desc) = ArrowSchemaConverter::new().convert(schema) {
+        for leaf in desc.columns() {
+            if matches!(
+                leaf.physical_type(),
+                PhysicalType::FLOAT | PhysicalType::DOUBLE
+            ) {
+                props = props.set_column_dictionary_enabled(leaf.path().clone(), false);
+            }
+        }
+    }
+    props
+        .set_max_row_group_row_count(Some(usize::MAX))
+        .set_created_by(
+            concat!(
+                "unimem ",
+                env!("CARGO_PKG_VERSION"),
+                " (arrow-rs parquet 58)"
+            )
+            .to_string(),
+        )
+}
+
 /// A parquet file being written the way lerobot writes it: snappy, dictionaries on, and one row
 /// group per `write_group` call.
 pub struct ParquetSink {
@@ -204,19 +239,7 @@ impl ParquetSink {
                 .with_context(|| format!("{}: cannot create folder", dir.display()))?;
         }
         let f = File::create(path).with_context(|| format!("{}: cannot create", path.display()))?;
-        let props = WriterProperties::builder()
-            .set_compression(Compression::SNAPPY)
-            .set_dictionary_enabled(true)
-            .set_max_row_group_row_count(Some(usize::MAX))
-            .set_created_by(
-                concat!(
-                    "unimem ",
-                    env!("CARGO_PKG_VERSION"),
-                    " (arrow-rs parquet 58)"
-                )
-                .to_string(),
-            )
-            .build();
+        let props = writer_properties(&schema).build();
         let writer = ArrowWriter::try_new(f, schema, Some(props))
             .with_context(|| format!("{}: cannot start parquet writer", path.display()))?;
         Ok(ParquetSink {
@@ -247,6 +270,139 @@ impl ParquetSink {
             .with_context(|| format!("{}: cannot finish parquet file", self.path.display()))?;
         Ok(())
     }
+}
+
+/// A schema's key-value metadata.
+pub type KeyValues = HashMap<String, String>;
+
+/// Writes `out` as `src` with the top-level columns that `dropped` names left out and the `extra`
+/// columns (one array each, `src`'s row count long) appended, row group by row group as `src` has
+/// them. The kept columns' encoded chunks are copied byte for byte, never decoded: adding two
+/// label columns to a dataset is then a file copy plus the encoding of those two (the full decode
+/// and re-encode was ~75 % of `unimem label`). `metadata` maps the source's key-value metadata
+/// and the output fields to the output's.
+pub fn splice_columns(
+    src: &Path,
+    out: &Path,
+    dropped: &dyn Fn(&str) -> bool,
+    extra: &[(Arc<Field>, ArrayRef)],
+    metadata: &dyn Fn(&KeyValues, &[Arc<Field>]) -> KeyValues,
+) -> Result<()> {
+    let footer = builder(src)?;
+    let md = footer.metadata().clone();
+    let arrow_src = footer.schema().clone();
+    drop(footer);
+    let bytes =
+        Bytes::from(std::fs::read(src).with_context(|| format!("{}: cannot read", src.display()))?);
+    let desc = md.file_metadata().schema_descr();
+    let roots = desc.root_schema().get_fields();
+    if roots.len() != arrow_src.fields().len() {
+        bail!(
+            "{}: {} top-level parquet columns but {} arrow fields",
+            src.display(),
+            roots.len(),
+            arrow_src.fields().len()
+        );
+    }
+    let rows = md.file_metadata().num_rows() as usize;
+    if let Some((f, a)) = extra.iter().find(|(_, a)| a.len() != rows) {
+        bail!(
+            "{}: new column {:?} has {} rows, the file {rows}",
+            src.display(),
+            f.name(),
+            a.len()
+        );
+    }
+    let keep: Vec<bool> = roots.iter().map(|t| !dropped(t.name())).collect();
+
+    // The output schema: the kept parquet types as they are (so the copied chunks match their
+    // column descriptors exactly), then the new columns as arrow-rs converts them.
+    let extra_schema = Schema::new(extra.iter().map(|(f, _)| f.clone()).collect::<Vec<_>>());
+    let extra_desc = ArrowSchemaConverter::new().convert(&extra_schema)?;
+    let mut types: Vec<Arc<ParquetType>> = roots
+        .iter()
+        .zip(&keep)
+        .filter(|(_, k)| **k)
+        .map(|(t, _)| t.clone())
+        .collect();
+    types.extend(extra_desc.root_schema().get_fields().iter().cloned());
+    let root = ParquetType::group_type_builder(desc.root_schema().name())
+        .with_fields(types)
+        .build()?;
+    let mut fields: Vec<Arc<Field>> = arrow_src
+        .fields()
+        .iter()
+        .zip(&keep)
+        .filter(|(_, k)| **k)
+        .map(|(f, _)| f.clone())
+        .collect();
+    fields.extend(extra.iter().map(|(f, _)| f.clone()));
+    let md_out = metadata(arrow_src.metadata(), &fields);
+    let schema = Arc::new(Schema::new(fields).with_metadata(md_out));
+    let kept_leaves = (0..desc.num_columns())
+        .filter(|&i| keep[desc.get_column_root_idx(i)])
+        .count();
+
+    if let Some(dir) = out.parent() {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("{}: cannot create folder", dir.display()))?;
+    }
+    let file = File::create(out).with_context(|| format!("{}: cannot create", out.display()))?;
+    let options = ArrowWriterOptions::new()
+        .with_properties(
+            // The copied chunks bring no page index, and the footer needs one for every column
+            // or for none: none, as pyarrow writes by default.
+            writer_properties(&schema)
+                .set_statistics_enabled(EnabledStatistics::Chunk)
+                .set_offset_index_disabled(true)
+                .build(),
+        )
+        .with_parquet_schema(SchemaDescriptor::new(Arc::new(root)));
+    let (mut writer, factory) = ArrowWriter::try_new_with_options(file, schema, options)
+        .and_then(|w| w.into_serialized_writer())
+        .with_context(|| format!("{}: cannot start parquet writer", out.display()))?;
+    let failed = || format!("{}: write failed", out.display());
+    let mut first_row = 0;
+    for (g, group) in md.row_groups().iter().enumerate() {
+        let n = group.num_rows() as usize;
+        let mut rg = writer.next_row_group().with_context(failed)?;
+        for (i, chunk) in group.columns().iter().enumerate() {
+            if !keep[desc.get_column_root_idx(i)] {
+                continue;
+            }
+            let close = ColumnCloseResult {
+                bytes_written: chunk.compressed_size() as u64,
+                rows_written: n as u64,
+                metadata: chunk.clone(),
+                bloom_filter: None,
+                column_index: None,
+                offset_index: None,
+            };
+            rg.append_column(&bytes, close).with_context(failed)?;
+        }
+        let mut writers = factory
+            .create_column_writers(g)
+            .with_context(failed)?
+            .into_iter()
+            .skip(kept_leaves);
+        for (f, a) in extra {
+            for leaf in compute_leaves(f, &a.slice(first_row, n)).with_context(failed)? {
+                let mut w = writers.next().ok_or_else(|| {
+                    anyhow::anyhow!("{}: fewer column writers than leaves", out.display())
+                })?;
+                w.write(&leaf).with_context(failed)?;
+                w.close()
+                    .and_then(|c| c.append_to_row_group(&mut rg))
+                    .with_context(failed)?;
+            }
+        }
+        rg.close().with_context(failed)?;
+        first_row += n;
+    }
+    writer
+        .close()
+        .with_context(|| format!("{}: cannot finish parquet file", out.display()))?;
+    Ok(())
 }
 
 /// Rows in a file, from its footer.

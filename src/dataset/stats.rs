@@ -118,9 +118,14 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
 /// equal-width buckets over `[lo, hi]` (the column's min and max); a second gathers only the
 /// buckets that hold the needed ranks, and a selection inside each finds them. Two linear passes
 /// instead of an n·log n sort: stats was ~3× a bare parquet scan with the sort (issue #21).
+/// Columns of at most [`SORT_UP_TO`] values are sorted instead.
 /// Rounded subtraction and multiplication are monotone, so bucket order never contradicts value
 /// order; NaN, which `f64::total_cmp` puts after everything (before, with the sign bit), and a
 /// non-finite range get buckets of their own or the whole column in one bucket.
+/// Columns up to this length are sorted: cheaper than clearing and scanning 65,536 buckets (one
+/// episode's column, as `label` computes per episode, is ~1,000 values).
+const SORT_UP_TO: usize = 1 << 14;
+
 pub fn column_quantiles(parts: &[&[f64]], d: usize, dim: usize, lo: f64, hi: f64) -> Vec<f64> {
     let dim = dim.max(1);
     let n: usize = parts.iter().map(|p| p.len() / dim).sum();
@@ -146,6 +151,18 @@ pub fn column_quantiles(parts: &[&[f64]], d: usize, dim: usize, lo: f64, hi: f64
             (lo, p - lo as f64)
         })
         .collect();
+    if n <= SORT_UP_TO {
+        let mut col = Vec::with_capacity(n);
+        each(&mut |v| col.push(v));
+        col.sort_unstable_by(f64::total_cmp);
+        return pos
+            .iter()
+            .map(|&(lo, frac)| {
+                let (a, b) = (col[lo], col[(lo + 1).min(n - 1)]);
+                a + (b - a) * frac
+            })
+            .collect();
+    }
     let mut ranks: Vec<usize> = pos
         .iter()
         .flat_map(|&(lo, _)| [lo, (lo + 1).min(n - 1)])
@@ -469,7 +486,19 @@ mod tests {
     fn column_quantiles_equal_the_sorted_ones_bit_for_bit() {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-        for n in [0usize, 1, 2, 3, 7, 100, 101, 1000, 4099] {
+        for n in [
+            0usize,
+            1,
+            2,
+            3,
+            7,
+            100,
+            101,
+            1000,
+            4099,
+            SORT_UP_TO + 1,
+            70_001,
+        ] {
             for ties in [false, true] {
                 let mut col: Vec<f64> = (0..n)
                     .map(|_| {

@@ -2,7 +2,7 @@
 //! file is kept as it was; new columns are declared in info.json and get stats. The output is
 //! built in a staging folder beside the destination and moved into place at the end.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -141,6 +141,9 @@ impl NewColumn {
 #[derive(Clone, Debug, Default)]
 pub struct WriteOptions {
     pub overwrite: bool,
+    /// The columns `add` reads (`None`: all). The episodes `add` sees hold only these and the
+    /// index columns; every other column is copied to the output without being decoded.
+    pub columns: Option<Vec<String>>,
     /// Extra files written into the output, relative to its root (e.g. `meta/events.jsonl`).
     pub extra_files: Vec<(PathBuf, Vec<u8>)>,
 }
@@ -153,12 +156,10 @@ pub struct WriteSummary {
     pub new_features: Vec<String>,
 }
 
+/// The new columns' (name, dtype, width).
+type NewSig = Vec<(String, &'static str, usize)>;
 /// One episode's rewritten batch, its new columns (name, dtype, width) and their stats.
-type BuiltEpisode = (
-    RecordBatch,
-    Vec<(String, &'static str, usize)>,
-    BTreeMap<String, FeatureStats>,
-);
+type BuiltEpisode = (RecordBatch, NewSig, BTreeMap<String, FeatureStats>);
 /// Writes `src` to `out` in the same version, adding the columns that `add` returns per episode.
 /// `add` runs in parallel; the result does not depend on the thread count.
 pub fn write_dataset<F>(
@@ -205,39 +206,98 @@ where
     let results: Vec<FileResult> = files
         .par_iter()
         .map(|(rel, eps)| -> Result<FileResult> {
+            let src_path = src.root().join(rel);
+            // The episodes must tile the file for its row groups to be copied as they are.
+            let mut at = 0;
+            let tiles = eps.iter().all(|&i| {
+                let e = &src.meta.episodes[i];
+                let ok = e.file_row_offset == at;
+                at += e.length;
+                ok
+            }) && parquet_io::row_count(&src_path)? == at;
+            let record_extras = |cols: &[NewColumn]| {
+                let mut seen = extras_seen.lock().unwrap();
+                for c in cols {
+                    seen.entry(c.name.clone())
+                        .or_insert_with(|| Value::Object(c.feature_extra.clone()));
+                }
+            };
+            let check_sig = |sigs: &mut dyn Iterator<Item = &NewSig>| -> Result<NewSig> {
+                let first = sigs.next().cloned().unwrap_or_default();
+                for sig in sigs {
+                    if *sig != first {
+                        bail!(
+                            "new columns differ between episodes of {}: {:?} vs {:?}",
+                            rel.display(),
+                            sig,
+                            first
+                        );
+                    }
+                }
+                Ok(first)
+            };
+            if tiles {
+                let read: Option<Vec<&str>> = opts
+                    .columns
+                    .as_ref()
+                    .map(|c| c.iter().map(String::as_str).collect());
+                let built: Vec<NewArrays> = eps
+                    .par_iter()
+                    .map(|&i| {
+                        let ep = src.read_episode_columns(i, read.as_deref())?;
+                        let cols =
+                            add(&ep).with_context(|| format!("episode {}", ep.meta.index))?;
+                        let r = new_arrays(&ep, &cols)?;
+                        record_extras(&cols);
+                        progress();
+                        Ok(r)
+                    })
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .collect::<Result<_>>()?;
+                let schema_sig = check_sig(&mut built.iter().map(|b| &b.1))?;
+                // One array per new column for the whole file, episodes in row order.
+                let mut extra = Vec::with_capacity(schema_sig.len());
+                for j in 0..schema_sig.len() {
+                    let parts: Vec<&dyn Array> = built.iter().map(|b| b.0[j].1.as_ref()).collect();
+                    extra.push((built[0].0[j].0.clone(), arrow::compute::concat(&parts)?));
+                }
+                let names: BTreeSet<&str> = schema_sig.iter().map(|s| s.0.as_str()).collect();
+                parquet_io::splice_columns(
+                    &src_path,
+                    &root.join(rel),
+                    &|name| names.contains(name),
+                    &extra,
+                    &|old, fields| {
+                        output_metadata(
+                            old,
+                            fields,
+                            !extra.is_empty(),
+                            &src.meta.info.features,
+                            version,
+                        )
+                    },
+                )?;
+                return Ok((
+                    schema_sig,
+                    built.into_iter().map(|b| b.2).collect(),
+                    eps.clone(),
+                ));
+            }
             let built: Vec<BuiltEpisode> = eps
                 .par_iter()
                 .map(|&i| {
                     let ep = src.read_episode(i)?;
                     let cols = add(&ep).with_context(|| format!("episode {}", ep.meta.index))?;
                     let r = extend_batch(&ep, &cols, &src.meta.info.features, version)?;
-                    let extras: Map<String, Value> = cols
-                        .iter()
-                        .map(|c| (c.name.clone(), Value::Object(c.feature_extra.clone())))
-                        .collect();
-                    let mut extras_lock = extras_seen.lock().unwrap();
-                    for (k, v) in extras {
-                        extras_lock.entry(k).or_insert(v);
-                    }
-                    drop(extras_lock);
+                    record_extras(&cols);
                     progress();
                     Ok(r)
                 })
                 .collect::<Vec<_>>()
                 .into_iter()
                 .collect::<Result<_>>()?;
-            let schema_sig = built.first().map(|b| b.1.clone()).unwrap_or_default();
-            for (b, sig, _) in &built {
-                if *sig != schema_sig {
-                    bail!(
-                        "new columns differ between episodes of {}: {:?} vs {:?}",
-                        rel.display(),
-                        sig,
-                        schema_sig
-                    );
-                }
-                let _ = b;
-            }
+            let schema_sig = check_sig(&mut built.iter().map(|b| &b.1))?;
             let mut sink: Option<ParquetSink> = None;
             for (b, _, _) in &built {
                 if sink.is_none() {
@@ -363,23 +423,16 @@ type ExtendResult = (
     BTreeMap<String, FeatureStats>,
 );
 
-fn extend_batch(
-    ep: &Episode,
-    cols: &[NewColumn],
-    features: &[Feature],
-    version: Version,
-) -> Result<ExtendResult> {
+/// One episode's new columns as arrow arrays with their fields, (name, dtype, width) and stats.
+type NewArrays = (
+    Vec<(Arc<Field>, ArrayRef)>,
+    Vec<(String, &'static str, usize)>,
+    BTreeMap<String, FeatureStats>,
+);
+
+fn new_arrays(ep: &Episode, cols: &[NewColumn]) -> Result<NewArrays> {
     let n = ep.len();
-    let replaced: BTreeSet<&str> = cols.iter().map(|c| c.name.as_str()).collect();
-    let old = ep.batch.schema();
-    let mut fields: Vec<Arc<Field>> = Vec::new();
-    let mut arrays: Vec<ArrayRef> = Vec::new();
-    for (i, f) in old.fields().iter().enumerate() {
-        if !replaced.contains(f.name().as_str()) {
-            fields.push(f.clone());
-            arrays.push(ep.batch.column(i).clone());
-        }
-    }
+    let mut arrays = Vec::new();
     let mut sig = Vec::new();
     let mut st = BTreeMap::new();
     for c in cols {
@@ -398,7 +451,7 @@ fn extend_batch(
             );
         }
         let a = c.data.to_arrow();
-        fields.push(Arc::new(Field::new(&c.name, a.data_type().clone(), true)));
+        let field = Arc::new(Field::new(&c.name, a.data_type().clone(), true));
         let (dtype, dim) = c.data.dtype_shape();
         if dtype != "string" {
             let (d, v) = numeric_values(&a)?;
@@ -426,20 +479,56 @@ fn extend_batch(
                 .unwrap();
             st.insert(c.name.clone(), s);
         }
-        arrays.push(a);
+        arrays.push((field, a));
         sig.push((c.name.clone(), dtype, dim));
     }
-    let mut md = old.metadata().clone();
-    if !cols.is_empty() || !md.contains_key("huggingface") {
+    Ok((arrays, sig, st))
+}
+
+/// The key-value metadata of a rewritten file: `old`'s, with the `huggingface` features
+/// recomputed for the final `fields` (and pandas' dropped, since it would describe old columns).
+fn output_metadata(
+    old: &HashMap<String, String>,
+    fields: &[Arc<Field>],
+    changed: bool,
+    features: &[Feature],
+    version: Version,
+) -> HashMap<String, String> {
+    let mut md = old.clone();
+    if changed || !md.contains_key("huggingface") {
         md.remove("pandas");
-        let bare = Schema::new(fields.clone());
+        let bare = Schema::new(fields.to_vec());
         md.insert(
             "huggingface".into(),
             huggingface_metadata(&bare, features, version),
         );
     }
-    let schema = Schema::new(fields).with_metadata(md);
-    let schema = Arc::new(schema);
+    md
+}
+
+fn extend_batch(
+    ep: &Episode,
+    cols: &[NewColumn],
+    features: &[Feature],
+    version: Version,
+) -> Result<ExtendResult> {
+    let replaced: BTreeSet<&str> = cols.iter().map(|c| c.name.as_str()).collect();
+    let old = ep.batch.schema();
+    let mut fields: Vec<Arc<Field>> = Vec::new();
+    let mut arrays: Vec<ArrayRef> = Vec::new();
+    for (i, f) in old.fields().iter().enumerate() {
+        if !replaced.contains(f.name().as_str()) {
+            fields.push(f.clone());
+            arrays.push(ep.batch.column(i).clone());
+        }
+    }
+    let (new, sig, st) = new_arrays(ep, cols)?;
+    for (f, a) in new {
+        fields.push(f);
+        arrays.push(a);
+    }
+    let md = output_metadata(old.metadata(), &fields, !cols.is_empty(), features, version);
+    let schema = Arc::new(Schema::new(fields).with_metadata(md));
     let batch = RecordBatch::try_new(schema, arrays)?;
     Ok((batch, sig, st))
 }

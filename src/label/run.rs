@@ -224,6 +224,8 @@ fn write_labeled(
     };
     let wopts = WriteOptions {
         overwrite: opts.overwrite,
+        // The labels are computed already: the writer only needs each episode's length.
+        columns: Some(Vec::new()),
         extra_files: vec![
             (
                 PathBuf::from(super::summary::EVENTS_FILE),

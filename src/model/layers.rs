@@ -203,7 +203,7 @@ pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
 /// libm call and the compiler can vectorize it.
 #[inline]
 pub fn gelu_tanh_f32(x: f32) -> f32 {
-    const C: f32 = 1.595_769_1; // 2·√(2/π)
+    const C: f32 = 1.595_769; // 2·√(2/π)
     let t = -(C * (x + 0.044715 * x * x * x));
     x / (1.0 + exp_f32(t))
 }
