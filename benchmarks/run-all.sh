@@ -31,7 +31,7 @@ LOAD_BEFORE=$(load)
 echo "==> cargo build --release (unimem and the measuring examples)"
 cargo build --release --locked -q --bins --example pi05_latency --example train_step || die "release build failed"
 export BIN=$CARGO_TARGET_DIR/release/unimem
-export BIN_DIR=$CARGO_TARGET_DIR/release
+export BIN_DIR=$CARGO_TARGET_DIR/release/examples
 
 # The peers: lerobot 0.6.1 + torch (Python >= 3.12) and the authors' labeler's imports, pinned.
 VENV=.venv-parity312
