@@ -113,7 +113,7 @@ LOAD_AFTER=$(cut -d' ' -f1-3 /proc/loadavg 2>/dev/null || echo unknown)
 HOST="$(nproc) cores, load average $LOAD_BEFORE before the runs, $LOAD_AFTER after; $("$BIN" --version 2>/dev/null || echo unimem)"
 
 # 3-5. agreement, JSON, summary
-"$PY" - "$W" "$AUTH" "$OUT" "$EPISODES" "$RUNS" "$TITLE" "$AUTHORS_COMMIT" "$YAW_OFFSET" "$BIN" "$HOST" <<'PY'
+"$PY" - "$W" "$AUTH" "$OUT" "$EPISODES" "$RUNS" "$TITLE" "$AUTHORS_COMMIT" "$YAW_OFFSET" "${BIN/#$HOME/\~}" "$HOST" <<'PY'
 import json, re, statistics, sys
 from pathlib import Path
 import numpy as np
