@@ -97,9 +97,9 @@ notes += [
     "action/time projections train fully on both sides; embeddings, norms, adaRMS modulations frozen.",
     f"torch: OMP_WAIT_POLICY={__import__('os').environ.get('OMP_WAIT_POLICY', '')}, default eager attention as lerobot's "
     "pi05 training forward runs it, float32, torch.optim.AdamW defaults (foreach off on CPU).",
-    "The two LoRAs compute differently: unimem's (burn's reparameterization) forms W + (a/r)·A·B per forward, "
-    "so its backward also forms the full-size dW of every adapted weight before reducing it to dA, dB; peft "
-    "runs x·W + (a/r)·(x·A)·B and forms no full dW, at the price of skinny matmuls.",
+    "Both LoRAs run x·W + (a/r)·(x·A)·B with W frozen, so neither backward forms a full-size dW (unimem: "
+    "Linear::forward_frozen_narrow keeps burn's adapter apart from its base; merging W + (a/r)·A·B per forward, "
+    "as burn's reparameterization does by itself, made unimem's mid step 377 ms instead of 298 ms).",
     "GELU (tanh) is computed as x·sigmoid(2z) in unimem (src/model/layers.rs gelu_tanh): burn's gelu_approximate "
     "runs x^3 through powf and tanh through libm, scalar on flex, and recomputes tanh in the backward; it was "
     "~30 % of a mid step before.",

@@ -17,7 +17,7 @@ use parquet::arrow::arrow_reader::{
 };
 use parquet::arrow::arrow_writer::{compute_leaves, ArrowWriterOptions};
 use parquet::arrow::{ArrowSchemaConverter, ArrowWriter, ProjectionMask};
-use parquet::basic::{Compression, Type as PhysicalType};
+use parquet::basic::Compression;
 use parquet::column::writer::ColumnCloseResult;
 use parquet::file::properties::{EnabledStatistics, WriterProperties, WriterPropertiesBuilder};
 use parquet::schema::types::{SchemaDescriptor, Type as ParquetType};
@@ -195,25 +195,11 @@ pub fn glob_sorted(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// How unimem writes parquet: snappy, dictionaries on except for floats, unbounded row groups.
-fn writer_properties(schema: &Schema) -> WriterPropertiesBuilder {
-    let mut props = WriterProperties::builder()
+/// How unimem writes parquet, as lerobot does: snappy, dictionaries on, unbounded row groups.
+fn writer_properties() -> WriterPropertiesBuilder {
+    WriterProperties::builder()
         .set_compression(Compression::SNAPPY)
-        .set_dictionary_enabled(true);
-    // Sensor and action floats are nearly all distinct: a dictionary there is hashed value by
-    // value, outgrows its page limit and falls back to plain anyway (pyarrow's path too). Plain
-    // from the start writes the same values; that hashing was ~13 % of `unimem label`.
-    if let Ok(desc) = ArrowSchemaConverter::new().convert(schema) {
-        for leaf in desc.columns() {
-            if matches!(
-                leaf.physical_type(),
-                PhysicalType::FLOAT | PhysicalType::DOUBLE
-            ) {
-                props = props.set_column_dictionary_enabled(leaf.path().clone(), false);
-            }
-        }
-    }
-    props
+        .set_dictionary_enabled(true)
         .set_max_row_group_row_count(Some(usize::MAX))
         .set_created_by(
             concat!(
@@ -239,7 +225,7 @@ impl ParquetSink {
                 .with_context(|| format!("{}: cannot create folder", dir.display()))?;
         }
         let f = File::create(path).with_context(|| format!("{}: cannot create", path.display()))?;
-        let props = writer_properties(&schema).build();
+        let props = writer_properties().build();
         let writer = ArrowWriter::try_new(f, schema, Some(props))
             .with_context(|| format!("{}: cannot start parquet writer", path.display()))?;
         Ok(ParquetSink {
@@ -352,7 +338,7 @@ pub fn splice_columns(
         .with_properties(
             // The copied chunks bring no page index, and the footer needs one for every column
             // or for none: none, as pyarrow writes by default.
-            writer_properties(&schema)
+            writer_properties()
                 .set_statistics_enabled(EnabledStatistics::Chunk)
                 .set_offset_index_disabled(true)
                 .build(),
