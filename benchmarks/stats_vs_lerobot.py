@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import glob
 import json
-import logging
 import os
 import shutil
 import statistics
@@ -64,25 +63,7 @@ STATS = ["min", "max", "mean", "std"]
 QUANTILES = [("q01", 0.01), ("q10", 0.10), ("q50", 0.50), ("q90", 0.90), ("q99", 0.99)]
 
 
-class WarningLog(logging.Handler):
-    """Collects lerobot's warnings while a dataset opens: they say what lerobot thinks of our files."""
-
-    def __init__(self):
-        super().__init__(logging.WARNING)
-        self.seen: list[str] = []
-        logging.getLogger().addHandler(self)
-
-    def emit(self, record):
-        self.seen.append(record.getMessage())
-
-    def done(self) -> list[str]:
-        logging.getLogger().removeHandler(self)
-        return self.seen
-
-
-def default_bin() -> str:
-    target = os.environ.get("CARGO_TARGET_DIR", str(Path.home() / ".cache/unimem/target"))
-    return os.environ.get("BIN") or str(Path(target) / "release" / "unimem")
+from bench_common import WarningLog, default_bin  # noqa: E402  (benchmarks/ is on sys.path)
 
 
 def numpy_exact(root: Path, keys: list[str]) -> dict:
