@@ -27,7 +27,14 @@ fn config_path() -> PathBuf {
         "watchdog keys not found in {}",
         shipped.display()
     );
-    let p = std::env::temp_dir().join(format!("unimem-xarm6-relaxed-{}.yaml", std::process::id()));
+    // One file per call: the tests of this binary run in parallel, and one's write must not
+    // truncate the file another is reading.
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let p = std::env::temp_dir().join(format!(
+        "unimem-xarm6-relaxed-{}-{n}.yaml",
+        std::process::id()
+    ));
     std::fs::write(&p, relaxed).unwrap();
     p
 }
