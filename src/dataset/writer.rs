@@ -215,12 +215,14 @@ where
                 at += e.length;
                 ok
             }) && parquet_io::row_count(&src_path)? == at;
-            let record_extras = |cols: &[NewColumn]| {
+            let done = |cols: &[NewColumn]| {
                 let mut seen = extras_seen.lock().unwrap();
                 for c in cols {
                     seen.entry(c.name.clone())
                         .or_insert_with(|| Value::Object(c.feature_extra.clone()));
                 }
+                drop(seen);
+                progress();
             };
             let check_sig = |sigs: &mut dyn Iterator<Item = &NewSig>| -> Result<NewSig> {
                 let first = sigs.next().cloned().unwrap_or_default();
@@ -241,20 +243,13 @@ where
                     .columns
                     .as_ref()
                     .map(|c| c.iter().map(String::as_str).collect());
-                let built: Vec<NewArrays> = eps
-                    .par_iter()
-                    .map(|&i| {
-                        let ep = src.read_episode_columns(i, read.as_deref())?;
-                        let cols =
-                            add(&ep).with_context(|| format!("episode {}", ep.meta.index))?;
-                        let r = new_arrays(&ep, &cols)?;
-                        record_extras(&cols);
-                        progress();
-                        Ok(r)
-                    })
-                    .collect::<Vec<_>>()
-                    .into_iter()
-                    .collect::<Result<_>>()?;
+                let built: Vec<NewArrays> = per_episode(
+                    eps,
+                    &|i| src.read_episode_columns(i, read.as_deref()),
+                    &add,
+                    &|ep, cols| new_arrays(ep, cols),
+                    &done,
+                )?;
                 let schema_sig = check_sig(&mut built.iter().map(|b| &b.1))?;
                 // One array per new column for the whole file, episodes in row order.
                 let mut extra = Vec::with_capacity(schema_sig.len());
@@ -284,19 +279,13 @@ where
                     eps.clone(),
                 ));
             }
-            let built: Vec<BuiltEpisode> = eps
-                .par_iter()
-                .map(|&i| {
-                    let ep = src.read_episode(i)?;
-                    let cols = add(&ep).with_context(|| format!("episode {}", ep.meta.index))?;
-                    let r = extend_batch(&ep, &cols, &src.meta.info.features, version)?;
-                    record_extras(&cols);
-                    progress();
-                    Ok(r)
-                })
-                .collect::<Vec<_>>()
-                .into_iter()
-                .collect::<Result<_>>()?;
+            let built: Vec<BuiltEpisode> = per_episode(
+                eps,
+                &|i| src.read_episode(i),
+                &add,
+                &|ep, cols| extend_batch(ep, cols, &src.meta.info.features, version),
+                &done,
+            )?;
             let schema_sig = check_sig(&mut built.iter().map(|b| &b.1))?;
             let mut sink: Option<ParquetSink> = None;
             for (b, _, _) in &built {
@@ -415,6 +404,29 @@ where
         data_files: files.len(),
         new_features: sig.iter().map(|s| s.0.clone()).collect(),
     })
+}
+
+/// Reads each episode with `read`, asks `add` for its new columns and builds a `T` from them
+/// with `make`, episodes in parallel; `done` sees each episode's columns once it is built. The
+/// first failing episode in order is the error, whatever the thread timing.
+fn per_episode<T: Send>(
+    eps: &[usize],
+    read: &(dyn Fn(usize) -> Result<Episode> + Sync),
+    add: &(dyn Fn(&Episode) -> Result<Vec<NewColumn>> + Sync),
+    make: &(dyn Fn(&Episode, &[NewColumn]) -> Result<T> + Sync),
+    done: &(dyn Fn(&[NewColumn]) + Sync),
+) -> Result<Vec<T>> {
+    eps.par_iter()
+        .map(|&i| {
+            let ep = read(i)?;
+            let cols = add(&ep).with_context(|| format!("episode {}", ep.meta.index))?;
+            let r = make(&ep, &cols)?;
+            done(&cols);
+            Ok(r)
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .collect()
 }
 
 type ExtendResult = (
