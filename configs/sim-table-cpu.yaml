@@ -14,7 +14,7 @@ modes:                                   # mode name -> deep-merged overrides of
   text_only: {samples: {mode: text_only}, model: {video: null}}
   keyframe_only: {samples: {mode: keyframe_only}}
   video: {samples: {mode: video}}
-demos: {episodes: 100, seed: 1000, camera_size: 64}
+demos: {episodes: 240, seed: 1000, camera_size: 64}   # 240: run H2's count (120 gave 30 %, docs/results/sim-small.md)
 train: configs/sim-small.yaml            # template; the table sets run_dir, task, datasets, samples.from (configs/samples/<T>.yaml) and applies the mode's overrides
 # task_overrides: {UpDown3Times: {steps: 4000}}   # per-task overrides, applied before the mode's
 eval: {episodes: 25, seed: 500000, camera_size: 64, execution_horizon: 5, rerun_episodes: 2}
