@@ -7,6 +7,7 @@
 # Keys and behaviour: docs/sim.md, "The ablation table".
 out_dir: out/sim-table
 results: docs/results/sim-table        # writes sim-table.md and sim-table.png
+cells: docs/results/sim-table-cells    # a cell file + its deploy report per finished cell, committed: a new machine skips them
 tasks: [UpDown, UpDown3Times, OccludedTap, UpDownSpatial, PlateRecall]
 modes:                                   # mode name -> deep-merged overrides of the train template
   full: {}

@@ -363,6 +363,60 @@ fn the_table_runs_every_stage_then_skips_them_all() {
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(std::fs::read_to_string(&md_path).unwrap(), md);
 
+    // each cell keeps its deploy report beside it, and its key
+    let full = json(&out.join("cells/UpDown-full.json"));
+    assert_eq!(
+        Path::new(full["report"].as_str().unwrap()),
+        out.join("cells/UpDown-full.report.json")
+    );
+    assert_eq!(full["eval_key"].as_str().unwrap().len(), 64, "{full}");
+
+    // another machine: the same config with the cell files (committed) but none of the stage
+    // folders runs nothing, not even the demos, and draws the same table
+    let out3 = dir.path().join("out-elsewhere");
+    let cfg3 = dir.path().join("table-elsewhere.yaml");
+    let results3 = dir.path().join("results/table-elsewhere");
+    std::fs::write(
+        &cfg3,
+        format!(
+            "cells: {}\n{}",
+            out.join("cells").display(),
+            config(&out3, &results3, 500_000, "")
+        ),
+    )
+    .unwrap();
+    let o = table_ok(
+        &["--config", cfg3.to_str().unwrap()],
+        "0 cell(s) and 2 finished elsewhere; 0 stage(s) run, 0 cached",
+    );
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("cell UpDown-full: finished elsewhere"),
+        "{}",
+        text(&o)
+    );
+    assert!(!out3.join("demos").exists(), "{}", text(&o));
+    let md3 = std::fs::read_to_string(dir.path().join("results/table-elsewhere.md")).unwrap();
+    assert_eq!(tables(&md3), tables(&md));
+    // a cell file made with other settings is not shown, and named under the table
+    let nm_path = out.join("cells/UpDown-no_memory.json");
+    let nm_text = std::fs::read_to_string(&nm_path).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&nm_text).unwrap();
+    v["eval_key"] = "0".repeat(64).into();
+    std::fs::write(&nm_path, v.to_string()).unwrap();
+    let o = table(&["--config", cfg3.to_str().unwrap(), "--report-only"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let md3 = std::fs::read_to_string(dir.path().join("results/table-elsewhere.md")).unwrap();
+    assert!(
+        md3.contains("| UpDown | ") && md3.contains(" | — |"),
+        "{md3}"
+    );
+    assert!(
+        md3.contains("Not shown, made with other settings")
+            && md3.contains("UpDown-no_memory.json"),
+        "{md3}"
+    );
+    std::fs::write(&nm_path, nm_text).unwrap();
+
     // an eval seed that is a demo's env seed is refused before anything runs
     let demos = json(&out.join("cells/UpDown-full.json"))["stages"]["demos"]
         .as_str()

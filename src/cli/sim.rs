@@ -38,7 +38,7 @@ unimem sim table --config configs/sim-table-cpu.yaml --quick            # quick:
 unimem sim table --config configs/sim-table-cpu.yaml                    # the whole table (run it again to resume)\n  \
 unimem sim table --config configs/sim-table-cpu.yaml --task PlateRecall --mode full --mode no_memory\n  \
 unimem sim table --config configs/sim-table-cpu.yaml --jobs 1           # one stage chain at a time (the config says 2)\n  \
-unimem sim table --config configs/sim-table-cpu.yaml --report-only      # redraw the results from OUT/cells/\n\n\
+unimem sim table --config configs/sim-table-cpu.yaml --report-only      # redraw the results from the cell files\n\n\
 Per task: `unimem sim demos` (scripted demos) -> `unimem label`; per task x mode: `unimem train` (the \
 config's train template with the mode's overrides) -> `unimem export` -> `unimem deploy --robot robosuite` \
 against `unimem sim serve-env` on a free port. Each stage is a subprocess of this binary with its output in \
@@ -46,9 +46,13 @@ OUT/logs/, in a folder OUT/<stage>/<task>[-<mode>]-<key> keyed by the SHA-256 of
 upstream key; DONE.json marks it finished, so a re-run skips it (an unfinished training run resumes). \
 With --jobs N (config `jobs:`) up to N chains run at once: a task's demos -> label, and, once its \
 labels are there, each of its cells' train -> export -> eval; what is written does not depend on N. \
-Each cell gets OUT/cells/<task>-<mode>.json (N, successes, metric, 95 % Wilson interval, event \
-precision/recall, train steps and time, parameters, bundle, Rerun recordings, commit); the results are \
-<results>.md and <results>.png (with --quick: <results>-quick.*, cells in OUT/cells-quick/). \
+Each cell gets <cells>/<task>-<mode>.json (config `cells:`, default OUT/cells: N, successes, metric, \
+95 % Wilson interval, event precision/recall, train steps and time, parameters, bundle, Rerun \
+recordings, commit, the key of all its inputs) and its deploy report beside it; the results are \
+<results>.md and <results>.png (with --quick: <results>-quick.*, cells in <cells>-quick/; with an \
+--episodes that differs from the config's, -n<N> besides). A cell whose file carries the key this \
+config gives and whose stages are not on this machine counts as done, so a table whose cell files \
+are committed resumes on another machine. \
 See docs/sim.md, \"The ablation table\"."
 )]
 pub struct TableArgs {
@@ -112,8 +116,13 @@ fn run_table(python: Option<PathBuf>, rest: &[String]) -> Result<()> {
     if let (Some(md), Some(png)) = (&r.markdown, &r.png) {
         writeln!(
             out,
-            "{} cell(s); {} stage(s) run, {} cached; wrote {} and {}",
+            "{} cell(s){}; {} stage(s) run, {} cached; wrote {} and {}",
             r.cells,
+            if r.cells_committed > 0 {
+                format!(" and {} finished elsewhere", r.cells_committed)
+            } else {
+                String::new()
+            },
             r.stages_run,
             r.stages_cached,
             md.display(),

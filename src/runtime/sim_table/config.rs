@@ -24,6 +24,8 @@ pub const SIM_TASKS: [&str; 5] = [
 struct RawConfig {
     out_dir: PathBuf,
     results: PathBuf,
+    #[serde(default)]
+    cells: Option<PathBuf>,
     tasks: Vec<String>,
     modes: Map<String, Value>,
     demos: DemosConfig,
@@ -85,6 +87,9 @@ pub struct TableConfig {
     pub out_dir: PathBuf,
     /// Path stem of the results: `<results>.md` and `<results>.png`.
     pub results: PathBuf,
+    /// Where the cell files go (`cells:`, default `<out_dir>/cells`); a folder in the repository
+    /// makes finished cells outlive the machine that ran them.
+    pub cells: PathBuf,
     pub tasks: Vec<String>,
     /// Mode name → overrides deep-merged into the train template (config order).
     pub modes: Vec<(String, Value)>,
@@ -237,11 +242,15 @@ impl TableConfig {
                 return Err(bad("quick.episodes", "must be at least 1".into()));
             }
         }
+        if raw.cells.as_ref().is_some_and(|c| c.as_os_str().is_empty()) {
+            return Err(bad("cells", "names no folder".into()));
+        }
         if raw.jobs == Some(0) {
             return Err(bad("jobs", "must be at least 1".into()));
         }
         Ok(TableConfig {
             path: path.to_path_buf(),
+            cells: raw.cells.unwrap_or_else(|| raw.out_dir.join("cells")),
             out_dir: raw.out_dir,
             results: raw.results,
             tasks: raw.tasks,
@@ -259,6 +268,29 @@ impl TableConfig {
     /// table config.
     pub fn train_template(&self) -> PathBuf {
         resolve_beside(&self.train, &self.path)
+    }
+
+    /// The cell folder and the results stem of a run: the configured ones, with `-quick` for
+    /// `--quick`, and `-n<N>` where `--episodes N` changes the eval count, so that a short
+    /// iteration never overwrites the configured table's cells.
+    pub fn outputs(&self, quick: bool, sel: &Selection) -> (PathBuf, PathBuf) {
+        let configured = match (&self.quick, quick) {
+            (Some(q), true) => q.episodes,
+            _ => self.eval.episodes,
+        };
+        let mut suffix = String::new();
+        if quick {
+            suffix.push_str("-quick");
+        }
+        if sel.eval_episodes != configured {
+            suffix.push_str(&format!("-n{}", sel.eval_episodes));
+        }
+        let with = |p: &Path| {
+            let mut s = p.as_os_str().to_os_string();
+            s.push(&suffix);
+            PathBuf::from(s)
+        };
+        (with(&self.cells), with(&self.results))
     }
 
     pub(super) fn mode_overrides(&self, mode: &str) -> &Value {
@@ -388,6 +420,52 @@ quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
 
     fn parse(text: &str) -> Result<TableConfig> {
         TableConfig::parse(text, Path::new("configs/t.yaml"))
+    }
+
+    #[test]
+    fn cells_and_results_move_aside_for_quick_and_other_episode_counts() {
+        let c = parse(CONFIG).unwrap();
+        assert_eq!(c.cells, Path::new("out/sim-table/cells"));
+        let opts = |quick: bool, episodes: Option<usize>| TableOptions {
+            quick,
+            episodes,
+            ..TableOptions::default()
+        };
+        let at = |o: &TableOptions| {
+            let (cells, results) = c.outputs(o.quick, &select(&c, o).unwrap());
+            (cells.display().to_string(), results.display().to_string())
+        };
+        let want = |c: &str, r: &str| (c.to_string(), r.to_string());
+        assert_eq!(
+            at(&opts(false, None)),
+            want("out/sim-table/cells", "docs/results/sim-table")
+        );
+        assert_eq!(
+            at(&opts(false, Some(25))),
+            want("out/sim-table/cells", "docs/results/sim-table")
+        );
+        assert_eq!(
+            at(&opts(false, Some(5))),
+            want("out/sim-table/cells-n5", "docs/results/sim-table-n5")
+        );
+        assert_eq!(
+            at(&opts(true, None)),
+            want("out/sim-table/cells-quick", "docs/results/sim-table-quick")
+        );
+        assert_eq!(
+            at(&opts(true, Some(3))),
+            want(
+                "out/sim-table/cells-quick-n3",
+                "docs/results/sim-table-quick-n3"
+            )
+        );
+        let c = parse(&format!("cells: docs/results/cells\n{CONFIG}")).unwrap();
+        assert_eq!(c.cells, Path::new("docs/results/cells"));
+        let e = parse(&format!("cells: ''\n{CONFIG}")).unwrap_err();
+        assert!(
+            format!("{e}").contains("key `cells`: names no folder"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -53,6 +53,10 @@ pub struct Cell {
     pub report: PathBuf,
     pub rerun: Vec<PathBuf>,
     pub git_commit: String,
+    /// The eval stage's key, which hashes every input of the cell's stages from the demos on; a
+    /// run skips a cell whose file carries the key it computes (`None`: an older cell file).
+    #[serde(default)]
+    pub eval_key: Option<String>,
     /// Seconds each stage took (demos and label are shared by a task's cells).
     pub stage_seconds: BTreeMap<String, f64>,
     /// Stage → its folder.
@@ -468,6 +472,7 @@ pub(super) fn build_cell(task: &str, mode: &str, cfg: &TableConfig, d: [&Done; 5
             .and_then(Value::as_str)
             .unwrap_or("unknown")
             .into(),
+        eval_key: Some(dv.key.clone()),
         stage_seconds,
         stages,
     })
@@ -475,32 +480,48 @@ pub(super) fn build_cell(task: &str, mode: &str, cfg: &TableConfig, d: [&Done; 5
 
 /// Reads the cell files of the table's rows and columns and writes `<stem>.md` and
 /// `<stem>.png` atomically. Returns the paths and the number of cells found.
+/// A cell file, if there is one.
+pub(super) fn read_cell(p: &Path) -> Result<Option<Cell>> {
+    if !p.exists() {
+        return Ok(None);
+    }
+    let c: Cell = serde_json::from_str(&text_of(p, "a cell file")?)
+        .with_context(|| format!("{}: not a cell file of `unimem sim table`", p.display()))?;
+    let name = format!("{}-{}.json", c.task, c.mode);
+    ensure!(
+        p.file_name().is_some_and(|f| f == name.as_str()),
+        "{}: holds cell {}-{}",
+        p.display(),
+        c.task,
+        c.mode
+    );
+    Ok(Some(c))
+}
+
+/// Writes the results from the cell files whose key is the one the current config gives
+/// (`keys`); a cell made with other settings is listed under the table, not shown in it.
 pub(super) fn write_results(
     cfg: &TableConfig,
     sel: &Selection,
     cells_dir: &Path,
+    keys: &BTreeMap<(String, String), String>,
     stem: &Path,
     o: &TableOptions,
 ) -> Result<(PathBuf, PathBuf, usize)> {
     let mut cells = BTreeMap::new();
+    let mut stale = Vec::new();
     for t in &sel.table_tasks {
         for m in &sel.table_modes {
             let p = cells_dir.join(format!("{t}-{m}.json"));
-            if !p.exists() {
+            let Some(c) = read_cell(&p)? else {
                 continue;
+            };
+            let id = (t.clone(), m.clone());
+            if c.eval_key.is_some() && c.eval_key.as_ref() == keys.get(&id) {
+                cells.insert(id, c);
+            } else {
+                stale.push(format!("`{}`", p.display()));
             }
-            let c: Cell =
-                serde_json::from_str(&text_of(&p, "a cell file")?).with_context(|| {
-                    format!("{}: not a cell file of `unimem sim table`", p.display())
-                })?;
-            ensure!(
-                c.task == *t && c.mode == *m,
-                "{}: holds cell {}-{}",
-                p.display(),
-                c.task,
-                c.mode
-            );
-            cells.insert((t.clone(), m.clone()), c);
         }
     }
     let title = format!(
@@ -514,6 +535,12 @@ pub(super) fn write_results(
         config: cfg.path.clone(),
     };
     let mut md_text = results_markdown(&sel.table_tasks, &sel.table_modes, &cells, &notes);
+    if !stale.is_empty() {
+        md_text.push_str(&format!(
+            "\nNot shown, made with other settings than this config's (their stages run again on the next run): {}.\n",
+            stale.join(", ")
+        ));
+    }
     let png_path = stem.with_file_name(format!(
         "{}.png",
         stem.file_name()
@@ -577,6 +604,7 @@ mod tests {
             report: "/r".into(),
             rerun: vec![],
             git_commit: "abc1234".into(),
+            eval_key: Some("k".into()),
             stage_seconds: BTreeMap::from([("demos".into(), 10.0), ("train".into(), 100.0)]),
             stages: BTreeMap::new(),
         }

@@ -12,7 +12,7 @@ use serde_json::{json, Map, Value};
 
 use super::config::{select, Selection, TableConfig, TableOptions};
 use super::jobs::{is_stopped, run_queue};
-use super::results::{build_cell, fmt_secs, write_results};
+use super::results::{build_cell, fmt_secs, read_cell, write_results};
 use super::stage::{
     abs, git_commit, os, out_str, shell_words, text_of, Chain, Done, Runner, Stage,
 };
@@ -27,6 +27,8 @@ pub struct TableOutcome {
     pub markdown: Option<PathBuf>,
     pub png: Option<PathBuf>,
     pub cells: usize,
+    /// Cells skipped because their file already carried their key.
+    pub cells_committed: usize,
     pub stages_run: usize,
     pub stages_cached: usize,
 }
@@ -175,8 +177,16 @@ struct CellDone {
 
 /// A job of the work queue: a task's chain, or a cell's (after its task's).
 enum Job {
-    Task { task: usize },
-    Cell { task: usize, mode: usize, no: usize },
+    Task {
+        task: usize,
+    },
+    /// `first`: the first of its task's cells that runs, which counts the task's time.
+    Cell {
+        task: usize,
+        mode: usize,
+        no: usize,
+        first: bool,
+    },
 }
 
 /// A finished job.
@@ -198,22 +208,8 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
     let cfg = TableConfig::load(&o.config)?;
     let sel = select(&cfg, o)?;
     let out = cfg.out_dir.clone();
-    let cells_dir = out.join(if o.quick { "cells-quick" } else { "cells" });
-    let stem = if o.quick {
-        let mut s = cfg.results.clone().into_os_string();
-        s.push("-quick");
-        PathBuf::from(s)
-    } else {
-        cfg.results.clone()
-    };
+    let (cells_dir, stem) = cfg.outputs(o.quick, &sel);
     let mut outcome = TableOutcome::default();
-    if o.report_only {
-        let (md, png, n) = write_results(&cfg, &sel, &cells_dir, &stem, o)?;
-        outcome.markdown = Some(md);
-        outcome.png = Some(png);
-        outcome.cells = n;
-        return Ok(outcome);
-    }
     if let Some(j) = o.jobs {
         ensure!(j > 0, "--jobs must be at least 1");
     }
@@ -238,6 +234,31 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
         "{}: the train template is not a mapping",
         template_path.display()
     );
+    let commit = git_commit();
+    let plan = Plan {
+        cfg: &cfg,
+        sel: &sel,
+        out: &out,
+        cells_dir: &cells_dir,
+        template_path: &template_path,
+        template_text: &template_text,
+        template: &template,
+        commit: &commit,
+    };
+    // every cell of the results, with the key a cell file must carry to count
+    let mut keys = BTreeMap::new();
+    for t in &sel.table_tasks {
+        for m in &sel.table_modes {
+            keys.insert((t.clone(), m.clone()), cell_key(&plan, t, m)?);
+        }
+    }
+    if o.report_only {
+        let (md, png, n) = write_results(&cfg, &sel, &cells_dir, &keys, &stem, o)?;
+        outcome.markdown = Some(md);
+        outcome.png = Some(png);
+        outcome.cells = n;
+        return Ok(outcome);
+    }
     if !o.dry_run {
         let py = o
             .python
@@ -265,34 +286,62 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
     );
     pb.set_message("table");
     let r = Runner::new(exe, o.python.clone(), out.join("logs"), pb, o.dry_run);
-    let commit = git_commit();
-    let plan = Plan {
-        cfg: &cfg,
-        sel: &sel,
-        out: &out,
-        cells_dir: &cells_dir,
-        template_path: &template_path,
-        template_text: &template_text,
-        template: &template,
-        commit: &commit,
-    };
     let t_run = Instant::now();
     // the jobs in the order one job slot runs them: each task's chain, then its cells'
+    // A cell whose file carries its key but whose stages are not on this machine was finished
+    // elsewhere (cell files are committed): neither it nor its task's demos run again. Where
+    // the stages are here, they are checked as usual (and the cell file rewritten from them).
     let mut queue: Vec<Job> = Vec::new();
     let mut after: Vec<Option<usize>> = Vec::new();
     for task in 0..sel.tasks.len() {
+        let mut todo = Vec::new();
+        for mode in 0..sel.modes.len() {
+            let no = task * sel.modes.len() + mode + 1;
+            let (t, m) = (&sel.tasks[task], &sel.modes[mode]);
+            let path = cells_dir.join(format!("{t}-{m}.json"));
+            let key = &keys[&(t.clone(), m.clone())];
+            let here = cell_eval_stage(&plan, t, m)?.done_path().exists();
+            if !here && read_cell(&path)?.is_some_and(|c| c.eval_key.as_ref() == Some(key)) {
+                outcome.cells_committed += 1;
+                r.pb.inc(1);
+                if o.dry_run {
+                    r.plan_line(format!(
+                        "[{t}-{m}] cell   done    {} (finished elsewhere)",
+                        path.display()
+                    ));
+                } else {
+                    r.say(&format!(
+                        "[{no}/{n_cells} {t}-{m}] cell {t}-{m}: finished elsewhere, its file carries this config's key ({})",
+                        path.display()
+                    ));
+                }
+            } else {
+                todo.push((mode, no));
+            }
+        }
+        if todo.is_empty() {
+            continue;
+        }
         let at = queue.len();
         queue.push(Job::Task { task });
         after.push(None);
-        for mode in 0..sel.modes.len() {
-            let no = task * sel.modes.len() + mode + 1;
-            queue.push(Job::Cell { task, mode, no });
+        for (i, (mode, no)) in todo.into_iter().enumerate() {
+            queue.push(Job::Cell {
+                task,
+                mode,
+                no,
+                first: i == 0,
+            });
             after.push(Some(at));
         }
     }
+    let task_jobs = queue
+        .iter()
+        .filter(|j| matches!(j, Job::Task { .. }))
+        .count();
     let tag = |j: &Job| match *j {
         Job::Task { task } => format!("[{}]", sel.tasks[task]),
-        Job::Cell { task, mode, no } => {
+        Job::Cell { task, mode, no, .. } => {
             format!("[{no}/{n_cells} {}-{}]", sel.tasks[task], sel.modes[mode])
         }
     };
@@ -350,7 +399,7 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
         let chain = done.chain();
         outcome.stages_run += chain.ran;
         outcome.stages_cached += chain.cached;
-        let (cell, task, mode) = match (done, &queue[j]) {
+        let (cell, task, mode, first_of_task) = match (done, &queue[j]) {
             (JobDone::Task(t, _), Job::Task { task }) => {
                 if t.worked {
                     task_secs_done.push(t.secs);
@@ -359,14 +408,18 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
                 tasks_finished += 1;
                 return;
             }
-            (JobDone::Cell(c, _), Job::Cell { task, mode, .. }) => (c, *task, *mode),
+            (
+                JobDone::Cell(c, _),
+                Job::Cell {
+                    task, mode, first, ..
+                },
+            ) => (c, *task, *mode, *first),
             _ => unreachable!("a job's result is of its kind"),
         };
         if cell.written {
             outcome.cells += 1;
         }
         let (task_secs, task_stage_work) = task_info[task].expect("a cell runs after its task");
-        let first_of_task = mode == 0;
         let worked = chain.ran > 0 || (task_stage_work && first_of_task);
         let own = cell.secs;
         let secs = own + if first_of_task { task_secs } else { 0.0 };
@@ -376,7 +429,7 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
         r.pb.inc(1);
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
         let cells_left = n_cells - r.pb.position();
-        let tasks_left = sel.tasks.len() - tasks_finished;
+        let tasks_left = task_jobs - tasks_finished;
         let eta = if cell_secs.is_empty() || cells_left == 0 {
             String::new()
         } else {
@@ -419,7 +472,7 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
         outcome.plan = std::mem::take(&mut *r.plan.lock().unwrap_or_else(|e| e.into_inner()));
         return Ok(outcome);
     }
-    let (md, png, _) = write_results(&cfg, &sel, &cells_dir, &stem, o)?;
+    let (md, png, _) = write_results(&cfg, &sel, &cells_dir, &keys, &stem, o)?;
     eprintln!(
         "table: {} stage(s) run, {} cached, in {}; {} cell(s) in {}",
         outcome.stages_run,
@@ -433,13 +486,112 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
     Ok(outcome)
 }
 
+/// A task's demos and label stages; their keys come from the config and the rule file alone.
+fn task_stages(p: &Plan, task: &str) -> (Stage, Stage) {
+    let cfg = p.cfg;
+    let demos_in = json!({"task": task, "episodes": cfg.demos.episodes, "seed": cfg.demos.seed, "camera_size": cfg.demos.camera_size});
+    let demos = Stage::new(p.out, "demos", task, demos_in, None);
+    let task_rules = crate::util::repo_dir("tasks").join(format!("{task}.yaml"));
+    let rules_text = fs::read_to_string(&task_rules).unwrap_or_default();
+    let label_in = json!({"task": task, "rules": rules_text});
+    let label = Stage::new(p.out, "label", task, label_in, Some(&demos.key));
+    (demos, label)
+}
+
+/// A task's sample settings file and its text.
+fn samples_of(task: &str) -> Result<(PathBuf, String)> {
+    let path = samples_file(task);
+    let text = fs::read_to_string(&path).with_context(|| {
+        format!(
+            "task {task}: cannot read its sample settings {}",
+            path.display()
+        )
+    })?;
+    Ok((path, text))
+}
+
+/// A cell's train stage and its train config: the template with the task's labeled demos and
+/// sample settings, then the task's and the mode's overrides (`run_dir` is the caller's to set).
+/// The folders it names are this machine's, so they are no part of the key.
+fn train_stage(p: &Plan, task: &str, mode: &str, t: &TaskDone) -> Result<(Stage, Value)> {
+    let cfg = p.cfg;
+    let task_over = cfg.task_overrides.get(task).cloned().unwrap_or(Value::Null);
+    let mode_over = cfg.mode_overrides(mode).clone();
+    let mut merged = p.template.clone();
+    merged["task"] = Value::String(task.to_string());
+    merged["datasets"] = json!([{"path": abs(&t.labeled_ds).display().to_string(), "weight": 1.0}]);
+    if !merged.get("samples").is_some_and(Value::is_object) {
+        merged["samples"] = json!({});
+    }
+    merged["samples"]["from"] = Value::String(abs(&t.samples_path).display().to_string());
+    if task_over.is_object() {
+        deep_merge(&mut merged, &task_over);
+    }
+    deep_merge(&mut merged, &mode_over);
+    anchor_paths(&mut merged, p.template_path);
+    let train_in = json!({
+        "task": task, "mode": mode, "template": p.template_text,
+        "task_overrides": task_over, "mode_overrides": mode_over,
+        "samples_from": t.samples_text,
+        "model_files": model_file_hashes(&merged)?,
+    });
+    let train = Stage::new(
+        p.out,
+        "train",
+        &format!("{task}-{mode}"),
+        train_in,
+        Some(&t.label_key),
+    );
+    Ok((train, merged))
+}
+
+fn export_stage(out: &Path, who: &str, train_key: &str) -> Stage {
+    Stage::new(out, "export", who, json!({}), Some(train_key))
+}
+
+fn eval_stage(p: &Plan, task: &str, who: &str, export_key: &str) -> Stage {
+    let e = &p.cfg.eval;
+    let eval_in = json!({
+        "task": task, "episodes": p.sel.eval_episodes, "seed": e.seed,
+        "camera_size": e.camera_size, "execution_horizon": e.execution_horizon,
+        "rerun_episodes": e.rerun_episodes, "max_steps": e.max_steps,
+        "event_tolerance": e.event_tolerance,
+    });
+    Stage::new(p.out, "eval", who, eval_in, Some(export_key))
+}
+
+/// A cell's eval key: it hashes every input of the cell's stages, from the demos on, so a
+/// cell file that carries it was made with exactly this config, template and rule files.
+fn cell_key(p: &Plan, task: &str, mode: &str) -> Result<String> {
+    Ok(cell_eval_stage(p, task, mode)?.key)
+}
+
+/// A cell's eval stage, from the config alone.
+fn cell_eval_stage(p: &Plan, task: &str, mode: &str) -> Result<Stage> {
+    let (_, label) = task_stages(p, task);
+    let (samples_path, samples_text) = samples_of(task)?;
+    let t = TaskDone {
+        demos: None,
+        label: None,
+        labeled_ds: label.dir.join("dataset"),
+        label_key: label.key,
+        samples_path,
+        samples_text,
+        secs: 0.0,
+        worked: false,
+    };
+    let (train, _) = train_stage(p, task, mode, &t)?;
+    let who = format!("{task}-{mode}");
+    let export = export_stage(p.out, &who, &train.key);
+    Ok(eval_stage(p, task, &who, &export.key))
+}
+
 /// A task's chain: its demos, the check that no eval seed is a demo's, its labels.
 fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<TaskDone> {
-    let (cfg, out) = (p.cfg, p.out);
+    let cfg = p.cfg;
     let t_task = Instant::now();
     // ---- demos
-    let demos_in = json!({"task": task, "episodes": cfg.demos.episodes, "seed": cfg.demos.seed, "camera_size": cfg.demos.camera_size});
-    let demos = Stage::new(out, "demos", task, demos_in, None);
+    let (demos, label) = task_stages(p, task);
     let demos_ds = demos.dir.join("dataset");
     let mut demos_args = r.sim_prefix();
     demos_args.extend(os(&[
@@ -489,10 +641,6 @@ fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<Tas
         )?;
     }
     // ---- label
-    let task_rules = crate::util::repo_dir("tasks").join(format!("{task}.yaml"));
-    let rules_text = fs::read_to_string(&task_rules).unwrap_or_default();
-    let label_in = json!({"task": task, "rules": rules_text});
-    let label = Stage::new(out, "label", task, label_in, Some(&demos.key));
     let labeled_ds = label.dir.join("dataset");
     let mut label_args = os(&["label", "--task", task, "--dataset"]);
     label_args.push(demos_ds.clone().into());
@@ -516,13 +664,7 @@ fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<Tas
     )?;
     let worked = chain.ran > 0;
     let secs = t_task.elapsed().as_secs_f64();
-    let samples_path = samples_file(task);
-    let samples_text = fs::read_to_string(&samples_path).with_context(|| {
-        format!(
-            "task {task}: cannot read its sample settings {}",
-            samples_path.display()
-        )
-    })?;
+    let (samples_path, samples_text) = samples_of(task)?;
     Ok(TaskDone {
         demos: d_demos,
         label: d_label,
@@ -567,31 +709,11 @@ fn cell_chain(
     tag: &str,
 ) -> Result<CellDone> {
     let (cfg, out, template_path) = (p.cfg, p.out, p.template_path);
-    let (labeled_ds, samples_path) = (&t.labeled_ds, &t.samples_path);
+    let labeled_ds = &t.labeled_ds;
     let t_cell = Instant::now();
     let who = format!("{task}-{mode}");
     // ---- train
-    let task_over = cfg.task_overrides.get(task).cloned().unwrap_or(Value::Null);
-    let mode_over = cfg.mode_overrides(mode).clone();
-    let mut merged = p.template.clone();
-    merged["task"] = Value::String(task.to_string());
-    merged["datasets"] = json!([{"path": abs(labeled_ds).display().to_string(), "weight": 1.0}]);
-    if !merged.get("samples").is_some_and(Value::is_object) {
-        merged["samples"] = json!({});
-    }
-    merged["samples"]["from"] = Value::String(abs(samples_path).display().to_string());
-    if task_over.is_object() {
-        deep_merge(&mut merged, &task_over);
-    }
-    deep_merge(&mut merged, &mode_over);
-    anchor_paths(&mut merged, template_path);
-    let train_in = json!({
-        "task": task, "mode": mode, "template": p.template_text,
-        "task_overrides": task_over, "mode_overrides": mode_over,
-        "samples_from": t.samples_text,
-        "model_files": model_file_hashes(&merged)?,
-    });
-    let train = Stage::new(out, "train", &who, train_in, Some(&t.label_key));
+    let (train, mut merged) = train_stage(p, task, mode, t)?;
     let run_dir = train.dir.join("run");
     let train_cfg_path = train.dir.join("config.yaml");
     merged["run_dir"] = Value::String(abs(&run_dir).display().to_string());
@@ -663,7 +785,7 @@ fn cell_chain(
         },
     )?;
     // ---- export
-    let export = Stage::new(out, "export", &who, json!({}), Some(&train.key));
+    let export = export_stage(out, &who, &train.key);
     let bundle = export.dir.join("bundle");
     let mut export_args = os(&["export", "--checkpoint"]);
     export_args.push(run_dir.clone().into());
@@ -688,13 +810,7 @@ fn cell_chain(
     // ---- eval
     let e = &cfg.eval;
     let episodes = p.sel.eval_episodes;
-    let eval_in = json!({
-        "task": task, "episodes": episodes, "seed": e.seed,
-        "camera_size": e.camera_size, "execution_horizon": e.execution_horizon,
-        "rerun_episodes": e.rerun_episodes, "max_steps": e.max_steps,
-        "event_tolerance": e.event_tolerance,
-    });
-    let eval = Stage::new(out, "eval", &who, eval_in, Some(&export.key));
+    let eval = eval_stage(p, task, &who, &export.key);
     let report = eval.dir.join("report.json");
     let rerun = eval.dir.join("rerun");
     let mut deploy_args = os(&["deploy", "--robot", "robosuite", "--bundle"]);
@@ -714,8 +830,12 @@ fn cell_chain(
     ]));
     deploy_args.push(report.clone().into());
     deploy_args.extend(os(&["--event-tolerance", &e.event_tolerance.to_string()]));
-    // Also score the events within the label windows of this task's demos.
-    if let Some([b, f]) = label_window(labeled_ds)? {
+    // Also score the events within the label windows of this task's demos (a dry run before
+    // the labels exist shows where the window goes).
+    let events = labeled_ds.join(crate::label::summary::EVENTS_FILE);
+    if r.dry_run && !events.exists() {
+        deploy_args.extend(os(&["--event-window", "B:F"]));
+    } else if let Some([b, f]) = label_window(labeled_ds)? {
         deploy_args.extend(os(&["--event-window", &format!("{b}:{f}")]));
     }
     if e.rerun_episodes > 0 {
@@ -788,7 +908,14 @@ fn cell_chain(
     if let (Some(dd), Some(dl), Some(dt), Some(dx), Some(dv)) =
         (&t.demos, &t.label, &d_train, &d_export, &d_eval)
     {
-        let cell = build_cell(task, mode, cfg, [dd, dl, dt, dx, dv])?;
+        let mut cell = build_cell(task, mode, cfg, [dd, dl, dt, dx, dv])?;
+        // the report goes beside the cell file, so a committed cell keeps its rollouts
+        let kept = p.cells_dir.join(format!("{task}-{mode}.report.json"));
+        write_file(
+            &kept,
+            text_of(&cell.report, "the deploy report")?.as_bytes(),
+        )?;
+        cell.report = kept;
         write_file(
             &p.cells_dir.join(format!("{task}-{mode}.json")),
             serde_json::to_string_pretty(&cell)?.as_bytes(),

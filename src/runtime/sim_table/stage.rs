@@ -281,7 +281,7 @@ impl Runner {
         }
     }
 
-    fn plan_line(&self, line: String) {
+    pub(super) fn plan_line(&self, line: String) {
         self.plan
             .lock()
             .unwrap_or_else(|e| e.into_inner())
