@@ -190,15 +190,43 @@ pub fn unsqueeze_to<const D: usize>(v: Tensor<1>) -> Tensor<D> {
 /// Inference on the flex backend (no autodiff, f32) takes a host loop instead: even `σ` there is
 /// a scalar libm `exp` per element plus five allocating tensor passes, ~15 % of a mid pi0.5 call;
 /// the loop is one pass with an inline `exp` ([`gelu_tanh_f32`]).
+///
+/// Training on flex (autodiff, f32) takes the same loop, which also writes the derivative `g'(x)`
+/// and returns `x·g'(x) + (g(x) − x·g'(x))` with both factors constants: two recorded ops whose
+/// backward is one multiply by the saved `g'(x)`, and the value `g(x)` to a rounding of the larger
+/// term. The tensor form instead records six ops, whose backward recomputes `σ` with a scalar
+/// `exp` (GELU's graph was ~15 % of a mid LoRA training step).
 pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let device = x.device();
-    if x.dtype() == DType::F32 && !device.is_autodiff() && device == Device::flex() {
+    if x.dtype() == DType::F32 && device == Device::flex() {
         let shape = x.shape();
-        if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
-            v.iter_mut().for_each(|e| *e = gelu_tanh_f32(*e));
-            return Tensor::from_data(TensorData::new(v, shape), &device);
+        if !device.is_autodiff() {
+            if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
+                v.iter_mut().for_each(|e| *e = gelu_tanh_f32(*e));
+                return Tensor::from_data(TensorData::new(v, shape), &device);
+            }
+        } else if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
+            if !x.is_require_grad() {
+                v.iter_mut().for_each(|e| *e = gelu_tanh_f32(*e));
+                return Tensor::from_data(TensorData::new(v, shape), &device);
+            }
+            // v becomes g(x) − x·g'(x), dy g'(x)
+            let mut dy = vec![0f32; v.len()];
+            for (e, d) in v.iter_mut().zip(dy.iter_mut()) {
+                let (g, gd) = gelu_tanh_f32_grad(*e);
+                *d = gd;
+                *e = g - *e * gd;
+            }
+            let rest = Tensor::from_data(TensorData::new(v, shape.clone()), &device);
+            let dy = Tensor::from_data(TensorData::new(dy, shape), &device);
+            return x * dy + rest;
         }
     }
+    gelu_tanh_ops(x)
+}
+
+/// [`gelu_tanh`] in tensor ops, for every backend.
+fn gelu_tanh_ops<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let c = 2.0 * (2.0 / std::f64::consts::PI).sqrt();
     let cube = x.clone() * x.clone() * x.clone();
     let z = (x.clone() + cube.mul_scalar(0.044715)).mul_scalar(c);
@@ -213,6 +241,16 @@ pub fn gelu_tanh_f32(x: f32) -> f32 {
     const C: f32 = 1.595_769; // 2·√(2/π)
     let t = -(C * (x + 0.044715 * x * x * x));
     x / (1.0 + exp_f32(t))
+}
+
+/// [`gelu_tanh_f32`] and its derivative: with `s = σ(2z)`,
+/// `d/dx x·s = s + x·s·(1 − s)·2·√(2/π)·(1 + 3·0.044715·x²)`.
+#[inline]
+pub fn gelu_tanh_f32_grad(x: f32) -> (f32, f32) {
+    const C: f32 = 1.595_769; // 2·√(2/π)
+    let s = 1.0 / (1.0 + exp_f32(-(C * (x + 0.044715 * x * x * x))));
+    let ds = s * (1.0 - s) * C * (1.0 + 3.0 * 0.044715 * x * x);
+    (x * s, s + x * ds)
 }
 
 #[inline]
@@ -369,16 +407,68 @@ mod tests {
                 "x {x}: {got} vs {want}"
             );
         }
-        // flex without autodiff takes the loop, the autodiff device the tensor ops: the same values
+        // flex without autodiff takes the loop, the tensor ops give the same values
         let d = Device::flex();
         let fast = v(gelu_tanh(Tensor::<1>::from_floats(xs.as_slice(), &d)));
-        let ad = d.clone().autodiff();
-        let slow = v(gelu_tanh(Tensor::<1>::from_floats(xs.as_slice(), &ad)));
+        let slow = v(gelu_tanh_ops(Tensor::<1>::from_floats(xs.as_slice(), &d)));
         for ((x, a), b) in xs.iter().zip(&fast).zip(&slow) {
             assert!(
                 (a - b).abs() <= 1e-6 * b.abs().max(1.0),
                 "x {x}: {a} vs {b}"
             );
+        }
+    }
+
+    #[test]
+    fn gelu_training_path_has_the_tensor_form_values_and_gradients() {
+        let xs: Vec<f32> = (-3000..3000)
+            .map(|i| i as f32 * 0.004)
+            .chain([-90.0, -20.0, 20.0, 90.0])
+            .collect();
+        // a weight per element, so that the gradient is not the same at every x
+        let w: Vec<f32> = (0..xs.len())
+            .map(|i| 0.5 + (i as f32 * 0.37).sin())
+            .collect();
+        let ad = Device::flex().autodiff();
+        let run = |f: fn(Tensor<2>) -> Tensor<2>| {
+            let x = Tensor::<1>::from_floats(xs.as_slice(), &ad)
+                .reshape([2, xs.len() / 2])
+                .require_grad();
+            let wt = Tensor::<1>::from_floats(w.as_slice(), &ad).reshape([2, xs.len() / 2]);
+            let y = f(x.clone());
+            let grads = (y.clone() * wt).sum().backward();
+            let g = x.grad(&grads).expect("x has a gradient");
+            (v(y), v(g))
+        };
+        let (y_fast, g_fast) = run(gelu_tanh);
+        let (y_ops, g_ops) = run(gelu_tanh_ops);
+        for i in 0..xs.len() {
+            assert!(
+                (y_fast[i] - y_ops[i]).abs() <= 1e-6 * y_ops[i].abs().max(1.0),
+                "x {}: value {} vs {}",
+                xs[i],
+                y_fast[i],
+                y_ops[i]
+            );
+            assert!(
+                (g_fast[i] - g_ops[i]).abs() <= 2e-6 * g_ops[i].abs().max(1.0),
+                "x {}: gradient {} vs {}",
+                xs[i],
+                g_fast[i],
+                g_ops[i]
+            );
+        }
+        // the analytic derivative is the finite difference of the function
+        for &x in &[-3.0f32, -1.0, -0.3, 0.0, 0.2, 0.9, 2.5] {
+            let (xd, h) = (x as f64, 1e-4f64);
+            let f = |x: f64| {
+                0.5 * x
+                    * (1.0
+                        + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
+            };
+            let fd = (f(xd + h) - f(xd - h)) / (2.0 * h);
+            let (_, d) = gelu_tanh_f32_grad(x);
+            assert!((d as f64 - fd).abs() < 1e-5, "x {x}: {d} vs {fd}");
         }
     }
 
