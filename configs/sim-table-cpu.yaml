@@ -17,7 +17,8 @@ modes:                                   # mode name -> deep-merged overrides of
   video: {samples: {mode: video}}
 demos: {episodes: 240, seed: 1000, camera_size: 64}   # 240: run H2's count (120 gave 30 %, docs/results/sim-small.md)
 train: configs/sim-small.yaml            # template; the table sets run_dir, task, datasets, samples.from (configs/samples/<T>.yaml) and applies the mode's overrides
-# task_overrides: {UpDown3Times: {steps: 4000}}   # per-task overrides, applied before the mode's
+task_overrides:                          # per-task overrides, applied before the mode's
+  UpDown3Times: {model: {max_token_len: 64}}   # its longest prompt (nine History phrases) is 57 tokens; 48 cut it
 eval: {episodes: 25, seed: 500000, camera_size: 64, execution_horizon: 5, rerun_episodes: 2}
 quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
 # Stage chains at once (a task's demos -> label; a cell's train -> export -> eval); `--jobs N` wins.
