@@ -200,23 +200,13 @@ pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let device = x.device();
     if x.dtype() == DType::F32 && device == Device::flex() {
         let shape = x.shape();
-        if !device.is_autodiff() {
-            if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
-                v.iter_mut().for_each(|e| *e = gelu_tanh_f32(*e));
+        if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
+            if !device.is_autodiff() || !x.is_require_grad() {
+                gelu_in_place(&mut v);
                 return Tensor::from_data(TensorData::new(v, shape), &device);
             }
-        } else if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
-            if !x.is_require_grad() {
-                v.iter_mut().for_each(|e| *e = gelu_tanh_f32(*e));
-                return Tensor::from_data(TensorData::new(v, shape), &device);
-            }
-            // v becomes g(x) − x·g'(x), dy g'(x)
             let mut dy = vec![0f32; v.len()];
-            for (e, d) in v.iter_mut().zip(dy.iter_mut()) {
-                let (g, gd) = gelu_tanh_f32_grad(*e);
-                *d = gd;
-                *e = g - *e * gd;
-            }
+            gelu_rest_and_grad(&mut v, &mut dy);
             let rest = Tensor::from_data(TensorData::new(v, shape.clone()), &device);
             let dy = Tensor::from_data(TensorData::new(dy, shape), &device);
             return x * dy + rest;
@@ -256,18 +246,45 @@ pub fn gelu_tanh_f32_grad(x: f32) -> (f32, f32) {
 #[inline]
 fn exp_f32(x: f32) -> f32 {
     // Past ±88 e^x is 0 or inf in f32; clamping keeps 2^n a normal number and σ exact there.
-    let x = x.clamp(-87.0, 88.0);
-    // round to nearest by adding and removing 1.5·2^23 (`f32::round` is a libm call here, which
-    // keeps the loop scalar)
+    // (`max`/`min`, not `clamp`, whose NaN check keeps the loop scalar.)
+    let x = x.max(-87.0).min(88.0);
+    // Round to nearest by adding 1.5·2^23: the sum's low mantissa bits are then n itself, so
+    // 2^n comes from integer ops alone (an `as i32` cast saturates, and its checks also keep
+    // the loop scalar).
     const SHIFTER: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + SHIFTER) - SHIFTER;
+    let t = x * std::f32::consts::LOG2_E + SHIFTER;
+    let n = t - SHIFTER;
     // ln 2 split in two so that n·ln2 subtracts exactly for |n| ≤ 128
     let r = x - n * 0.693_145_75 - n * 1.428_606_8e-6;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    p * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    let two_n = (t
+        .to_bits()
+        .wrapping_sub(SHIFTER.to_bits())
+        .wrapping_add(127))
+        << 23;
+    p * f32::from_bits(two_n)
+}
+
+/// [`gelu_tanh_f32`] over a slice, in place; a function of its own so that the loop is
+/// vectorised rather than inlined into its caller's tensor code.
+#[inline(never)]
+fn gelu_in_place(v: &mut [f32]) {
+    for e in v.iter_mut() {
+        *e = gelu_tanh_f32(*e);
+    }
+}
+
+/// The training path's loop: `v` ← `g(x) − x·g'(x)`, `d` ← `g'(x)`.
+#[inline(never)]
+fn gelu_rest_and_grad(v: &mut [f32], d: &mut [f32]) {
+    for (e, d) in v.iter_mut().zip(d.iter_mut()) {
+        let (g, gd) = gelu_tanh_f32_grad(*e);
+        *d = gd;
+        *e = g - *e * gd;
+    }
 }
 
 /// cos/sin tables for rotate-half RoPE, shaped `[B, 1, S, head_dim]`.
