@@ -247,6 +247,7 @@ pub fn gelu_tanh_f32_grad(x: f32) -> (f32, f32) {
 fn exp_f32(x: f32) -> f32 {
     // Past ±88 e^x is 0 or inf in f32; clamping keeps 2^n a normal number and σ exact there.
     // (`max`/`min`, not `clamp`, whose NaN check keeps the loop scalar.)
+    #[allow(clippy::manual_clamp)]
     let x = x.max(-87.0).min(88.0);
     // Round to nearest by adding 1.5·2^23: the sum's low mantissa bits are then n itself, so
     // 2^n comes from integer ops alone (an `as i32` cast saturates, and its checks also keep
