@@ -201,7 +201,9 @@ pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     if x.dtype() == DType::F32 && device == Device::flex() {
         let shape = x.shape();
         if let Ok(mut v) = x.clone().into_data().try_into_vec::<f32>() {
-            if !device.is_autodiff() || !x.is_require_grad() {
+            // `is_tracked`, not `is_require_grad`: the latter is only true on leaves, and taking
+            // it cut the gradient at every GELU of a model (whose inputs are never leaves).
+            if !device.is_autodiff() || !x.is_tracked() {
                 gelu_in_place(&mut v);
                 return Tensor::from_data(TensorData::new(v, shape), &device);
             }
@@ -448,19 +450,29 @@ mod tests {
             .map(|i| 0.5 + (i as f32 * 0.37).sin())
             .collect();
         let ad = Device::flex().autodiff();
+        // GELU's input in a model is never a leaf: here it is x·2 − x (= x), after two tracked
+        // ops, and a second GELU follows it, so the gradient must pass through both
         let run = |f: fn(Tensor<2>) -> Tensor<2>| {
             let x = Tensor::<1>::from_floats(xs.as_slice(), &ad)
                 .reshape([2, xs.len() / 2])
                 .require_grad();
             let wt = Tensor::<1>::from_floats(w.as_slice(), &ad).reshape([2, xs.len() / 2]);
-            let y = f(x.clone());
-            let grads = (y.clone() * wt).sum().backward();
+            let y = f(x.clone().mul_scalar(2.0) - x.clone());
+            let y2 = f(y.clone().mul_scalar(0.5));
+            let grads = (y.clone() * wt.clone() + y2.clone() * wt).sum().backward();
             let g = x.grad(&grads).expect("x has a gradient");
-            (v(y), v(g))
+            (v(y), v(y2), v(g))
         };
-        let (y_fast, g_fast) = run(gelu_tanh);
-        let (y_ops, g_ops) = run(gelu_tanh_ops);
+        let (y_fast, y2_fast, g_fast) = run(gelu_tanh);
+        let (y_ops, y2_ops, g_ops) = run(gelu_tanh_ops);
         for i in 0..xs.len() {
+            assert!(
+                (y2_fast[i] - y2_ops[i]).abs() <= 1e-6 * y2_ops[i].abs().max(1.0),
+                "x {}: second value {} vs {}",
+                xs[i],
+                y2_fast[i],
+                y2_ops[i]
+            );
             assert!(
                 (y_fast[i] - y_ops[i]).abs() <= 1e-6 * y_ops[i].abs().max(1.0),
                 "x {}: value {} vs {}",
