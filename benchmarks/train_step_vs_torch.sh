@@ -101,8 +101,8 @@ notes += [
     "Linear::forward_frozen_narrow keeps burn's adapter apart from its base; merging W + (a/r)·A·B per forward, "
     "as burn's reparameterization does by itself, made unimem's mid step 377 ms instead of 298 ms).",
     "GELU (tanh) in unimem (src/model/layers.rs gelu_tanh) is one vectorised host loop on flex f32 that writes g(x) "
-    "and g'(x), recorded as x·g' + (g − x·g'), so its backward is one multiply (mid step 300 -> ~233 ms, one "
-    "thread, in the session that made it); burn's gelu_approximate runs x^3 through powf and tanh through libm, "
+    "and g'(x), recorded as x·g' + (g − x·g'), so its backward is one multiply (mid step 345 -> 293 ms, one "
+    "thread, alternating runs, in the session that made it); burn's gelu_approximate runs x^3 through powf and tanh through libm, "
     "scalar on flex, and recomputes tanh in the backward (~30 % of a mid step once).",
 ]
 res = {"name": "train_step", "title": "LoRA training step: Burn (flex) vs lerobot PI05Pytorch", "runs": runs,
