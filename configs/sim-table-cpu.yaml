@@ -20,7 +20,15 @@ train: configs/sim-small.yaml            # template; the table sets run_dir, tas
 task_overrides:                          # per-task overrides, applied before the mode's
   UpDown3Times: {model: {max_token_len: 64}}   # its longest prompt (nine History phrases) is 57 tokens; 48 cut it
 eval: {episodes: 25, seed: 500000, camera_size: 64, execution_horizon: 5, rerun_episodes: 2}
-quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
+# --quick: its own fewer demos and a short schedule, so that it runs in well under an hour (an
+# estimate from the stage times: ~12 min of demos, 4 cells x ~9 min of training two at a time, 4
+# evals); it checks the pipeline, it does not score the policy: 4,000 steps learn little here.
+quick:
+  tasks: [UpDown, UpDown3Times]
+  modes: [full, no_memory]
+  episodes: 10
+  demos: {episodes: 60, seed: 1000, camera_size: 64}
+  train: {steps: 4000, optim: {decay_steps: 4000}}
 # Stage chains at once (a task's demos -> label; a cell's train -> export -> eval); `--jobs N` wins.
 # Measured: one `unimem train` of this model keeps only ~1.1 of the 2 cores busy (Burn's CPU
 # backend barely parallelises its small matmuls) and an eval (deploy + the Python env server)

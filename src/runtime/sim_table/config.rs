@@ -78,6 +78,13 @@ pub struct QuickConfig {
     pub tasks: Vec<String>,
     pub modes: Vec<String>,
     pub episodes: usize,
+    /// Demos of the quick table, in place of `demos:` (fewer episodes, so that it is quick).
+    #[serde(default)]
+    pub demos: Option<DemosConfig>,
+    /// Train-config overrides of the quick table (e.g. fewer steps), deep-merged after the
+    /// task's overrides and before the mode's.
+    #[serde(default)]
+    pub train: Option<Value>,
 }
 
 /// A validated table config (`configs/sim-table-cpu.yaml`).
@@ -241,6 +248,28 @@ impl TableConfig {
             if q.episodes == 0 {
                 return Err(bad("quick.episodes", "must be at least 1".into()));
             }
+            if let Some(d) = &q.demos {
+                if d.episodes == 0 {
+                    return Err(bad("quick.demos.episodes", "must be at least 1".into()));
+                }
+                if d.camera_size < 64 {
+                    return Err(bad(
+                        "quick.demos.camera_size",
+                        format!(
+                            "{} is too small: the recorder's AV1 videos need at least 64 pixels",
+                            d.camera_size
+                        ),
+                    ));
+                }
+            }
+            if let Some(t) = &q.train {
+                if !t.is_object() && !t.is_null() {
+                    return Err(bad(
+                        "quick.train",
+                        format!("must be a mapping of train-config overrides, not {t}"),
+                    ));
+                }
+            }
         }
         if raw.cells.as_ref().is_some_and(|c| c.as_os_str().is_empty()) {
             return Err(bad("cells", "names no folder".into()));
@@ -340,6 +369,10 @@ pub struct Selection {
     pub tasks: Vec<String>,
     pub modes: Vec<String>,
     pub eval_episodes: usize,
+    /// The demos (`demos:`, or `quick.demos`).
+    pub demos: DemosConfig,
+    /// `quick.train` under `--quick` (`Null` otherwise).
+    pub train_overrides: Value,
     /// Rows and columns of the results (all of the config's, or quick's).
     pub table_tasks: Vec<String>,
     pub table_modes: Vec<String>,
@@ -349,6 +382,7 @@ pub fn select(cfg: &TableConfig, o: &TableOptions) -> Result<Selection> {
     let all_modes: Vec<String> = cfg.modes.iter().map(|(m, _)| m.clone()).collect();
     let (mut tasks, mut modes, mut episodes) =
         (cfg.tasks.clone(), all_modes.clone(), cfg.eval.episodes);
+    let (mut demos, mut train_overrides) = (cfg.demos.clone(), Value::Null);
     if o.quick {
         let q = cfg.quick.as_ref().with_context(|| {
             format!(
@@ -359,6 +393,12 @@ pub fn select(cfg: &TableConfig, o: &TableOptions) -> Result<Selection> {
         tasks = q.tasks.clone();
         modes = q.modes.clone();
         episodes = q.episodes;
+        if let Some(d) = &q.demos {
+            demos = d.clone();
+        }
+        if let Some(t) = q.train.as_ref().filter(|t| t.is_object()) {
+            train_overrides = t.clone();
+        }
     }
     let (table_tasks, table_modes) = (tasks.clone(), modes.clone());
     if !o.tasks.is_empty() {
@@ -393,6 +433,8 @@ pub fn select(cfg: &TableConfig, o: &TableOptions) -> Result<Selection> {
         tasks,
         modes,
         eval_episodes: episodes,
+        demos,
+        train_overrides,
         table_tasks,
         table_modes,
     })
@@ -579,5 +621,39 @@ quick: {tasks: [UpDown, UpDown3Times], modes: [full, no_memory], episodes: 10}
             .unwrap_err()
             .to_string()
             .contains("--task PlateRecall: not a task of configs/t.yaml --quick"));
+        // without quick.demos / quick.train the quick table has the full table's demos and train
+        let o = TableOptions {
+            quick: true,
+            ..Default::default()
+        };
+        let s = select(&c, &o).unwrap();
+        assert_eq!((s.demos.episodes, &s.train_overrides), (100, &Value::Null));
+        // with them, the quick table has its own
+        let q = CONFIG.replace(
+            "episodes: 10}",
+            "episodes: 10, demos: {episodes: 6, seed: 9, camera_size: 64}, train: {steps: 40}}",
+        );
+        let c = parse(&q).unwrap();
+        let s = select(&c, &o).unwrap();
+        assert_eq!((s.demos.episodes, s.demos.seed), (6, 9));
+        assert_eq!(s.train_overrides, serde_json::json!({"steps": 40}));
+        let full = select(&c, &TableOptions::default()).unwrap();
+        assert_eq!(
+            (full.demos.episodes, &full.train_overrides),
+            (100, &Value::Null)
+        );
+        let e = format!(
+            "{:#}",
+            parse(&q.replace("train: {steps: 40}", "train: 40")).unwrap_err()
+        );
+        assert!(e.contains("key `quick.train`: must be a mapping"), "{e}");
+        let e = format!(
+            "{:#}",
+            parse(&q.replace("episodes: 6,", "episodes: 0,")).unwrap_err()
+        );
+        assert!(
+            e.contains("key `quick.demos.episodes`: must be at least 1"),
+            "{e}"
+        );
     }
 }

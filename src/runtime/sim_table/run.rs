@@ -488,8 +488,9 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
 
 /// A task's demos and label stages; their keys come from the config and the rule file alone.
 fn task_stages(p: &Plan, task: &str) -> (Stage, Stage) {
-    let cfg = p.cfg;
-    let demos_in = json!({"task": task, "episodes": cfg.demos.episodes, "seed": cfg.demos.seed, "camera_size": cfg.demos.camera_size});
+    let d = &p.sel.demos;
+    let demos_in =
+        json!({"task": task, "episodes": d.episodes, "seed": d.seed, "camera_size": d.camera_size});
     let demos = Stage::new(p.out, "demos", task, demos_in, None);
     let task_rules = crate::util::repo_dir("tasks").join(format!("{task}.yaml"));
     let rules_text = fs::read_to_string(&task_rules).unwrap_or_default();
@@ -527,14 +528,22 @@ fn train_stage(p: &Plan, task: &str, mode: &str, t: &TaskDone) -> Result<(Stage,
     if task_over.is_object() {
         deep_merge(&mut merged, &task_over);
     }
+    let quick_over = &p.sel.train_overrides;
+    if quick_over.is_object() {
+        deep_merge(&mut merged, quick_over);
+    }
     deep_merge(&mut merged, &mode_over);
     anchor_paths(&mut merged, p.template_path);
-    let train_in = json!({
+    let mut train_in = json!({
         "task": task, "mode": mode, "template": p.template_text,
         "task_overrides": task_over, "mode_overrides": mode_over,
         "samples_from": t.samples_text,
         "model_files": model_file_hashes(&merged)?,
     });
+    // only where there are any, so that the full table's keys stay what they were
+    if quick_over.is_object() {
+        train_in["quick_overrides"] = quick_over.clone();
+    }
     let train = Stage::new(
         p.out,
         "train",
@@ -599,11 +608,11 @@ fn task_chain(r: &Runner, p: &Plan, chain: &mut Chain, task: &str) -> Result<Tas
         "--task",
         task,
         "--episodes",
-        &cfg.demos.episodes.to_string(),
+        &p.sel.demos.episodes.to_string(),
         "--seed",
-        &cfg.demos.seed.to_string(),
+        &p.sel.demos.seed.to_string(),
         "--camera-size",
-        &cfg.demos.camera_size.to_string(),
+        &p.sel.demos.camera_size.to_string(),
         "--out",
     ]));
     demos_args.push(demos_ds.clone().into());
