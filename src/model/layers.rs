@@ -465,29 +465,20 @@ mod tests {
         };
         let (y_fast, y2_fast, g_fast) = run(gelu_tanh);
         let (y_ops, y2_ops, g_ops) = run(gelu_tanh_ops);
-        for i in 0..xs.len() {
-            assert!(
-                (y2_fast[i] - y2_ops[i]).abs() <= 1e-6 * y2_ops[i].abs().max(1.0),
-                "x {}: second value {} vs {}",
-                xs[i],
-                y2_fast[i],
-                y2_ops[i]
-            );
-            assert!(
-                (y_fast[i] - y_ops[i]).abs() <= 1e-6 * y_ops[i].abs().max(1.0),
-                "x {}: value {} vs {}",
-                xs[i],
-                y_fast[i],
-                y_ops[i]
-            );
-            assert!(
-                (g_fast[i] - g_ops[i]).abs() <= 2e-6 * g_ops[i].abs().max(1.0),
-                "x {}: gradient {} vs {}",
-                xs[i],
-                g_fast[i],
-                g_ops[i]
-            );
-        }
+        let close = |what: &str, a: &[f32], b: &[f32], tol: f32| {
+            for i in 0..xs.len() {
+                assert!(
+                    (a[i] - b[i]).abs() <= tol * b[i].abs().max(1.0),
+                    "x {}: {what} {} vs {}",
+                    xs[i],
+                    a[i],
+                    b[i]
+                );
+            }
+        };
+        close("value", &y_fast, &y_ops, 1e-6);
+        close("second value", &y2_fast, &y2_ops, 1e-6);
+        close("gradient", &g_fast, &g_ops, 2e-6);
         // the analytic derivative is the finite difference of the function
         for &x in &[-3.0f32, -1.0, -0.3, 0.0, 0.2, 0.9, 2.5] {
             let (xd, h) = (x as f64, 1e-4f64);
