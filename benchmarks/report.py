@@ -72,6 +72,10 @@ def main():
             sys.exit(f"report: {f}: {e}")
         if "name" not in b:
             sys.exit(f"report: {f}: no \"name\"")
+        # when and where this benchmark last ran (run-all.sh writes meta/<name>.json beside run.json)
+        m = os.path.join(os.path.dirname(a.meta), f"{b['name']}.json") if a.meta else None
+        if m and os.path.exists(m):
+            b["measured"] = json.load(open(m))
         for i, r in enumerate(b.get("rows", [])):
             for k in ("metric", "ours_s", "peer_s"):
                 if k not in r:
@@ -115,7 +119,13 @@ def main():
               f"- commit: `{meta.get('commit', '?')}`{' (with uncommitted changes)' if meta.get('dirty') else ''}",
               f"- date: {meta.get('date', '?')}",
               f"- load average before / after: {meta.get('load_before', '?')} / {meta.get('load_after', '?')}",
-              f"- runs per figure: {meta.get('runs', '?')}", ""]
+              f"- runs per figure: {meta.get('runs', '?')}"]
+        if meta.get("only"):
+            carried = [b["name"] for b in benches if b["name"] not in meta["only"]]
+            L += [f"- this run measured: {', '.join(meta['only'])}"
+                  + (f"; carried from earlier runs (their date and commit are under their headings): "
+                     f"{', '.join(carried)}" if carried else "")]
+        L += [""]
     met = sum(1 for b in benches for r in b.get("rows", []) if r["goal_met"])
     goals = sum(1 for b in benches for r in b.get("rows", []) if r["goal_met"] is not None)
     L += [f"**Goals met: {met} of {goals}.** "
@@ -138,6 +148,10 @@ def main():
     L.append("")
     for b in benches:
         L += [f"## {b['name']}: {b.get('title', '')}", ""]
+        m = b.get("measured")
+        L.append(f"- measured: {m.get('date', '?')}, commit `{m.get('commit', '?')}`"
+                 f"{' (with uncommitted changes)' if m.get('dirty') else ''}, load before {m.get('load_before', '?')}"
+                 if m else "- measured: in an earlier run that kept no record of its date")
         for r in b.get("rows", []):
             L.append(f"- {r['metric']}: unimem = {r.get('ours', '?')}; peer = {r.get('peer', '?')}.")
         if b.get("checks"):

@@ -96,18 +96,27 @@ json.dump({"name": name, "failed": f"exit {rc}; see {log}"}, open(out, "w"))
 EOF
   fi
   echo "    $b: $(( $(date +%s) - t0 )) s, rc $rc"
+  # when and at which commit this benchmark ran: the table may carry it into later subset runs
+  mkdir -p out/bench/meta
+  .venv/bin/python - "out/bench/meta/$b.json" "$LOAD_BEFORE" <<'EOF'
+import json, subprocess, sys, time
+out, before = sys.argv[1:]
+git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True).stdout.strip()
+json.dump({"commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+           "date": time.strftime("%Y-%m-%d %H:%M %Z"), "load_before": before}, open(out, "w"), indent=1)
+EOF
 done
 
-.venv/bin/python - "$R/run.json" "$RUNS" "$LOAD_BEFORE" "$(load)" <<'EOF'
+.venv/bin/python - "$R/run.json" "$RUNS" "$LOAD_BEFORE" "$(load)" "$ONLY" <<'EOF'
 import json, os, platform, subprocess, sys, time
-out, runs, before, after = sys.argv[1:]
+out, runs, before, after, only = sys.argv[1:]
 cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
 mem = next((int(l.split()[1]) for l in open("/proc/meminfo") if l.startswith("MemTotal")), 0) / 2**20
 git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True).stdout.strip()
 json.dump({"machine": f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, {platform.system()} {platform.release()}",
            "commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
            "date": time.strftime("%Y-%m-%d %H:%M %Z"), "runs": int(runs),
-           "load_before": before, "load_after": after}, open(out, "w"), indent=1)
+           "load_before": before, "load_after": after, "only": only.split()}, open(out, "w"), indent=1)
 EOF
 mkdir -p out/bench/meta && mv "$R/run.json" out/bench/meta/run.json
 .venv/bin/python benchmarks/report.py "$R" --meta out/bench/meta/run.json || die "report failed"
