@@ -225,13 +225,15 @@ fn gelu_tanh_ops<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     x * burn::tensor::activation::sigmoid(z)
 }
 
+/// `2·√(2/π)`: GELU-tanh's `2z = GELU_C·(x + 0.044715·x³)`.
+const GELU_C: f32 = 1.595_769;
+
 /// `x·σ(2z)` for one f32, the same function as the tensor path of [`gelu_tanh`], with `exp` written
 /// out (range reduction to `2^n·e^r`, `|r| ≤ ln2/2`, degree-6 Taylor: ≤ 2 ulp) so the loop has no
 /// libm call and the compiler can vectorize it.
 #[inline]
 pub fn gelu_tanh_f32(x: f32) -> f32 {
-    const C: f32 = 1.595_769; // 2·√(2/π)
-    let t = -(C * (x + 0.044715 * x * x * x));
+    let t = -(GELU_C * (x + 0.044715 * x * x * x));
     x / (1.0 + exp_f32(t))
 }
 
@@ -239,9 +241,8 @@ pub fn gelu_tanh_f32(x: f32) -> f32 {
 /// `d/dx x·s = s + x·s·(1 − s)·2·√(2/π)·(1 + 3·0.044715·x²)`.
 #[inline]
 pub fn gelu_tanh_f32_grad(x: f32) -> (f32, f32) {
-    const C: f32 = 1.595_769; // 2·√(2/π)
-    let s = 1.0 / (1.0 + exp_f32(-(C * (x + 0.044715 * x * x * x))));
-    let ds = s * (1.0 - s) * C * (1.0 + 3.0 * 0.044715 * x * x);
+    let s = 1.0 / (1.0 + exp_f32(-(GELU_C * (x + 0.044715 * x * x * x))));
+    let ds = s * (1.0 - s) * GELU_C * (1.0 + 3.0 * 0.044715 * x * x);
     (x * s, s + x * ds)
 }
 
@@ -409,6 +410,11 @@ mod tests {
             .unwrap()
     }
 
+    /// GELU-tanh as its definition writes it, in f64.
+    fn gelu_f64(x: f64) -> f64 {
+        0.5 * x * (1.0 + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
+    }
+
     #[test]
     fn gelu_host_loop_matches_the_formula_and_the_tensor_path() {
         let xs: Vec<f32> = (-4000..=4000)
@@ -416,11 +422,7 @@ mod tests {
             .chain([-90.0, -20.0, 20.0, 90.0])
             .collect();
         for &x in &xs {
-            let xd = x as f64;
-            let want = 0.5
-                * xd
-                * (1.0
-                    + ((2.0 / std::f64::consts::PI).sqrt() * (xd + 0.044715 * xd.powi(3))).tanh());
+            let want = gelu_f64(x as f64);
             let got = gelu_tanh_f32(x) as f64;
             assert!(
                 (got - want).abs() <= 1e-6 * want.abs().max(1.0),
@@ -482,12 +484,7 @@ mod tests {
         // the analytic derivative is the finite difference of the function
         for &x in &[-3.0f32, -1.0, -0.3, 0.0, 0.2, 0.9, 2.5] {
             let (xd, h) = (x as f64, 1e-4f64);
-            let f = |x: f64| {
-                0.5 * x
-                    * (1.0
-                        + ((2.0 / std::f64::consts::PI).sqrt() * (x + 0.044715 * x.powi(3))).tanh())
-            };
-            let fd = (f(xd + h) - f(xd - h)) / (2.0 * h);
+            let fd = (gelu_f64(xd + h) - gelu_f64(xd - h)) / (2.0 * h);
             let (_, d) = gelu_tanh_f32_grad(x);
             assert!((d as f64 - fd).abs() < 1e-5, "x {x}: {d} vs {fd}");
         }

@@ -478,8 +478,6 @@ pub(super) fn build_cell(task: &str, mode: &str, cfg: &TableConfig, d: [&Done; 5
     })
 }
 
-/// Reads the cell files of the table's rows and columns and writes `<stem>.md` and
-/// `<stem>.png` atomically. Returns the paths and the number of cells found.
 /// A cell file, if there is one.
 pub(super) fn read_cell(p: &Path) -> Result<Option<Cell>> {
     if !p.exists() {
@@ -498,8 +496,10 @@ pub(super) fn read_cell(p: &Path) -> Result<Option<Cell>> {
     Ok(Some(c))
 }
 
-/// Writes the results from the cell files whose key is the one the current config gives
-/// (`keys`); a cell made with other settings is listed under the table, not shown in it.
+/// Reads the cell files of the table's rows and columns and writes `<stem>.md` and
+/// `<stem>.png` atomically. Returns the paths and the number of cells shown: those whose key is
+/// the one the current config gives (`keys`); a cell made with other settings is listed under
+/// the table, not shown in it.
 pub(super) fn write_results(
     cfg: &TableConfig,
     sel: &Selection,

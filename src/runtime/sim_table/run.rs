@@ -245,13 +245,12 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
         template: &template,
         commit: &commit,
     };
-    // every cell of the results, with the key a cell file must carry to count
-    let mut keys = BTreeMap::new();
-    for t in &sel.table_tasks {
-        for m in &sel.table_modes {
-            keys.insert((t.clone(), m.clone()), cell_key(&plan, t, m)?);
-        }
-    }
+    // every cell of the results' eval stage, whose key a cell file must carry to count
+    let evals = eval_stages(&plan, &sel.table_tasks, &sel.table_modes)?;
+    let keys: BTreeMap<(String, String), String> = evals
+        .iter()
+        .map(|(id, st)| (id.clone(), st.key.clone()))
+        .collect();
     if o.report_only {
         let (md, png, n) = write_results(&cfg, &sel, &cells_dir, &keys, &stem, o)?;
         outcome.markdown = Some(md);
@@ -299,9 +298,9 @@ pub fn run_table(o: &TableOptions) -> Result<TableOutcome> {
             let no = task * sel.modes.len() + mode + 1;
             let (t, m) = (&sel.tasks[task], &sel.modes[mode]);
             let path = cells_dir.join(format!("{t}-{m}.json"));
-            let key = &keys[&(t.clone(), m.clone())];
-            let here = cell_eval_stage(&plan, t, m)?.done_path().exists();
-            if !here && read_cell(&path)?.is_some_and(|c| c.eval_key.as_ref() == Some(key)) {
+            let eval = &evals[&(t.clone(), m.clone())];
+            let here = eval.done_path().exists();
+            if !here && read_cell(&path)?.is_some_and(|c| c.eval_key.as_ref() == Some(&eval.key)) {
                 outcome.cells_committed += 1;
                 r.pb.inc(1);
                 if o.dry_run {
@@ -569,30 +568,39 @@ fn eval_stage(p: &Plan, task: &str, who: &str, export_key: &str) -> Stage {
     Stage::new(p.out, "eval", who, eval_in, Some(export_key))
 }
 
-/// A cell's eval key: it hashes every input of the cell's stages, from the demos on, so a
-/// cell file that carries it was made with exactly this config, template and rule files.
-fn cell_key(p: &Plan, task: &str, mode: &str) -> Result<String> {
-    Ok(cell_eval_stage(p, task, mode)?.key)
-}
-
-/// A cell's eval stage, from the config alone.
-fn cell_eval_stage(p: &Plan, task: &str, mode: &str) -> Result<Stage> {
-    let (_, label) = task_stages(p, task);
-    let (samples_path, samples_text) = samples_of(task)?;
-    let t = TaskDone {
-        demos: None,
-        label: None,
-        labeled_ds: label.dir.join("dataset"),
-        label_key: label.key,
-        samples_path,
-        samples_text,
-        secs: 0.0,
-        worked: false,
-    };
-    let (train, _) = train_stage(p, task, mode, &t)?;
-    let who = format!("{task}-{mode}");
-    let export = export_stage(p.out, &who, &train.key);
-    Ok(eval_stage(p, task, &who, &export.key))
+/// The eval stage of each task × mode, from the config and the files it names alone (no stage
+/// runs). Its key hashes every input of the cell's stages from the demos on, so a cell file that
+/// carries it was made with exactly this config, template and rule files.
+fn eval_stages(
+    p: &Plan,
+    tasks: &[String],
+    modes: &[String],
+) -> Result<BTreeMap<(String, String), Stage>> {
+    let mut out = BTreeMap::new();
+    for task in tasks {
+        let (_, label) = task_stages(p, task);
+        let (samples_path, samples_text) = samples_of(task)?;
+        let t = TaskDone {
+            demos: None,
+            label: None,
+            labeled_ds: label.dir.join("dataset"),
+            label_key: label.key,
+            samples_path,
+            samples_text,
+            secs: 0.0,
+            worked: false,
+        };
+        for mode in modes {
+            let (train, _) = train_stage(p, task, mode, &t)?;
+            let who = format!("{task}-{mode}");
+            let export = export_stage(p.out, &who, &train.key);
+            out.insert(
+                (task.clone(), mode.clone()),
+                eval_stage(p, task, &who, &export.key),
+            );
+        }
+    }
+    Ok(out)
 }
 
 /// A task's chain: its demos, the check that no eval seed is a demo's, its labels.
