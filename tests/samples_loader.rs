@@ -85,6 +85,39 @@ fn stream_is_endless_and_drops_cleanly() {
     );
 }
 
+/// A dropped batch's buffer is written into by the next batch: every byte of it, so that a
+/// slot that is black now shows nothing of the frame it held before.
+#[test]
+fn a_reused_batch_buffer_carries_nothing_over() {
+    let cfg = small("TapScoopPour");
+    let idx = index(xarm(), &cfg);
+    let l = Loader::new(idx.clone(), cfg.clone(), 2, false).unwrap();
+    let ep = &idx.episodes[1];
+    // late in the episode: every keyframe slot holds a frame; frame 0: all of them are pads
+    let late = plan_at(&idx, &cfg, 1, ep.windows[2].frames[0] + 5, 3);
+    let first = plan_at(&idx, &cfg, 1, 0, 0);
+    assert!(first.slots[0][..3].iter().all(|s| matches!(s, Slot::Pad)));
+    let a = l.load(vec![late.clone(), late]).unwrap();
+    assert!(
+        a.image(1, 0, 0).iter().any(|&x| x > 16),
+        "a keyframe slot with a picture"
+    );
+    let used = a.images.as_ptr();
+    drop(a);
+    let b = l.load(vec![first.clone(), first.clone()]).unwrap();
+    assert_eq!(
+        b.images.as_ptr(),
+        used,
+        "the second batch reuses the first one's buffer"
+    );
+    let fresh = Loader::new(idx, cfg, 2, false).unwrap();
+    assert!(b.images == fresh.load(vec![first.clone(), first]).unwrap().images);
+    assert!(
+        b.image(1, 0, 0).iter().all(|&x| x == 0),
+        "a pad slot is black"
+    );
+}
+
 #[test]
 fn images_are_letterboxed_frames_of_the_right_source() {
     let cfg = small("TapScoopPour");

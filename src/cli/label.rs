@@ -115,6 +115,7 @@ pub fn run(a: LabelArgs) -> Result<()> {
     let sets = super::parse_sets(&a.sets)?;
     let task = label::load_task_with(&tasks_dir, name, a.profile.as_deref(), &sets)?;
 
+    crate::util::keep_freed_memory();
     let ds = Dataset::open(&a.dataset.path())?;
     let labeler = label::pick_labeler(
         &labelers_dir,

@@ -112,6 +112,26 @@ pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<V
     check_rgb(src, w, h)?;
     ensure!(nw > 0 && nh > 0, "cannot resize a frame to {nw}x{nh}");
     let (w, h, nw, nh) = (w as usize, h as usize, nw as usize, nh as usize);
+    // The loops are written once and compiled twice: the baseline x86-64 build has no 32-bit
+    // integer vector multiply (SSE2 emulates it with shuffles), AVX2 does (~2x the vertical
+    // pass). std's run-time check picks the copy; a dependency for two copies is not needed.
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return Ok(unsafe { resample_avx2(src, w, h, nw, nh) });
+    }
+    Ok(resample(src, w, h, nw, nh))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn resample_avx2(src: &[u8], w: usize, h: usize, nw: usize, nh: usize) -> Vec<u8> {
+    resample(src, w, h, nw, nh)
+}
+
+/// [`resize_bilinear`] after its checks.
+#[inline(always)]
+fn resample(src: &[u8], w: usize, h: usize, nw: usize, nh: usize) -> Vec<u8> {
     let vertical = Pass::new(h, nh);
     // Only the source rows some output row reads go through the horizontal pass.
     let (row0, row1) = (
@@ -123,25 +143,35 @@ pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<V
     } else {
         let horizontal = Pass::new(w, nw);
         let mut mid = vec![0u8; (row1 - row0) * nw * 3];
-        for y in row0..row1 {
-            let line = &src[y * w * 3..(y + 1) * w * 3];
-            let out = &mut mid[(y - row0) * nw * 3..(y - row0 + 1) * nw * 3];
-            // The three channels of a pixel share its taps: one pass over them, three sums.
-            for (x, px) in out.chunks_exact_mut(3).enumerate() {
-                let (first, k) = horizontal.taps(x);
-                let mut acc = [HALF; 3];
-                for (&wi, p) in k.iter().zip(line[first * 3..].chunks_exact(3)) {
-                    acc[0] += p[0] as i32 * wi;
-                    acc[1] += p[1] as i32 * wi;
-                    acc[2] += p[2] as i32 * wi;
+        let lines = src[row0 * w * 3..row1 * w * 3].chunks_exact(w * 3);
+        let outs = mid.chunks_exact_mut(nw * 3);
+        // A fixed tap count lets the compiler unroll the taps and drop the bounds checks (the
+        // usual sizes: 3 taps enlarging, 5-9 shrinking by up to 4x).
+        match horizontal.taps {
+            3 if w >= 3 => horizontal_fixed::<3>(&horizontal, w, lines, outs),
+            5 if w >= 5 => horizontal_fixed::<5>(&horizontal, w, lines, outs),
+            7 if w >= 7 => horizontal_fixed::<7>(&horizontal, w, lines, outs),
+            9 if w >= 9 => horizontal_fixed::<9>(&horizontal, w, lines, outs),
+            _ => {
+                for (line, out) in lines.zip(outs) {
+                    // The three channels of a pixel share its taps: one pass, three sums.
+                    for (x, px) in out.chunks_exact_mut(3).enumerate() {
+                        let (first, k) = horizontal.taps(x);
+                        let mut acc = [HALF; 3];
+                        for (&wi, p) in k.iter().zip(line[first * 3..].chunks_exact(3)) {
+                            acc[0] += p[0] as i32 * wi;
+                            acc[1] += p[1] as i32 * wi;
+                            acc[2] += p[2] as i32 * wi;
+                        }
+                        px.copy_from_slice(&acc.map(to_u8));
+                    }
                 }
-                px.copy_from_slice(&acc.map(to_u8));
             }
         }
         mid
     };
     if nh == h {
-        return Ok(mid);
+        return mid;
     }
     // Row at a time: each tap adds a whole source row to the output row's sums, a loop the
     // compiler vectorises (integer sums, so the order does not change the bytes).
@@ -161,7 +191,43 @@ pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<V
             *o = to_u8(a);
         }
     }
-    Ok(out)
+    out
+}
+
+/// The horizontal pass with every output reading exactly `T` (= `pass.taps`, ≤ `w`) source
+/// pixels. A window that would run past the right edge starts earlier, its weights moved along
+/// with it; the weights past an output's own taps are 0, so every sum is the one the variable
+/// taps give, to the bit.
+#[inline(always)]
+fn horizontal_fixed<'a, const T: usize>(
+    pass: &Pass,
+    w: usize,
+    lines: impl Iterator<Item = &'a [u8]>,
+    outs: impl Iterator<Item = &'a mut [u8]>,
+) {
+    let n = pass.first.len();
+    let mut start = Vec::with_capacity(n);
+    let mut weights = vec![[0i32; T]; n];
+    for (o, k) in weights.iter_mut().enumerate() {
+        let (first, taps) = pass.taps(o);
+        let s = first.min(w - T);
+        k[first - s..first - s + taps.len()].copy_from_slice(taps);
+        start.push(s * 3);
+    }
+    for (line, out) in lines.zip(outs) {
+        for ((px, &s), k) in out.chunks_exact_mut(3).zip(&start).zip(&weights) {
+            let p = &line[s..s + 3 * T];
+            let mut acc = [HALF; 3];
+            for t in 0..T {
+                acc[0] += p[3 * t] as i32 * k[t];
+                acc[1] += p[3 * t + 1] as i32 * k[t];
+                acc[2] += p[3 * t + 2] as i32 * k[t];
+            }
+            // Non-negative weights: the sums are never negative, so only the top clips (a
+            // branch-free min; the two-sided clamp compiled to branches here).
+            px.copy_from_slice(&acc.map(|a| ((a as u32) >> FRAC_BITS).min(255) as u8));
+        }
+    }
 }
 
 /// Centres the `w`×`h` RGB frame `img` on the black `tw`×`th` canvas `dst` (openpi pastes at
@@ -169,11 +235,23 @@ pub fn resize_bilinear(src: &[u8], w: u32, h: u32, nw: u32, nh: u32) -> Result<V
 pub fn pad_into(img: &[u8], w: u32, h: u32, dst: &mut [u8], tw: u32, th: u32) {
     let (w, h, tw, th) = (w as usize, h as usize, tw as usize, th as usize);
     debug_assert!(w <= tw && h <= th && dst.len() == tw * th * 3);
+    if w == 0 || h == 0 {
+        dst.fill(0);
+        return;
+    }
     let (top, left) = ((th - h) / 2, (tw - w) / 2);
-    dst.fill(0);
-    for y in 0..h {
-        let d = ((top + y) * tw + left) * 3;
-        dst[d..d + w * 3].copy_from_slice(&img[y * w * 3..(y + 1) * w * 3]);
+    // Only the border is blackened: `dst` may hold an older frame (the loader reuses its
+    // batch buffers), and writing each byte once is half the memory traffic of fill-then-copy.
+    let (row, start, end) = (tw * 3, top * tw * 3, (top + h) * tw * 3);
+    dst[..start].fill(0);
+    dst[end..].fill(0);
+    for (line, src) in dst[start..end]
+        .chunks_exact_mut(row)
+        .zip(img.chunks_exact(w * 3))
+    {
+        line[..left * 3].fill(0);
+        line[left * 3..(left + w) * 3].copy_from_slice(src);
+        line[(left + w) * 3..].fill(0);
     }
 }
 
@@ -298,6 +376,65 @@ r.tofile(out)
         assert!(e.contains("7x5") && e.contains("104 bytes"), "{e}");
         assert!(resize_with_pad(&f, 7, 5, 0, 4).is_err());
         assert!(resize_bilinear(&[], 0, 5, 4, 4).is_err());
+    }
+
+    /// The filter as its definition reads: every output pixel sums its own taps, horizontal
+    /// pass over all rows, then vertical.
+    fn reference(src: &[u8], w: usize, h: usize, nw: usize, nh: usize) -> Vec<u8> {
+        let (hp, vp) = (Pass::new(w, nw), Pass::new(h, nh));
+        let mut mid = vec![0u8; h * nw * 3];
+        for y in 0..h {
+            for x in 0..nw {
+                let (first, k) = hp.taps(x);
+                for c in 0..3 {
+                    let acc = k.iter().enumerate().fold(HALF, |a, (i, &wi)| {
+                        a + src[(y * w + first + i) * 3 + c] as i32 * wi
+                    });
+                    mid[(y * nw + x) * 3 + c] = to_u8(acc);
+                }
+            }
+        }
+        let mut out = vec![0u8; nh * nw * 3];
+        for y in 0..nh {
+            let (first, k) = vp.taps(y);
+            for i in 0..nw * 3 {
+                let acc = k.iter().enumerate().fold(HALF, |a, (t, &wi)| {
+                    a + mid[(first + t) * nw * 3 + i] as i32 * wi
+                });
+                out[y * nw * 3 + i] = to_u8(acc);
+            }
+        }
+        out
+    }
+
+    /// The fixed-tap horizontal pass (windows moved off the right edge) and the AVX2 copy give
+    /// the definition's bytes, enlarging and shrinking, at the edges of every tap count.
+    #[test]
+    fn fast_paths_equal_the_definition() {
+        let mut sizes = vec![
+            (96, 72, 224, 168),
+            (640, 480, 224, 168),
+            (848, 480, 224, 126),
+        ];
+        for w in 1..=24 {
+            for nw in [1, 2, 3, 5, 7, 9, 16, 31, 64] {
+                sizes.push((w, 1 + w % 5, nw, 1 + nw % 7));
+            }
+        }
+        for (i, &(w, h, nw, nh)) in sizes.iter().enumerate() {
+            let f = frame(w as u32, h as u32, i as u64 + 7);
+            let want = reference(&f, w, h, nw, nh);
+            let got = resize_bilinear(&f, w as u32, h as u32, nw as u32, nh as u32).unwrap();
+            assert!(
+                got == want,
+                "{w}x{h} -> {nw}x{nh}: differs from the definition"
+            );
+            // the baseline (non-AVX2) copy of the loops
+            assert!(
+                resample(&f, w, h, nw, nh) == want,
+                "{w}x{h} -> {nw}x{nh}: baseline"
+            );
+        }
     }
 
     #[test]

@@ -100,6 +100,44 @@ pub struct Batch {
     pub images: Vec<u8>,
     /// Frames replaced by black under `skip_bad_frames`.
     pub skipped_frames: usize,
+    /// Where `images` goes back to when the batch is dropped.
+    recycle: Option<Arc<Buffers>>,
+}
+
+impl Drop for Batch {
+    fn drop(&mut self) {
+        if let Some(b) = self.recycle.take() {
+            b.give(std::mem::take(&mut self.images));
+        }
+    }
+}
+
+/// Image buffers of dropped batches, for the next batches to write into. A fresh buffer per
+/// batch (~50 MB at batch 44, two cameras, four frames) is memory the kernel maps and zeroes
+/// page by page: ~13,000 page faults a batch, a third of `unimem samples --bench`'s time.
+#[derive(Debug, Default)]
+struct Buffers(Mutex<Vec<Vec<u8>>>);
+
+impl Buffers {
+    /// Kept at most: the batches in flight (prefetched, being prepared) come back in turn.
+    const KEEP: usize = 4;
+
+    /// A buffer of `len` bytes whose contents are not defined: the caller writes every byte.
+    fn take(&self, len: usize) -> Vec<u8> {
+        let reused = self.0.lock().ok().and_then(|mut v| v.pop());
+        let mut b = reused.unwrap_or_default();
+        b.truncate(len);
+        b.resize(len, 0);
+        b
+    }
+
+    fn give(&self, b: Vec<u8>) {
+        if let Ok(mut v) = self.0.lock() {
+            if v.len() < Self::KEEP && b.capacity() > 0 {
+                v.push(b);
+            }
+        }
+    }
 }
 
 impl Batch {
@@ -136,6 +174,7 @@ pub struct Loader {
     /// The same frames resized to fit the output (resizing costs about as much as decoding).
     resized: Mutex<FrameCache>,
     readers: Mutex<HashMap<PathBuf, Vec<VideoReader>>>,
+    buffers: Arc<Buffers>,
     /// Opened on the first image-column camera (PNG frames are read from the episode's parquet).
     dataset: Mutex<Option<Arc<crate::dataset::Dataset>>>,
     skip_bad_frames: bool,
@@ -169,6 +208,7 @@ impl Loader {
             cache: Mutex::new(FrameCache::new(budget)),
             resized: Mutex::new(FrameCache::new(resized_budget)),
             readers: Mutex::new(HashMap::new()),
+            buffers: Arc::new(Buffers::default()),
             dataset: Mutex::new(None),
             skip_bad_frames,
             stats: LoaderStats::default(),
@@ -309,26 +349,29 @@ impl Loader {
             }
         }
         let per_sample = ncam * slots * fb;
-        let mut images = vec![0u8; plans.len() * per_sample];
+        // A reused buffer holds an older batch: every slot is written, black where it has no
+        // frame, so that the bytes depend on this batch alone.
+        let mut images = self.buffers.take(plans.len() * per_sample);
         self.pool.install(|| {
             images
                 .par_chunks_mut(per_sample.max(1))
                 .zip(plans.par_iter())
                 .for_each(|(out, p)| {
-                    for (c, s) in p.slots.iter().enumerate() {
-                        for (j, slot) in s.iter().enumerate() {
-                            if let Some(f) = slot.source() {
-                                let k = FrameKey {
-                                    camera: c,
-                                    episode: p.episode,
-                                    frame: f,
-                                };
-                                let dst = &mut out[(c * slots + j) * fb..(c * slots + j + 1) * fb];
-                                place(&ready[&k], dst, w, h);
-                                if let Some(&[dx, dy]) = p.shift.get(c) {
-                                    image::shift_in_place(dst, w, h, dx, dy);
-                                }
-                            }
+                    for (i, dst) in out.chunks_exact_mut(fb.max(1)).enumerate() {
+                        let (c, j) = (i / slots, i % slots);
+                        let source = p.slots.get(c).and_then(|s| s.get(j)?.source());
+                        let Some(f) = source else {
+                            dst.fill(0);
+                            continue;
+                        };
+                        let k = FrameKey {
+                            camera: c,
+                            episode: p.episode,
+                            frame: f,
+                        };
+                        place(&ready[&k], dst, w, h);
+                        if let Some(&[dx, dy]) = p.shift.get(c) {
+                            image::shift_in_place(dst, w, h, dx, dy);
                         }
                     }
                 })
@@ -345,6 +388,7 @@ impl Loader {
             height: h,
             images,
             skipped_frames: skipped,
+            recycle: Some(self.buffers.clone()),
         })
     }
 

@@ -26,6 +26,19 @@ pub fn progress(len: u64, what: &str, quiet: bool) -> ProgressBar {
     pb
 }
 
+/// Lets glibc's malloc keep the memory a file-by-file pass frees instead of handing it back to
+/// the kernel after each file and faulting it in again for the next (`M_TRIM_THRESHOLD`, which
+/// also stops the threshold's adjustment). `unimem label` on 300 episodes took ~22,600 page
+/// faults with glibc's defaults and ~6,500 with this, ~15 % of its wall time; `unimem samples`
+/// was not helped (it reuses its batch buffers instead), so only `label` asks for it.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets malloc's parameters; no allocation is in flight in this call.
+    unsafe {
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+    }
+}
+
 /// The repository's `data-samples/` folder: `$UNIMEM_DATA_SAMPLES`, else `./data-samples`.
 pub fn data_samples_dir() -> PathBuf {
     repo_dir("data-samples")
