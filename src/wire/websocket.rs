@@ -554,6 +554,10 @@ impl WebSocket {
                     let _ = self.ws.get_ref().shutdown(Shutdown::Write);
                     return Ok(Message::Close(close));
                 }
+                // A blocking socket call under a timeout fails with EINTR when the process is
+                // stopped and continued (Ctrl-Z, a debugger, SIGSTOP; signal(7)) or a handler
+                // runs: nothing was read, the partial frame stays buffered, so read again.
+                Err(TError::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(e) => return Err(self.read_error(e)),
             }
         }
@@ -633,7 +637,12 @@ impl WebSocket {
 
     fn write(&mut self, m: TMessage) -> Result<(), WireError> {
         self.check_open()?;
-        self.ws.send(m).map_err(|e| {
+        let mut r = self.ws.send(m);
+        // Interrupted as in `read_message`: the frame is in tungstenite's buffer; write it on.
+        while matches!(&r, Err(TError::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted) {
+            r = self.ws.flush();
+        }
+        r.map_err(|e| {
             self.closed = true;
             match e {
                 TError::Io(e) => WireError::Io(e),
@@ -831,5 +840,55 @@ impl Drop for Keepalive {
         if !matches!(self.state, KeepaliveState::Taken) {
             let _ = self.take();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::net::TcpListener;
+
+    extern "C" fn ignore(_: libc::c_int) {}
+
+    /// A read blocked under a timeout returns EINTR when a handler installed without
+    /// SA_RESTART runs (as after a stop and continue): `recv` reads on and gets the message.
+    #[test]
+    fn recv_reads_on_after_an_interrupted_read() {
+        // SAFETY: a handler that does nothing, for SIGUSR1, which nothing else here uses.
+        unsafe {
+            let mut sa: libc::sigaction = std::mem::zeroed();
+            sa.sa_sigaction = ignore as extern "C" fn(libc::c_int) as usize;
+            libc::sigemptyset(&mut sa.sa_mask);
+            assert_eq!(libc::sigaction(libc::SIGUSR1, &sa, std::ptr::null_mut()), 0);
+        }
+        let l = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = l.local_addr().unwrap().to_string();
+        let (go, wait) = std::sync::mpsc::channel::<()>();
+        let server = std::thread::spawn(move || {
+            let (s, _) = l.accept().unwrap();
+            let Ok(Accepted::Socket(mut ws)) = accept(s, &Limits::default()) else {
+                panic!("no websocket");
+            };
+            wait.recv().unwrap();
+            ws.send_binary(b"after the signal").unwrap();
+            ws
+        });
+        let mut c = connect(&addr, "/", Duration::from_secs(5)).unwrap();
+        c.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        // SAFETY: pthread_self has no preconditions.
+        let me = unsafe { libc::pthread_self() };
+        let kicker = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(300));
+            // SAFETY: `me` is the test thread, alive and blocked in `recv` below.
+            unsafe { libc::pthread_kill(me, libc::SIGUSR1) };
+            std::thread::sleep(Duration::from_millis(200));
+            go.send(()).unwrap();
+        });
+        match c.recv() {
+            Ok(Message::Binary(b)) => assert_eq!(b, b"after the signal"),
+            other => panic!("expected the message, got {other:?}"),
+        }
+        kicker.join().unwrap();
+        drop(server.join().unwrap());
     }
 }
