@@ -544,7 +544,9 @@ impl DatasetWriter {
                 Kind::Str => {
                     let c = columns.remove(&s.name).unwrap();
                     match c {
-                        ColumnData::Str(v) => arrays.push(Arc::new(StringArray::from(v))),
+                        ColumnData::Str(_) | ColumnData::StrIndexed { .. } => {
+                            arrays.push(Arc::new(c.string_array()))
+                        }
                         _ => bail!(
                             "feature {:?} is declared \"string\" but got numbers",
                             s.name
@@ -553,7 +555,7 @@ impl DatasetWriter {
                 }
                 Kind::Numeric { arrow: ty, dim } => {
                     let c = columns.remove(&s.name).unwrap();
-                    if matches!(c, ColumnData::Str(_)) {
+                    if matches!(c, ColumnData::Str(_) | ColumnData::StrIndexed { .. }) {
                         bail!("feature {:?} is numeric but got strings", s.name);
                     }
                     let (_, given_dim) = c.dtype_shape();

@@ -30,6 +30,13 @@ pub enum ColumnData {
     F32(Vec<f32>),
     F64(Vec<f64>),
     Str(Vec<String>),
+    /// Strings stored once each, and per row the index of its string: a History column has a
+    /// few distinct values over thousands of frames, and a `String` per frame was an allocation
+    /// (and a copy) per frame.
+    StrIndexed {
+        values: Vec<String>,
+        rows: Vec<u32>,
+    },
     /// Row-major, `values.len() == rows * dim`.
     F32List {
         dim: usize,
@@ -55,6 +62,7 @@ impl ColumnData {
             ColumnData::F32(v) => v.len(),
             ColumnData::F64(v) => v.len(),
             ColumnData::Str(v) => v.len(),
+            ColumnData::StrIndexed { rows, .. } => rows.len(),
             ColumnData::F32List { dim, values } => values.len() / (*dim).max(1),
             ColumnData::F64List { dim, values } => values.len() / (*dim).max(1),
             ColumnData::I64List { dim, values } => values.len() / (*dim).max(1),
@@ -67,6 +75,7 @@ impl ColumnData {
             ColumnData::F32(v) | ColumnData::F32List { values: v, .. } => v.len(),
             ColumnData::F64(v) | ColumnData::F64List { values: v, .. } => v.len(),
             ColumnData::Str(v) => v.len(),
+            ColumnData::StrIndexed { rows, .. } => rows.len(),
         }
     }
     pub fn dtype_shape(&self) -> (&'static str, usize) {
@@ -74,7 +83,7 @@ impl ColumnData {
             ColumnData::I64(_) => ("int64", 1),
             ColumnData::F32(_) => ("float32", 1),
             ColumnData::F64(_) => ("float64", 1),
-            ColumnData::Str(_) => ("string", 1),
+            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => ("string", 1),
             ColumnData::F32List { dim, .. } => ("float32", *dim),
             ColumnData::F64List { dim, .. } => ("float64", *dim),
             ColumnData::I64List { dim, .. } => ("int64", *dim),
@@ -92,7 +101,18 @@ impl ColumnData {
             ColumnData::F64(v) | ColumnData::F64List { values: v, .. } => {
                 Arc::new(Float64Array::from(v.clone()))
             }
-            ColumnData::Str(v) => Arc::new(StringArray::from(v.clone())),
+            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => Arc::new(self.string_array()),
+        }
+    }
+    /// A string column as one Arrow array, copied from borrowed values (no `String` per row).
+    /// Empty for a numeric column.
+    pub fn string_array(&self) -> StringArray {
+        match self {
+            ColumnData::Str(v) => StringArray::from_iter_values(v),
+            ColumnData::StrIndexed { values, rows } => {
+                StringArray::from_iter_values(rows.iter().map(|&i| &values[i as usize]))
+            }
+            _ => StringArray::from_iter_values(std::iter::empty::<&str>()),
         }
     }
     fn to_arrow(&self) -> ArrayRef {
@@ -105,7 +125,7 @@ impl ColumnData {
             ColumnData::I64(v) => Arc::new(Int64Array::from(v.clone())),
             ColumnData::F32(v) => Arc::new(Float32Array::from(v.clone())),
             ColumnData::F64(v) => Arc::new(Float64Array::from(v.clone())),
-            ColumnData::Str(v) => Arc::new(StringArray::from(v.clone())),
+            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => Arc::new(self.string_array()),
             ColumnData::F32List { dim, values } => {
                 let field = Arc::new(Field::new("element", DataType::Float32, true));
                 Arc::new(FixedSizeListArray::new(

@@ -244,13 +244,25 @@ fn write_labeled(
         |ep| {
             let r = &results[ep.meta.index as usize];
             let (labels, history) = if r.outcome == Outcome::Skipped {
-                (vec![-1; ep.len()], vec![format.none.clone(); ep.len()])
+                (
+                    vec![-1; ep.len()],
+                    ColumnData::StrIndexed {
+                        values: vec![format.none.clone()],
+                        rows: vec![0; ep.len()],
+                    },
+                )
             } else {
-                (r.labels.clone(), r.history.to_strings())
+                (
+                    r.labels.clone(),
+                    ColumnData::StrIndexed {
+                        values: r.history.values.clone(),
+                        rows: r.history.per_frame.clone(),
+                    },
+                )
             };
             Ok(vec![
                 NewColumn::new(opts.label_column.clone(), ColumnData::I64(labels)),
-                NewColumn::new(opts.history_column.clone(), ColumnData::Str(history)),
+                NewColumn::new(opts.history_column.clone(), history),
             ])
         },
         progress,
