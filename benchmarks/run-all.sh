@@ -102,7 +102,8 @@ EOF
 import json, subprocess, sys, time
 out, before = sys.argv[1:]
 git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True).stdout.strip()
-json.dump({"commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+# "dirty": uncommitted changes but this script's own outputs (a rerun right after a run is clean)
+json.dump({"commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/benchmarks.md", ":!docs/benchmarks.json")),
            "date": time.strftime("%Y-%m-%d %H:%M %Z"), "load_before": before}, open(out, "w"), indent=1)
 EOF
 done
@@ -114,7 +115,7 @@ cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.start
 mem = next((int(l.split()[1]) for l in open("/proc/meminfo") if l.startswith("MemTotal")), 0) / 2**20
 git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True).stdout.strip()
 json.dump({"machine": f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, {platform.system()} {platform.release()}",
-           "commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+           "commit": git("rev-parse", "--short", "HEAD"), "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/benchmarks.md", ":!docs/benchmarks.json")),
            "date": time.strftime("%Y-%m-%d %H:%M %Z"), "runs": int(runs),
            "load_before": before, "load_after": after, "only": only.split()}, open(out, "w"), indent=1)
 EOF
