@@ -543,19 +543,17 @@ impl DatasetWriter {
                 }
                 Kind::Str => {
                     let c = columns.remove(&s.name).unwrap();
-                    match c {
-                        ColumnData::Str(_) | ColumnData::StrIndexed { .. } => {
-                            arrays.push(Arc::new(c.string_array()))
-                        }
-                        _ => bail!(
+                    let Some(a) = c.string_array() else {
+                        bail!(
                             "feature {:?} is declared \"string\" but got numbers",
                             s.name
-                        ),
-                    }
+                        );
+                    };
+                    arrays.push(Arc::new(a));
                 }
                 Kind::Numeric { arrow: ty, dim } => {
                     let c = columns.remove(&s.name).unwrap();
-                    if matches!(c, ColumnData::Str(_) | ColumnData::StrIndexed { .. }) {
+                    if c.dtype_shape().0 == "string" {
                         bail!("feature {:?} is numeric but got strings", s.name);
                     }
                     let (_, given_dim) = c.dtype_shape();

@@ -91,6 +91,9 @@ impl ColumnData {
     }
     /// The values as one flat Arrow array (row-major, no list wrapping).
     pub fn flat_arrow(&self) -> ArrayRef {
+        if let Some(a) = self.string_array() {
+            return Arc::new(a);
+        }
         match self {
             ColumnData::I64(v) | ColumnData::I64List { values: v, .. } => {
                 Arc::new(Int64Array::from(v.clone()))
@@ -101,21 +104,24 @@ impl ColumnData {
             ColumnData::F64(v) | ColumnData::F64List { values: v, .. } => {
                 Arc::new(Float64Array::from(v.clone()))
             }
-            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => Arc::new(self.string_array()),
+            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => unreachable!("returned above"),
         }
     }
-    /// A string column as one Arrow array, copied from borrowed values (no `String` per row).
-    /// Empty for a numeric column.
-    pub fn string_array(&self) -> StringArray {
+    /// A string column as one Arrow array, copied from borrowed values (no `String` per row);
+    /// `None` for a numeric column.
+    pub fn string_array(&self) -> Option<StringArray> {
         match self {
-            ColumnData::Str(v) => StringArray::from_iter_values(v),
-            ColumnData::StrIndexed { values, rows } => {
-                StringArray::from_iter_values(rows.iter().map(|&i| &values[i as usize]))
-            }
-            _ => StringArray::from_iter_values(std::iter::empty::<&str>()),
+            ColumnData::Str(v) => Some(StringArray::from_iter_values(v)),
+            ColumnData::StrIndexed { values, rows } => Some(StringArray::from_iter_values(
+                rows.iter().map(|&i| &values[i as usize]),
+            )),
+            _ => None,
         }
     }
     fn to_arrow(&self) -> ArrayRef {
+        if let Some(a) = self.string_array() {
+            return Arc::new(a);
+        }
         match self {
             ColumnData::F64List { dim, .. } | ColumnData::I64List { dim, .. } => {
                 let flat = self.flat_arrow();
@@ -125,7 +131,7 @@ impl ColumnData {
             ColumnData::I64(v) => Arc::new(Int64Array::from(v.clone())),
             ColumnData::F32(v) => Arc::new(Float32Array::from(v.clone())),
             ColumnData::F64(v) => Arc::new(Float64Array::from(v.clone())),
-            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => Arc::new(self.string_array()),
+            ColumnData::Str(_) | ColumnData::StrIndexed { .. } => unreachable!("returned above"),
             ColumnData::F32List { dim, values } => {
                 let field = Arc::new(Field::new("element", DataType::Float32, true));
                 Arc::new(FixedSizeListArray::new(
